@@ -13,7 +13,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CameraSpec", "EgoState", "EpisodeInfo", "Frame", "ObjectState", "TrafficLightState"]
+__all__ = [
+    "CameraSpec",
+    "EgoState",
+    "EpisodeInfo",
+    "Frame",
+    "ObjectState",
+    "StaticScene",
+    "TrafficLightState",
+]
 
 
 @dataclass
@@ -80,7 +88,9 @@ class Frame:
     navsim_command: int  # index into tensordict_specs.keys.NAVSIM_COMMANDS
     objects: list[ObjectState]
     traffic_lights: list[TrafficLightState]
-    expert_plan: np.ndarray  # [N, 3] ego-frame poses (x, y, heading) the expert intends, 0.2 s apart
+    expert_plan: (
+        np.ndarray
+    )  # [N, 3] ego-frame poses (x, y, heading) the expert intends, 0.2 s apart
     control: dict[str, float]  # steer [-1, 1], throttle [0, 1], brake [0, 1]
     images: np.ndarray | None = None  # [N_cam, H, W, 3] uint8 RGB
 
@@ -99,3 +109,18 @@ class EpisodeInfo:
     cameras: list[CameraSpec]
     software_version: str
     outcome: dict[str, Any] = field(default_factory=dict)  # success, infractions, route completion
+
+
+@dataclass
+class StaticScene:
+    """The map as the renderer draws it, in world coordinates (built once per map).
+
+    ``polygons`` are ground surfaces drawn in list order (later on top), each ``(xy [K, 2],
+    surface)`` with surface one of ``offroad``, ``sidewalk``, ``road``, ``intersection``,
+    ``parking``, ``shoulder``, ``crosswalk``. ``lines`` are painted markings ``(xy [K, 2], style)``
+    with style one of ``white_solid``, ``white_dashed``, ``yellow_solid``, ``yellow_dashed``,
+    ``stop_line``, ``kerb``. Traffic lights and stop signs come per frame as objects/lights.
+    """
+
+    polygons: list[tuple[np.ndarray, str]] = field(default_factory=list)
+    lines: list[tuple[np.ndarray, str]] = field(default_factory=list)
