@@ -195,7 +195,7 @@ class SignalHead:
 
         Examples:
             >>> head = SignalHead(0, 0, [], np.zeros(3), np.zeros((2, 2)), phase=1, n_phases=2)
-            >>> [head.state(t) for t in (0.0, 15.0, 25.5, 27.0)]
+            >>> [head.state(t) for t in (0.0, 15.0, 25.5, 28.0)]
             ['red', 'green', 'yellow', 'red']
         """
         slot = self.green + self.yellow + self.all_red
