@@ -160,7 +160,9 @@ def _import(path: str) -> Any:
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise ConfigError(f"cannot import module '{module_name}' for component '{path}': {err}") from err
+        raise ConfigError(
+            f"cannot import module '{module_name}' for component '{path}': {err}"
+        ) from err
     if not hasattr(module, attr):
         raise ConfigError(f"module '{module_name}' has no attribute '{attr}' (component '{path}')")
     return getattr(module, attr)

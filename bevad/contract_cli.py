@@ -1,6 +1,6 @@
 """``bevad contract``: print the data contract (every key, dtype and shape) for a rig config.
 
-    bevad contract --cameras 6 --height 128 --width 256
+bevad contract --cameras 6 --height 128 --width 256
 """
 
 from __future__ import annotations

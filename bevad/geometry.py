@@ -78,7 +78,11 @@ def se2_matrix(pose):
     x, y, h = pose[..., 0], pose[..., 1], pose[..., 2]
     c, s = xp.cos(h), xp.sin(h)
     zero, one = xp.zeros_like(x), xp.ones_like(x)
-    rows = [_stack(xp, [c, -s, x], -1), _stack(xp, [s, c, y], -1), _stack(xp, [zero, zero, one], -1)]
+    rows = [
+        _stack(xp, [c, -s, x], -1),
+        _stack(xp, [s, c, y], -1),
+        _stack(xp, [zero, zero, one], -1),
+    ]
     return _stack(xp, rows, -2)
 
 
@@ -159,7 +163,9 @@ def world_to_local_poses(poses, origin):
     dy = poses[..., 1] - origin[..., None, 1]
     c, s = xp.cos(origin[..., None, 2]), xp.sin(origin[..., None, 2])
     return _stack(
-        xp, [c * dx + s * dy, -s * dx + c * dy, wrap_angle(poses[..., 2] - origin[..., None, 2])], -1
+        xp,
+        [c * dx + s * dy, -s * dx + c * dy, wrap_angle(poses[..., 2] - origin[..., None, 2])],
+        -1,
     )
 
 
@@ -191,7 +197,9 @@ def center_to_rear_axle(pose, offset: float = PACIFICA_REAR_AXLE_TO_CENTER):
     return rear_axle_to_center(pose, -offset)
 
 
-def camera_to_ego(x: float, y: float, z: float, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0):
+def camera_to_ego(
+    x: float, y: float, z: float, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0
+):
     """``cam2ego`` ``[4, 4]`` of a camera mounted at ``(x, y, z)`` in the ego frame.
 
     With all angles zero the camera looks along ego +x. ``yaw`` turns it left, a positive

@@ -53,7 +53,9 @@ def _leaf_problems(name: str, value: torch.Tensor, spec: TensorSpec) -> list[str
     if isinstance(spec, OneHot):
         sums = value.to(torch.int64).sum(-1)
         if value.numel() and not bool((sums == 1).all()):
-            problems.append(f"{name}: not one-hot (some rows have {int(sums.min())}..{int(sums.max())} ones)")
+            problems.append(
+                f"{name}: not one-hot (some rows have {int(sums.min())}..{int(sums.max())} ones)"
+            )
     elif isinstance(spec, Bounded) and not isinstance(spec, Binary) and value.numel():
         low, high = spec.space.low, spec.space.high
         lo_bad = (value < low.to(value.dtype)).any()

@@ -28,14 +28,18 @@ def test_defaults_yaml_and_override_order(tmp_path):
 
 
 def test_unknown_key_lists_valid_ones():
-    with pytest.raises(ConfigError, match=r"unknown config key 'optim.lrr'.*valid keys here: lr, weight_decay"):
+    with pytest.raises(
+        ConfigError, match=r"unknown config key 'optim.lrr'.*valid keys here: lr, weight_decay"
+    ):
         load_config(Job, overrides=["optim.lrr=1"])
 
 
 def test_unknown_top_level_key_in_file(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("stepz: 3\n")
-    with pytest.raises(ConfigError, match=r"unknown config key 'stepz' \(from .*bad.yaml\).*name, optim, steps"):
+    with pytest.raises(
+        ConfigError, match=r"unknown config key 'stepz' \(from .*bad.yaml\).*name, optim, steps"
+    ):
         load_config(Job, path)
 
 

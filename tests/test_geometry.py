@@ -61,7 +61,9 @@ def test_backprojection_inverts_projection(kind):
 def test_ego_world_ego_is_identity():
     rng = np.random.default_rng(1)
     origin = np.array([12.0, -4.0, 2.5])
-    poses = np.stack([rng.uniform(-50, 50, 10), rng.uniform(-50, 50, 10), rng.uniform(-3, 3, 10)], -1)
+    poses = np.stack(
+        [rng.uniform(-50, 50, 10), rng.uniform(-50, 50, 10), rng.uniform(-3, 3, 10)], -1
+    )
     local = G.world_to_local_poses(poses, origin)
     world = G.local_to_world_poses(local, origin)
     np.testing.assert_allclose(world[:, :2], poses[:, :2], atol=1e-9)

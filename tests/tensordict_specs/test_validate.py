@@ -21,7 +21,8 @@ CFG = ContractConfig(num_cameras=6, image_height=16, image_width=32, max_boxes=8
 
 @pytest.mark.parametrize("batch", [(), (3,), (2, 4)])
 @pytest.mark.parametrize(
-    "builder", [frame_spec, observation_spec, target_spec, plan_spec, model_output_spec, action_spec]
+    "builder",
+    [frame_spec, observation_spec, target_spec, plan_spec, model_output_spec, action_spec],
 )
 def test_fixture_passes_validate(builder, batch):
     spec = builder(CFG)
@@ -69,7 +70,9 @@ def test_every_defect_is_named(batch):
         "obs.images: dtype torch.float32, expected torch.uint8",
     }
     assert expected <= set(problems)
-    assert any(p.startswith("target.path: shape") and "expected [..., 30, 2]" in p for p in problems)
+    assert any(
+        p.startswith("target.path: shape") and "expected [..., 30, 2]" in p for p in problems
+    )
     assert any(p.startswith("obs.command: not one-hot") for p in problems)
     assert "target.trajectory: 1 non-finite value(s) (NaN or inf)" in problems
     assert any(p.startswith("target.labels: values in [") for p in problems)
@@ -103,7 +106,9 @@ def test_fixture_geometry_is_rigid_and_seeded():
 
 
 def test_bad_contract_config():
-    with pytest.raises(ValueError, match="ContractConfig.num_cameras must be a positive int, got 0"):
+    with pytest.raises(
+        ValueError, match="ContractConfig.num_cameras must be a positive int, got 0"
+    ):
         ContractConfig(num_cameras=0)
     with pytest.raises(ValueError, match="ContractConfig.trajectory_dt must be > 0"):
         ContractConfig(trajectory_dt=0.0)
