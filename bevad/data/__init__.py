@@ -1,0 +1,1 @@
+"""Training data: logs -> memmapped TensorDict dataset, the stream sampler, BEV augmentation."""

@@ -1,0 +1,258 @@
+"""``bevad convert``: MCAP logs -> the memmapped training dataset, in parallel, appendable.
+
+    bevad convert logs/*.mcap --out data/train --workers 2
+    bevad convert logs/ --out data/train --height 128 --width 256
+
+Each log is read (:class:`bevad.logs.reader.LogReader`), its JPEGs decoded and resized once, its
+targets computed from the logged future (:func:`bevad.data.frames.episode_to_tensordict`), and
+the rows appended to the dataset (:class:`bevad.data.dataset.BevADDataset`). The manifest records
+every source log with its sha256, the conversion config and the software version.
+
+* Converting more logs into an existing dataset appends them; a log whose sha256 is already there
+  (or that appears twice in the input) is refused with a message naming the earlier episode, and
+  the other logs still convert.
+* A log that cannot be read (corrupt, truncated, not MCAP) is reported and skipped; the rest
+  convert. The command exits with status 1 when any log was skipped, 0 otherwise.
+* ``--workers N`` decodes N logs at a time in a process pool; each worker stages its rows as a
+  small memmap and the parent appends them (one writer, no pickled images).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from bevad.data.dataset import AlreadyConvertedError, BevADDataset, EpisodeRecord
+from bevad.data.frames import ConvertConfig, episode_to_tensordict
+from bevad.data.targets import TargetConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ConvertReport", "convert_logs", "expand_inputs", "read_mcap_episode", "sha256_file"]
+
+#: ``read(path) -> (EpisodeInfo, list[Frame])``; the default reads MCAP logs.
+ReadFn = Callable[[str], tuple]
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_mcap_episode(path: str) -> tuple:
+    """``(EpisodeInfo, list[Frame])`` of one MCAP log, images decoded (RGB uint8)."""
+    from bevad.logs.reader import LogReader
+
+    reader = LogReader(path)
+    return reader.info, list(reader.frames())
+
+
+def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
+    """Files as given, directories expanded to their ``*.mcap`` files (sorted).
+
+    Raises:
+        FileNotFoundError: an input does not exist, or a directory holds no ``.mcap`` file.
+    """
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise FileNotFoundError(f"{p}: directory holds no .mcap logs")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f"{p}: no such log file or directory")
+    return out
+
+
+@dataclass
+class ConvertReport:
+    """What a conversion did: converted episodes, refused duplicates, failed logs."""
+
+    converted: list[EpisodeRecord] = field(default_factory=list)
+    refused: list[tuple[str, str]] = field(default_factory=list)
+    failed: list[tuple[str, str]] = field(default_factory=list)
+    frames: int = 0
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.refused and not self.failed
+
+    def summary(self) -> str:
+        rate = self.frames / self.seconds if self.seconds > 0 else 0.0
+        lines = [
+            f"converted {len(self.converted)} log(s), {self.frames} frames in {self.seconds:.1f} s "
+            f"({rate:.1f} frames/s); refused {len(self.refused)}; failed {len(self.failed)}"
+        ]
+        lines += [f"  refused {p}: {m}" for p, m in self.refused]
+        lines += [f"  failed  {p}: {m}" for p, m in self.failed]
+        return "\n".join(lines)
+
+
+def _convert_one(path: str, cfg: ConvertConfig, read: ReadFn) -> tuple[object, TensorDict]:
+    info, frames = read(path)
+    return info, episode_to_tensordict(info, frames, cfg)
+
+
+def _stage_worker(path: str, cfg: ConvertConfig, read: ReadFn, stage: str) -> tuple:
+    """Pool worker: convert one log into a staged memmap. Returns ``(path, info, dir, error)``."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        info, rows = _convert_one(path, cfg, read)
+        rows.memmap(stage, num_threads=0)
+        return path, info, stage, None
+    except Exception as err:  # any reader/decoder failure is reported per log
+        return path, None, None, f"{type(err).__name__}: {err}"
+
+
+def convert_logs(
+    inputs: Sequence[str | Path],
+    out: str | Path,
+    cfg: ConvertConfig | None = None,
+    *,
+    workers: int = 1,
+    read: ReadFn = read_mcap_episode,
+    progress: bool = True,
+) -> ConvertReport:
+    """Convert logs into the dataset at ``out`` (created, or appended to).
+
+    Args:
+        inputs: log files (directories are expanded to their ``*.mcap``).
+        out: the dataset directory.
+        cfg: image size and target settings; an existing dataset must have been made with the
+            same (default :class:`ConvertConfig`).
+
+    Keyword Args:
+        workers: logs decoded at a time (a process pool when > 1).
+        read: ``read(path) -> (EpisodeInfo, list[Frame])``; must be importable for workers > 1.
+        progress: show a tqdm bar.
+
+    Returns:
+        A :class:`ConvertReport`.
+
+    Raises:
+        DatasetError: ``out`` is not a dataset, or one converted with other settings.
+        ValueError: ``workers`` < 1.
+    """
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    cfg = cfg or ConvertConfig()
+    paths = expand_inputs(inputs)
+    ds = BevADDataset.create(out, cfg, exist_ok=True)
+    report = ConvertReport()
+    t0 = time.perf_counter()
+
+    todo: list[tuple[str, str]] = []
+    seen: dict[str, str] = {}
+    for p in paths:
+        try:
+            digest = sha256_file(p)
+        except OSError as err:
+            report.failed.append((str(p), f"cannot read: {err}"))
+            continue
+        prior = ds.find_source(digest)
+        if prior is not None:
+            report.refused.append(
+                (str(p), f"already converted as episode {prior.episode} (from {prior.source})")
+            )
+        elif digest in seen:
+            report.refused.append((str(p), f"same content as {seen[digest]} in this call"))
+        else:
+            seen[digest] = str(p)
+            todo.append((str(p), digest))
+
+    def _append(path: str, digest: str, info, rows) -> None:
+        try:
+            rec = ds.append(rows, info, source=path, sha256=digest)
+        except AlreadyConvertedError as err:  # another process appended it meanwhile
+            report.refused.append((path, str(err)))
+            return
+        report.converted.append(rec)
+        report.frames += rec.length
+
+    bar = tqdm(total=len(todo), desc="convert", unit="log", disable=not progress)
+    if workers == 1 or len(todo) <= 1:
+        for path, digest in todo:
+            try:
+                info, rows = _convert_one(path, cfg, read)
+            except Exception as err:  # report and go on with the next log
+                report.failed.append((path, f"{type(err).__name__}: {err}"))
+                log.warning("skipping %s: %s", path, err)
+            else:
+                _append(path, digest, info, rows)
+            bar.update(1)
+    else:
+        staging = Path(out) / ".staging"
+        staging.mkdir(exist_ok=True)
+        digests = dict(todo)
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+                futures = {
+                    pool.submit(_stage_worker, path, cfg, read, str(staging / digest)): path
+                    for path, digest in todo
+                }
+                for fut in as_completed(futures):
+                    try:
+                        path, info, stage, error = fut.result()
+                    except Exception as err:  # a worker died (e.g. out of memory)
+                        path, info, stage = futures[fut], None, None
+                        error = f"worker failed: {type(err).__name__}: {err}"
+                    if error is not None:
+                        report.failed.append((path, error))
+                        log.warning("skipping %s: %s", path, error)
+                    else:
+                        _append(path, digests[path], info, TensorDict.load_memmap(stage))
+                        shutil.rmtree(stage, ignore_errors=True)
+                    bar.update(1)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+    bar.close()
+    # Keep episodes in input order in the report (pool results arrive out of order).
+    order = {p: i for i, (p, _) in enumerate(todo)}
+    report.converted.sort(key=lambda r: order.get(r.source, 0))
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = ConvertConfig(image_height=args.height, image_width=args.width, targets=TargetConfig())
+    report = convert_logs(args.logs, args.out, cfg, workers=args.workers, progress=not args.quiet)
+    print(report.summary(), file=sys.stdout if report.ok else sys.stderr)
+    print(f"dataset: {args.out} ({len(BevADDataset(args.out))} frames)")
+    return 0 if report.ok else 1
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "convert",
+        help="convert MCAP logs into a memmapped training dataset (appends; refuses duplicates)",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    p.add_argument("logs", nargs="+", help="MCAP log files or directories of them")
+    p.add_argument("--out", required=True, help="dataset directory (created or appended to)")
+    p.add_argument("--height", type=int, default=128, help="stored image height (default 128)")
+    p.add_argument("--width", type=int, default=256, help="stored image width (default 256)")
+    p.add_argument("--workers", type=int, default=1, help="logs converted in parallel (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)

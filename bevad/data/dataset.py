@@ -1,0 +1,391 @@
+"""The on-disk training dataset: one memmapped TensorDict of frames plus a JSON manifest.
+
+Layout of a dataset directory::
+
+    DATASET/
+      manifest.json    format version, software version, conversion config, contract config,
+                       one record per episode (source log, sha256, rows, scenario, parameters)
+      frames/          TensorDict.memmap of every row ([N_frames]), episodes stored contiguously
+      .lock            taken while a writer appends
+
+Readers open it with ``TensorDict.load_memmap(DATASET / "frames")`` (what
+:class:`BevADDataset` and the replay buffer do), so there is no loader code between the disk and
+TorchRL. Appending grows each leaf file in place (tensordict's memmap layout is one raw C-order
+file per leaf plus ``meta.json`` with the shapes), so converting more logs never copies the
+frames already there. Writes go frames first, then the ``meta.json`` shapes, then the manifest;
+an interrupted append leaves extra bytes that the next append truncates.
+
+Splits are views: a split is a list of episodes, and the sampler draws its snippets from those
+episodes' rows of the one storage. Nothing is copied (see :mod:`bevad.data.splits`).
+
+Examples:
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     ds = BevADDataset.create(d + "/ds", ConvertConfig(image_height=8, image_width=16))
+    ...     (len(ds), ds.manifest["format_version"], ds.config.image_width)
+    (0, 1, 16)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+import bevad
+from bevad.config import config_to_dict
+from bevad.data.frames import ConvertConfig
+from bevad.data.targets import TargetConfig
+from tensordict_specs import ContractConfig, frame_spec, validate
+from tensordict_specs import keys as K
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AlreadyConvertedError",
+    "BevADDataset",
+    "DatasetError",
+    "EpisodeRecord",
+    "FORMAT_VERSION",
+]
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+FRAMES = "frames"
+
+
+class DatasetError(ValueError):
+    """A dataset directory is missing, malformed or incompatible (names the path and the fix)."""
+
+
+class AlreadyConvertedError(DatasetError):
+    """A source log is already in the dataset (matched by sha256)."""
+
+
+@dataclass
+class EpisodeRecord:
+    """One converted episode in the manifest.
+
+    Attributes:
+        episode: the ``episode`` column value of its rows (0, 1, ... in append order).
+        start: first row in ``frames``.
+        length: number of rows.
+        source: path of the source log as given.
+        sha256: hex digest of the source log file.
+        scenario / abilities / parameters / map_id / seed: from the log's EpisodeInfo.
+        software_version: version of the software that wrote the log.
+        converted_by: bevad version that converted it.
+    """
+
+    episode: int
+    start: int
+    length: int
+    source: str
+    sha256: str
+    scenario: str = ""
+    abilities: list[str] = field(default_factory=list)
+    parameters: dict[str, Any] = field(default_factory=dict)
+    map_id: str = ""
+    seed: int = 0
+    software_version: str = ""
+    converted_by: str = ""
+
+
+def _jsonable(value: Any) -> Any:
+    """Parameters from the world may hold numpy scalars/arrays: make them JSON."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=False))
+    os.replace(tmp, path)
+
+
+def _leaf_files(root: Path, td: TensorDictBase) -> dict[tuple[str, ...], Path]:
+    out = {}
+    for key in td.keys(include_nested=True, leaves_only=True):
+        key = (key,) if isinstance(key, str) else tuple(key)
+        out[key] = root.joinpath(*key[:-1], key[-1] + ".memmap")
+    return out
+
+
+def _set_length(root: Path, length: int) -> None:
+    """Rewrite every ``meta.json`` under ``root`` with leading dimension ``length``."""
+    for meta_path in root.rglob("meta.json"):
+        meta = json.loads(meta_path.read_text())
+        for value in meta.values():
+            if isinstance(value, dict) and "shape" in value and "dtype" in value:
+                value["shape"][0] = length
+        meta["shape"][0] = length
+        _write_json(meta_path, meta)
+
+
+def _grow_memmap(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> None:
+    """Append ``rows`` to the memmap at ``root`` in place (``existing`` is its loaded view)."""
+    old = existing.batch_size[0]
+    ex_keys = set(_leaf_files(root, existing))
+    new_files = _leaf_files(root, rows)
+    if set(new_files) != ex_keys:
+        missing = sorted(".".join(k) for k in ex_keys - set(new_files))
+        extra = sorted(".".join(k) for k in set(new_files) - ex_keys)
+        raise DatasetError(
+            f"rows do not match the dataset's keys (missing {missing}, extra {extra})"
+        )
+    for key, path in new_files.items():
+        a, b = existing.get(key), rows.get(key)
+        if a.dtype != b.dtype or a.shape[1:] != b.shape[1:]:
+            raise DatasetError(
+                f"{'.'.join(key)}: rows are {b.dtype} {list(b.shape[1:])} but the dataset holds "
+                f"{a.dtype} {list(a.shape[1:])}; convert into a new --out with these settings"
+            )
+        if not path.is_file():
+            raise DatasetError(f"dataset file {path} is missing; the dataset is damaged")
+        expected = old * math.prod(a.shape[1:]) * a.element_size()
+        with open(path, "r+b") as f:
+            f.truncate(expected)  # drop bytes of an interrupted append
+            f.seek(expected)
+            f.write(b.contiguous().numpy().tobytes())
+    _set_length(root, old + rows.batch_size[0])
+
+
+class BevADDataset:
+    """A converted dataset: memmapped frames ``[N]`` and the manifest of their episodes.
+
+    Open an existing one with ``BevADDataset(path)``; make a new one with :meth:`create`.
+
+    Args:
+        root: the dataset directory (holding ``manifest.json``).
+
+    Raises:
+        DatasetError: if ``root`` is not a dataset or was written by an incompatible version.
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        manifest = self.root / MANIFEST
+        if not manifest.is_file():
+            raise DatasetError(
+                f"{self.root} is not a bevad dataset (no {MANIFEST}); create one with "
+                f"`bevad convert LOGS... --out {self.root}`"
+            )
+        try:
+            self.manifest = json.loads(manifest.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{manifest} is not valid JSON: {err}") from err
+        version = self.manifest.get("format_version")
+        if version != FORMAT_VERSION:
+            raise DatasetError(
+                f"{manifest}: format_version {version!r}, this bevad reads {FORMAT_VERSION}; "
+                "re-convert the logs"
+            )
+        self._frames: TensorDictBase | None = None
+
+    # --- creation ---------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls, root: str | Path, cfg: ConvertConfig, *, exist_ok: bool = False
+    ) -> BevADDataset:
+        """Make an empty dataset for rows converted with ``cfg`` (or open it if ``exist_ok``).
+
+        Raises:
+            DatasetError: ``root`` already holds a dataset (and not ``exist_ok``), holds one made
+                with a different config, or is a non-empty directory that is not a dataset.
+        """
+        root = Path(root)
+        if (root / MANIFEST).is_file():
+            if not exist_ok:
+                raise DatasetError(f"{root} already holds a dataset")
+            ds = cls(root)
+            ds.check_config(cfg)
+            return ds
+        if root.exists() and any(root.iterdir()):
+            raise DatasetError(f"{root} is a non-empty directory that is not a bevad dataset")
+        root.mkdir(parents=True, exist_ok=True)
+        _write_json(
+            root / MANIFEST,
+            {
+                "format_version": FORMAT_VERSION,
+                "software_version": bevad.__version__,
+                "config": config_to_dict(cfg),
+                "contract": None,  # set by the first append (camera count comes from the logs)
+                "num_frames": 0,
+                "episodes": [],
+            },
+        )
+        return cls(root)
+
+    def check_config(self, cfg: ConvertConfig) -> None:
+        """Refuse to mix rows converted with another image size or target settings."""
+        mine, theirs = self.manifest["config"], config_to_dict(cfg)
+        if mine != theirs:
+            diff = sorted(
+                f"{k}: dataset {mine.get(k)!r} vs requested {theirs.get(k)!r}"
+                for k in set(mine) | set(theirs)
+                if mine.get(k) != theirs.get(k)
+            )
+            raise DatasetError(
+                f"{self.root} was converted with other settings ({'; '.join(diff)}); "
+                "use the same --height/--width or a new --out"
+            )
+
+    # --- reading ----------------------------------------------------------------------------
+    @property
+    def config(self) -> ConvertConfig:
+        """The conversion config recorded in the manifest."""
+        raw = dict(self.manifest["config"])
+        raw["targets"] = TargetConfig(**raw.get("targets", {}))
+        return ConvertConfig(**raw)
+
+    def contract_config(self) -> ContractConfig:
+        """The contract the rows satisfy (camera count from the first converted log)."""
+        contract = self.manifest.get("contract")
+        if contract is None:
+            raise DatasetError(f"{self.root} holds no episodes yet")
+        return self.config.contract(int(contract["num_cameras"]))
+
+    def spec(self):
+        """Per-frame ``Composite`` spec of the rows (``frame_spec``)."""
+        return frame_spec(self.contract_config())
+
+    @property
+    def frames(self) -> TensorDictBase:
+        """All rows ``[N]``, memory-mapped read-only from ``frames/`` (no data is loaded)."""
+        if self._frames is None:
+            if not self.manifest["episodes"]:
+                raise DatasetError(f"{self.root} holds no episodes yet")
+            td = TensorDict.load_memmap(self.root / FRAMES)
+            n = int(self.manifest["num_frames"])
+            # Rows past the manifest belong to an interrupted append: not part of the dataset.
+            self._frames = td if td.batch_size[0] == n else td[:n]
+        return self._frames
+
+    def __len__(self) -> int:
+        return int(self.manifest["num_frames"])
+
+    @property
+    def episodes(self) -> list[EpisodeRecord]:
+        """Every episode, in storage order."""
+        return [EpisodeRecord(**e) for e in self.manifest["episodes"]]
+
+    def episode(self, index: int) -> TensorDictBase:
+        """Rows of one episode as a view (a slice of the memmap, nothing copied)."""
+        eps = self.manifest["episodes"]
+        if not 0 <= index < len(eps):
+            raise DatasetError(f"episode {index} is not in {self.root} (it has {len(eps)})")
+        e = eps[index]
+        return self.frames[e["start"] : e["start"] + e["length"]]
+
+    def find_source(self, sha256: str) -> EpisodeRecord | None:
+        """The episode converted from a log with this sha256, if any."""
+        for e in self.manifest["episodes"]:
+            if e["sha256"] == sha256:
+                return EpisodeRecord(**e)
+        return None
+
+    # --- writing ----------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self):
+        """Exclusive writer lock (a second ``bevad convert`` into the same dataset waits)."""
+        with open(self.root / ".lock", "w") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def _reload_manifest(self) -> None:
+        self.manifest = json.loads((self.root / MANIFEST).read_text())
+        self._frames = None
+
+    def append(self, rows: TensorDictBase, info, *, source: str, sha256: str) -> EpisodeRecord:
+        """Add one episode's rows ``[T]`` (from :func:`~bevad.data.frames.episode_to_tensordict`).
+
+        Args:
+            rows: the episode's rows; their ``episode`` column is overwritten.
+            info: the episode's :class:`~bevad.world.types.EpisodeInfo`.
+
+        Keyword Args:
+            source: the source log path, recorded in the manifest.
+            sha256: the source log's hex digest; a digest already present is refused.
+
+        Returns:
+            The new :class:`EpisodeRecord`.
+
+        Raises:
+            AlreadyConvertedError: the log is already in the dataset.
+            DatasetError: the rows' keys, dtypes or shapes do not match the dataset.
+        """
+        with self.lock():
+            self._reload_manifest()
+            prior = self.find_source(sha256)
+            if prior is not None:
+                raise AlreadyConvertedError(
+                    f"{source}: already converted into {self.root} as episode {prior.episode} "
+                    f"(from {prior.source}, sha256 {sha256[:12]}...); skipped. Remove it from the "
+                    "input list, or convert into a new --out"
+                )
+            n_cam = int(rows.get(K.OBS_IMAGES).shape[1])
+            contract = self.manifest.get("contract")
+            if contract is not None and int(contract["num_cameras"]) != n_cam:
+                raise DatasetError(
+                    f"{source}: {n_cam} cameras, but {self.root} holds {contract['num_cameras']}"
+                )
+            validate(rows, frame_spec(self.config.contract(n_cam)), where=source)
+            episode = len(self.manifest["episodes"])
+            start = int(self.manifest["num_frames"])
+            rows = rows.clone(False)
+            rows.set(K.EPISODE, torch.full((rows.batch_size[0],), episode, dtype=torch.int64))
+            frames_dir = self.root / FRAMES
+            if start == 0:
+                if frames_dir.exists():
+                    import shutil
+
+                    shutil.rmtree(frames_dir)  # leftovers of an interrupted first append
+                rows.memmap(frames_dir, num_threads=0, copy_existing=True)
+            else:
+                existing = TensorDict.load_memmap(frames_dir)
+                if existing.batch_size[0] > start:
+                    _set_length(frames_dir, start)
+                    existing = TensorDict.load_memmap(frames_dir)
+                _grow_memmap(frames_dir, existing, rows)
+            record = EpisodeRecord(
+                episode=episode,
+                start=start,
+                length=int(rows.batch_size[0]),
+                source=str(source),
+                sha256=sha256,
+                scenario=str(info.scenario),
+                abilities=list(info.abilities),
+                parameters=_jsonable(dict(info.parameters)),
+                map_id=str(info.map_id),
+                seed=int(info.seed),
+                software_version=str(info.software_version),
+                converted_by=bevad.__version__,
+            )
+            self.manifest["episodes"].append(asdict(record))
+            self.manifest["num_frames"] = start + record.length
+            self.manifest["contract"] = {"num_cameras": n_cam}
+            self.manifest["software_version"] = bevad.__version__
+            _write_json(self.root / MANIFEST, self.manifest)
+            self._frames = None
+        log.debug("appended %s as episode %d (%d frames)", source, episode, record.length)
+        return record

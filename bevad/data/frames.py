@@ -1,0 +1,214 @@
+"""One episode of world records -> contract rows: images resized once, observations, targets.
+
+:func:`episode_to_tensordict` is the heart of ``bevad convert``. It takes plain records
+(:class:`~bevad.world.types.EpisodeInfo` and a list of :class:`~bevad.world.types.Frame`), so it
+is tested with hand-made frames and does not care where they came from (an MCAP log, the
+simulator, a test).
+
+Images: every camera is resized to the dataset size with ``cv2.INTER_AREA`` (the right filter for
+down-scaling) and stored as ``uint8 [N_cam, 3, H, W]``. Pixel convention (the rig's): pixel
+``(row i, col j)`` covers ``u in [j, j + 1)``, ``v in [i, i + 1)``, so its centre is at
+``(j + 0.5, i + 0.5)`` and the image edge at ``u = 0`` and ``u = W``. Under this convention a
+resize by ``sx = W_out / W_in`` maps ``u -> u * sx`` exactly, hence ``fx' = fx * sx``,
+``cx' = cx * sx`` (and the same with ``sy`` for ``fy``, ``cy``), with no half-pixel term.
+
+Examples:
+    >>> import numpy as np
+    >>> K = np.array([[100.0, 0, 64], [0, 100.0, 32], [0, 0, 1]])
+    >>> scale_intrinsics(K, 0.5, 0.25).tolist()
+    [[50.0, 0.0, 32.0], [0.0, 25.0, 8.0], [0.0, 0.0, 1.0]]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from bevad.data.targets import TargetConfig, episode_targets
+from bevad.geometry import se2_to_se3
+from tensordict_specs import ContractConfig, frame_spec, validate
+from tensordict_specs import keys as K
+
+__all__ = [
+    "ConversionError",
+    "ConvertConfig",
+    "episode_to_tensordict",
+    "resize_images",
+    "scale_intrinsics",
+]
+
+
+class ConversionError(ValueError):
+    """An episode cannot be converted (names the episode/frame and what is wrong)."""
+
+
+@dataclass
+class ConvertConfig:
+    """How logs become dataset rows.
+
+    Args:
+        image_height: H of the stored images (pixels).
+        image_width: W of the stored images (pixels).
+        targets: horizons and box settings of the training targets.
+    """
+
+    image_height: int = 128
+    image_width: int = 256
+    targets: TargetConfig = field(default_factory=TargetConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("image_height", "image_width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(
+                    f"ConvertConfig.{name} (--height/--width) must be > 0, got {value!r}"
+                )
+
+    def contract(self, num_cameras: int) -> ContractConfig:
+        """The :class:`~tensordict_specs.ContractConfig` that rows of this config satisfy."""
+        t = self.targets
+        return ContractConfig(
+            num_cameras=num_cameras,
+            image_height=self.image_height,
+            image_width=self.image_width,
+            num_trajectory_steps=t.num_trajectory_steps,
+            trajectory_dt=t.trajectory_dt,
+            num_path_points=t.num_path_points,
+            path_spacing=t.path_spacing,
+            num_navsim_poses=t.num_navsim_poses,
+            navsim_dt=t.navsim_dt,
+            max_boxes=t.max_boxes,
+        )
+
+
+def scale_intrinsics(intrinsics: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Pinhole ``[..., 3, 3]`` after resizing by ``sx`` (width) and ``sy`` (height).
+
+    Exact under the pixel-corner convention of this module: ``fx*sx, cx*sx, fy*sy, cy*sy``.
+    """
+    out = np.array(intrinsics, dtype=np.float64, copy=True)
+    out[..., 0, :] *= sx
+    out[..., 1, :] *= sy
+    return out
+
+
+def resize_images(images: np.ndarray, height: int, width: int) -> np.ndarray:
+    """RGB ``uint8 [N_cam, H_in, W_in, 3]`` -> ``uint8 [N_cam, 3, height, width]`` (INTER_AREA)."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ConversionError(
+            f"images must be uint8 [N_cam, H, W, 3], got {images.dtype} {list(images.shape)}"
+        )
+    if images.shape[1:3] == (height, width):
+        return np.ascontiguousarray(images.transpose(0, 3, 1, 2))
+    out = np.empty((images.shape[0], 3, height, width), np.uint8)
+    for i, img in enumerate(images):
+        out[i] = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+    return out
+
+
+def _one_hot(index: int, n: int, what: str, frame_index: int) -> np.ndarray:
+    if not 0 <= int(index) < n:
+        raise ConversionError(f"frame {frame_index}: {what} index {index} is outside [0, {n})")
+    out = np.zeros(n, bool)
+    out[int(index)] = True
+    return out
+
+
+def episode_to_tensordict(
+    info, frames: Sequence, cfg: ConvertConfig | None = None, *, episode: int = 0
+) -> TensorDict:
+    """Contract rows ``[T]`` for one episode: observations, bookkeeping and targets.
+
+    Args:
+        info: the episode's :class:`~bevad.world.types.EpisodeInfo` (cameras in rig order).
+        frames: its :class:`~bevad.world.types.Frame` records in time order, with images.
+        cfg: image size and target settings (default :class:`ConvertConfig`).
+
+    Keyword Args:
+        episode: the value of the ``episode`` column (the dataset sets it on append).
+
+    Returns:
+        A ``TensorDict`` with batch size ``[T]`` that passes
+        ``validate(td, frame_spec(cfg.contract(N_cam)))``; ``is_init`` is True at the first frame.
+
+    Raises:
+        ConversionError: no frames, a frame without images, a camera count or command index
+            that does not match, or timestamps that do not increase.
+    """
+    cfg = cfg or ConvertConfig()
+    frames = list(frames)
+    if not frames:
+        raise ConversionError("episode has no frames")
+    cameras = list(info.cameras)
+    n_cam = len(cameras)
+    if n_cam == 0:
+        raise ConversionError("episode info lists no cameras")
+    h, w = cfg.image_height, cfg.image_width
+    n = len(frames)
+    images = np.empty((n, n_cam, 3, h, w), np.uint8)
+    for i, fr in enumerate(frames):
+        if fr.images is None:
+            raise ConversionError(f"frame {fr.index} has no images (log without camera data?)")
+        if len(fr.images) != n_cam:
+            raise ConversionError(
+                f"frame {fr.index} has {len(fr.images)} images but the episode lists {n_cam} cameras"
+            )
+        images[i] = resize_images(fr.images, h, w)
+    src_h, src_w = np.asarray(frames[0].images).shape[1:3]
+    intr = np.stack([np.asarray(c.intrinsics, dtype=np.float64) for c in cameras])
+    intr = scale_intrinsics(intr, w / src_w, h / src_h)
+    cam2ego = np.stack([np.asarray(c.cam2ego, dtype=np.float64) for c in cameras])
+
+    stamps = np.array([fr.timestamp_ns for fr in frames], dtype=np.int64)
+    if np.any(np.diff(stamps) <= 0):
+        bad = int(np.argmax(np.diff(stamps) <= 0))
+        raise ConversionError(
+            f"frame timestamps must increase: frame {frames[bad + 1].index} is not after "
+            f"frame {frames[bad].index}"
+        )
+    times = (stamps - stamps[0]) * 1e-9
+    poses = np.stack([np.asarray(fr.ego.pose, dtype=np.float64) for fr in frames])
+    speeds = np.array([fr.ego.speed for fr in frames], dtype=np.float64)
+    targets = episode_targets(times, poses, speeds, [fr.objects for fr in frames], cfg.targets)
+
+    contract = cfg.contract(n_cam)
+    n_cmd, n_nav = len(contract.commands), len(contract.navsim_commands)
+    data = {
+        K.OBS_IMAGES: torch.from_numpy(images),
+        K.OBS_INTRINSICS: torch.from_numpy(intr.astype(np.float32)).expand(n, n_cam, 3, 3).clone(),
+        K.OBS_CAM2EGO: torch.from_numpy(cam2ego.astype(np.float32)).expand(n, n_cam, 4, 4).clone(),
+        K.OBS_EGO_SPEED: torch.tensor(speeds, dtype=torch.float32)[:, None],
+        K.OBS_EGO_VELOCITY: torch.tensor(
+            np.stack([np.asarray(fr.ego.velocity, dtype=np.float32)[:2] for fr in frames])
+        ),
+        K.OBS_EGO_ACCELERATION: torch.tensor(
+            np.stack([np.asarray(fr.ego.acceleration, dtype=np.float32)[:2] for fr in frames])
+        ),
+        K.OBS_EGO_YAW_RATE: torch.tensor([[fr.ego.yaw_rate] for fr in frames], dtype=torch.float32),
+        K.OBS_COMMAND: torch.from_numpy(
+            np.stack([_one_hot(fr.command, n_cmd, "command", fr.index) for fr in frames])
+        ),
+        K.OBS_NAVSIM_COMMAND: torch.from_numpy(
+            np.stack(
+                [_one_hot(fr.navsim_command, n_nav, "navsim_command", fr.index) for fr in frames]
+            )
+        ),
+        K.OBS_EGO2WORLD: torch.from_numpy(se2_to_se3(poses).astype(np.float32)),
+        K.IS_INIT: torch.zeros(n, 1, dtype=torch.bool),
+        K.EPISODE: torch.full((n,), int(episode), dtype=torch.int64),
+        K.FRAME: torch.tensor([fr.index for fr in frames], dtype=torch.int64),
+        K.TIMESTAMP: torch.from_numpy(stamps),
+    }
+    data[K.IS_INIT][0] = True
+    for key, value in targets.items():
+        data[key] = torch.from_numpy(value)
+    td = TensorDict({}, batch_size=[n])
+    for key, value in data.items():
+        td[key] = value
+    return validate(td, frame_spec(contract), where=f"episode {info.scenario!r} (seed {info.seed})")

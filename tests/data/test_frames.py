@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from bevad.data.frames import (
+    ConversionError,
+    ConvertConfig,
+    episode_to_tensordict,
+    resize_images,
+    scale_intrinsics,
+)
+from bevad.geometry import project_points
+from tensordict_specs import frame_spec, validate
+from tensordict_specs import keys as K
+from tests.data import factory
+
+
+def test_rows_validate_and_carry_bookkeeping():
+    cfg = ConvertConfig(image_height=8, image_width=16)
+    info, frames = factory.episode(25)
+    td = episode_to_tensordict(info, frames, cfg, episode=3)
+    validate(td, frame_spec(cfg.contract(2)))
+    assert td.batch_size == (25,)
+    assert td[K.IS_INIT][:, 0].tolist() == [True] + [False] * 24
+    assert td[K.EPISODE].unique().tolist() == [3]
+    assert td[K.FRAME].tolist() == list(range(25))
+    assert td[K.OBS_IMAGES].shape == (25, 2, 3, 8, 16)
+    # ego2world is the logged pose
+    pose = frames[5].ego.pose
+    np.testing.assert_allclose(td[K.OBS_EGO2WORLD][5, :2, 3].numpy(), pose[:2], atol=1e-5)
+    m = td[K.OBS_EGO2WORLD][5].numpy()
+    np.testing.assert_allclose(np.arctan2(m[1, 0], m[0, 0]), pose[2], atol=1e-6)
+    assert td[K.OBS_COMMAND][0].nonzero().item() == 3
+
+
+def test_resized_intrinsics_project_to_the_same_relative_pixel():
+    cams = factory.cameras(1, height=40, width=80)
+    info, frames = factory.episode(3, cams=cams)
+    cfg = ConvertConfig(image_height=10, image_width=20)
+    td = episode_to_tensordict(info, frames, cfg)
+    point = np.array([[12.0, 1.0, 0.5]])
+    uv_src, _, _ = project_points(point, cams[0].intrinsics, cams[0].cam2ego)
+    uv_dst, _, _ = project_points(
+        point, td[K.OBS_INTRINSICS][0, 0].double().numpy(), cams[0].cam2ego
+    )
+    np.testing.assert_allclose(uv_dst, uv_src * 0.25, atol=1e-4)
+
+
+def test_scale_intrinsics_is_exact_corner_convention():
+    K_ = np.array([[100.0, 0.0, 64.0], [0.0, 90.0, 32.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(
+        scale_intrinsics(K_, 0.5, 2.0), [[50, 0, 32], [0, 180, 64], [0, 0, 1]]
+    )
+
+
+def test_resize_area_averages_blocks():
+    img = np.zeros((1, 4, 4, 3), np.uint8)
+    img[0, :2, :2] = 200
+    out = resize_images(img, 2, 2)
+    assert out.shape == (1, 3, 2, 2)
+    assert out[0, :, 0, 0].tolist() == [200, 200, 200] and out[0, :, 1, 1].tolist() == [0, 0, 0]
+
+
+def test_bad_inputs_name_the_problem():
+    info, frames = factory.episode(3)
+    frames[1].images = None
+    with pytest.raises(ConversionError, match="frame 1 has no images"):
+        episode_to_tensordict(info, frames)
+    info, frames = factory.episode(3)
+    frames[2].command = 9
+    with pytest.raises(ConversionError, match="frame 2: command index 9"):
+        episode_to_tensordict(info, frames)
+    with pytest.raises(ConversionError, match="no frames"):
+        episode_to_tensordict(info, [])
+    with pytest.raises(ValueError, match="image_height"):
+        ConvertConfig(image_height=0)
