@@ -49,6 +49,7 @@ TARGET_BOX_MASK = (TARGET, "box_mask")  # bool [M], True for real (not padded) b
 IMAGE_FEATURES = ("image", "features")  # float32 [N_cam, C, h, w]
 BEV_FEATURES = ("bev", "features")  # float32 [C, H_bev, W_bev]
 BEV_PREV_FEATURES = ("bev", "prev_features")  # float32 [C, H_bev, W_bev], aligned memory
+BEV_PREV_VALID = ("bev", "prev_valid")  # bool [1], True where prev_features holds real history
 BEV_VISIBLE = ("bev", "visible")  # bool [H_bev, W_bev], seen by at least one camera
 SCENE_TOKENS = ("scene", "tokens")  # float32 [N_tok, D]
 SCENE_MASK = ("scene", "mask")  # bool [N_tok], True = padded (dropped) token
@@ -60,10 +61,14 @@ PLAN_DISTANCE = (PLAN, "distance")  # float32 [N_t]
 PLAN_TRAJECTORY = (PLAN, "trajectory")  # float32 [N_t, 3] (x, y, heading)
 PLAN_TRAJECTORY_VALID = (PLAN, "trajectory_valid")  # bool [N_t]
 PLAN_NAVSIM_TRAJECTORY = (PLAN, "navsim_trajectory")  # float32 [8, 3]
+PLAN_NORMALIZED = (PLAN, "normalized")  # sub-tensordict: the planner's normalised groups
+PLAN_AUX_PATH = (PLAN, "aux_path")  # float32 [N_p, 2], deformable layer's intermediate path, m
 DET = "det"
 DET_LOGITS = (DET, "logits")  # float32 [Q, N_cls]
 DET_BOXES = (DET, "boxes")  # float32 [Q, 7]
 DET_BOX_VELOCITY = (DET, "box_velocity")  # float32 [Q, 2]
+DET_LAYER_LOGITS = (DET, "layer_logits")  # float32 [L, Q, N_cls], every decoder layer
+DET_LAYER_CODES = (DET, "layer_codes")  # float32 [L, Q, 10], box codes of every decoder layer
 
 # --- action ------------------------------------------------------------------------------------
 ACTION = "action"
@@ -73,7 +78,14 @@ ACTION_BRAKE = (ACTION, "brake")  # float32 [1] in [0, 1]
 
 # --- vocabularies ------------------------------------------------------------------------------
 #: CARLA RoadOption order (index = one-hot position); CARLA's VOID (-1) is not a valid command.
-CARLA_COMMANDS = ("left", "right", "straight", "lane_follow", "change_lane_left", "change_lane_right")
+CARLA_COMMANDS = (
+    "left",
+    "right",
+    "straight",
+    "lane_follow",
+    "change_lane_left",
+    "change_lane_right",
+)
 #: NAVSIM driving command order (``pdms.md`` 4.1): one-hot over these four.
 NAVSIM_COMMANDS = ("left", "straight", "right", "unknown")
 #: Detection classes of the reference implementation (bevad-reference.md, detection head).

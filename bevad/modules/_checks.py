@@ -1,0 +1,51 @@
+"""Contract checks shared by the perception modules (one error naming every bad key)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from tensordict import TensorDictBase
+from torchrl.data import Composite
+
+from tensordict_specs import ContractConfig, ContractError, check, observation_spec
+
+__all__ = ["check_observation"]
+
+
+def subspec(spec: Composite, keys: Sequence) -> Composite:
+    """The part of ``spec`` holding ``keys`` (nested keys kept nested)."""
+    out = Composite()
+    for key in keys:
+        out[key] = spec[key]
+    return out
+
+
+def check_observation(
+    td: TensorDictBase,
+    keys: Sequence,
+    *,
+    num_cameras: int,
+    image_size: tuple[int, int],
+    where: str,
+    extra_problems: Sequence[str] = (),
+) -> None:
+    """Raise :class:`ContractError` if any of the observation ``keys`` breaks the contract.
+
+    Args:
+        td: the input tensordict.
+        keys: observation keys to check (from :mod:`tensordict_specs.keys`).
+
+    Keyword Args:
+        num_cameras: expected N_cam.
+        image_size: expected ``(H, W)``.
+        where: the checking module's name, put at the start of the message.
+        extra_problems: further problem lines found by the caller (e.g. a model-output key).
+    """
+    cfg = ContractConfig(
+        num_cameras=int(num_cameras),
+        image_height=int(image_size[0]),
+        image_width=int(image_size[1]),
+    )
+    problems = check(td, subspec(observation_spec(cfg), keys)) + list(extra_problems)
+    if problems:
+        raise ContractError(problems, where)

@@ -1,0 +1,424 @@
+"""Streaming BEV memory and the perception stack that runs with it (paper supplement, "Model").
+
+:class:`BEVMemory` holds the BEV of the previous step of every stream and hands it to the next
+step, detached (no back-propagation through time) and warped into the current ego frame. Where
+``is_init`` is True (a stream starts), or when the memory is empty, it hands over zeros and
+``bev.prev_valid = False`` ("no history"), and the BEV encoder lets the current queries stand in.
+
+:class:`StreamingBEV` chains image encoder -> memory read -> BEV encoder -> memory write:
+
+* ``forward(td)`` with ``td.batch_size == [B]`` runs one step (closed loop: one call per tick; the
+  memory persists across calls);
+* ``forward(td)`` with ``[B, T]`` (or :meth:`StreamingBEV.forward_snippet`) runs a training
+  snippet step by step along T and stacks the outputs, exactly as the same frames would be run
+  one call at a time. A snippet whose first frame has ``is_init`` False continues the stream
+  from the previous call (the stream sampler feeds consecutive snippets of each stream to the
+  same batch slot).
+
+``mode="recurrent"`` is the UniAD way the paper compares against: for every frame t of a
+snippet, the BEVs of the ``history`` frames before it (within the snippet and the stream) are
+recomputed from scratch without gradient, and the last one is the previous BEV of frame t. It
+costs ``history`` extra no-grad BEV passes per trained frame; ``benchmarks/bench_memory.py``
+measures both. In a single-step call (closed loop) both modes use the cached previous BEV, as
+UniAD does at inference.
+
+Ego-motion alignment (``ego_motion``): ``"pose"`` (default) warps the previous BEV with the
+relative SE(2) between the two frames' ``obs.ego2world``; ``"dynamics"`` integrates it from the
+mean speed and mean yaw rate of the two frames over ``dt`` with a mid-angle translation, as the
+reference implementation does (it uses ground-truth poses only in a debug flag). Our simulator
+and logs give exact poses, so ``"pose"`` is the default; ``"dynamics"`` is the choice for
+data without good odometry.
+
+Examples:
+    >>> from tensordict_specs import ContractConfig, observation_spec, random_tensordict
+    >>> cfg = PerceptionConfig.tiny(image_height=32, image_width=64)
+    >>> cfg.bev.bev_height = cfg.bev.bev_width = 8
+    >>> model = StreamingBEV.from_config(cfg)
+    >>> spec = observation_spec(ContractConfig(image_height=32, image_width=64))
+    >>> td = model(random_tensordict(spec, (2, 3)))
+    >>> td["bev", "features"].shape, td["bev", "prev_valid"][0, :, 0].tolist()
+    (torch.Size([2, 3, 64, 8, 8]), [False, True, True])
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from bevad.geometry import invert_se3, se2_matrix
+from bevad.modules.backbone import BackboneConfig, ImageEncoder, ImageEncoderModule
+from bevad.modules.bev_encoder import BEVEncoder, BEVEncoderConfig, BEVEncoderModule, BEVGrid
+from tensordict_specs import ContractError
+from tensordict_specs import keys as K
+
+__all__ = [
+    "BEVMemory",
+    "MemoryConfig",
+    "PerceptionConfig",
+    "StreamingBEV",
+    "relative_motion",
+    "warp_bev",
+]
+
+log = logging.getLogger(__name__)
+
+_MODES = ("streaming", "recurrent")
+_EGO_MOTION = ("pose", "dynamics")
+
+
+@dataclass
+class MemoryConfig:
+    """How the previous BEV reaches the current step.
+
+    Args:
+        mode: ``"streaming"`` (cached, the paper) or ``"recurrent"`` (recompute ``history``
+            past BEVs without gradient, UniAD).
+        history: past frames recomputed in recurrent mode (UniAD: 4).
+        ego_motion: ``"pose"`` (from ``obs.ego2world``) or ``"dynamics"`` (speed / yaw rate).
+        dt: seconds between model steps, for ``"dynamics"`` (paper: 5 Hz, 0.2 s).
+    """
+
+    mode: str = "streaming"
+    history: int = 4
+    ego_motion: str = "pose"
+    dt: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise ValueError(f"MemoryConfig.mode must be one of {_MODES}, got {self.mode!r}")
+        if self.ego_motion not in _EGO_MOTION:
+            raise ValueError(
+                f"MemoryConfig.ego_motion must be one of {_EGO_MOTION}, got {self.ego_motion!r}"
+            )
+        if self.history < 1:
+            raise ValueError(f"MemoryConfig.history must be >= 1, got {self.history!r}")
+        if self.dt <= 0:
+            raise ValueError(f"MemoryConfig.dt must be > 0, got {self.dt!r}")
+
+
+def relative_motion(
+    ego_motion: str,
+    *,
+    prev_ego2world: torch.Tensor | None = None,
+    ego2world: torch.Tensor | None = None,
+    prev_speed_yaw: torch.Tensor | None = None,
+    speed_yaw: torch.Tensor | None = None,
+    dt: float = 0.2,
+) -> torch.Tensor:
+    """``[B, 3, 3]`` SE(2) map from current ego coordinates to the previous ego frame.
+
+    Args:
+        ego_motion: ``"pose"`` or ``"dynamics"``.
+
+    Keyword Args:
+        prev_ego2world: ``[B, 4, 4]`` (pose mode).
+        ego2world: ``[B, 4, 4]`` (pose mode).
+        prev_speed_yaw: ``[B, 2]`` speed and yaw rate of the previous frame (dynamics mode).
+        speed_yaw: ``[B, 2]`` of the current frame (dynamics mode).
+        dt: seconds between the frames (dynamics mode).
+
+    Returns:
+        ``T_prev<-cur`` as SE(2) matrices.
+
+    Examples:
+        >>> e0 = torch.eye(4)[None]
+        >>> e1 = torch.eye(4)[None].clone(); e1[0, 0, 3] = 2.0  # moved 2 m forward
+        >>> relative_motion("pose", prev_ego2world=e0, ego2world=e1)[0, :2, 2].tolist()
+        [2.0, 0.0]
+    """
+    if ego_motion == "pose":
+        rel = invert_se3(prev_ego2world) @ ego2world
+        yaw = torch.atan2(rel[:, 1, 0], rel[:, 0, 0])
+        return se2_matrix(torch.stack([rel[:, 0, 3], rel[:, 1, 3], yaw], -1))
+    mean = 0.5 * (prev_speed_yaw + speed_yaw)
+    dyaw = mean[:, 1] * dt
+    dist = mean[:, 0] * dt
+    return se2_matrix(
+        torch.stack([dist * torch.cos(dyaw / 2), dist * torch.sin(dyaw / 2), dyaw], -1)
+    )
+
+
+def warp_bev(bev: torch.Tensor, cur_to_prev: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
+    """Resample a previous BEV onto the current grid.
+
+    Args:
+        bev: ``[B, C, H, W]`` BEV built in the previous ego frame.
+        cur_to_prev: ``[B, 3, 3]`` SE(2), current ego coordinates -> previous ego coordinates.
+        grid: the BEV grid (same for both frames).
+
+    Returns:
+        ``[B, C, H, W]``; cells whose previous location falls off the grid are zero.
+
+    Examples:
+        >>> g = BEVGrid(4, 4, (-4.0, 4.0), (-4.0, 4.0))  # 2 m cells
+        >>> bev = torch.zeros(1, 1, 4, 4); bev[0, 0, 1, 1] = 1.0
+        >>> fwd = se2_matrix(torch.tensor([[2.0, 0.0, 0.0]]))  # the car drove 2 m forward
+        >>> warp_bev(bev, fwd, g)[0, 0].nonzero().tolist()  # the content moves one row back
+        [[2, 1]]
+    """
+    centres = grid.cell_centres(bev.device).view(1, -1, 2)
+    rot, trans = cur_to_prev[:, :2, :2].to(bev.dtype), cur_to_prev[:, :2, 2].to(bev.dtype)
+    prev_xy = centres @ rot.transpose(1, 2) + trans.unsqueeze(1)
+    uv = grid.ego_to_normalized(prev_xy).view(bev.shape[0], grid.height, grid.width, 2)
+    return F.grid_sample(
+        bev, 2.0 * uv - 1.0, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+
+
+def _speed_yaw(td: TensorDictBase) -> torch.Tensor:
+    return torch.cat([td.get(K.OBS_EGO_SPEED), td.get(K.OBS_EGO_YAW_RATE)], -1).float()
+
+
+class BEVMemory(nn.Module):
+    """The previous BEV of each stream (batch slot), detached, plus its pose.
+
+    Args:
+        cfg: memory settings.
+        grid: the BEV grid.
+        channels: C of the BEV.
+
+    State (not parameters, not saved): ``bev [B, C, H, W]``, ``ego2world [B, 4, 4]``,
+    ``speed_yaw [B, 2]``, ``valid [B]``. A batch size change clears it (logged).
+    """
+
+    def __init__(self, cfg: MemoryConfig, grid: BEVGrid, channels: int):
+        super().__init__()
+        self.cfg, self.grid, self.channels = cfg, grid, channels
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every stream."""
+        self.bev = self.ego2world = self.speed_yaw = self.valid = None
+
+    def _read_keys(self) -> list:
+        if self.cfg.ego_motion == "pose":
+            return [K.IS_INIT, K.OBS_EGO2WORLD]
+        return [K.IS_INIT, K.OBS_EGO_SPEED, K.OBS_EGO_YAW_RATE]
+
+    def read(self, td: TensorDictBase) -> TensorDictBase:
+        """Write ``bev.prev_features`` ``[B, C, H, W]`` and ``bev.prev_valid`` ``[B, 1]``.
+
+        Args:
+            td: one step, ``batch_size [B]``, with ``is_init`` and ``obs.ego2world`` (pose mode)
+                or ``obs.ego.speed`` / ``obs.ego.yaw_rate`` (dynamics mode).
+
+        Returns:
+            ``td``.
+        """
+        missing = [K.key_name(k) for k in self._read_keys() if td.get(k, None) is None]
+        if missing:
+            raise ContractError([f"{m}: missing" for m in missing], type(self).__name__)
+        b = td.batch_size[0]
+        is_init = td.get(K.IS_INIT).reshape(b).bool()
+        if self.bev is not None and self.bev.shape[0] != b:
+            log.info(
+                "BEVMemory: batch size changed %d -> %d, clearing the memory", self.bev.shape[0], b
+            )
+            self.reset()
+        h, w = self.grid.height, self.grid.width
+        if self.bev is None:
+            device = td.get(K.IS_INIT).device
+            prev = torch.zeros(b, self.channels, h, w, device=device)
+            valid = torch.zeros(b, dtype=torch.bool, device=device)
+        else:
+            valid = self.valid & ~is_init
+            if self.cfg.ego_motion == "pose":
+                motion = relative_motion(
+                    "pose", prev_ego2world=self.ego2world, ego2world=td.get(K.OBS_EGO2WORLD).float()
+                )
+            else:
+                motion = relative_motion(
+                    "dynamics",
+                    prev_speed_yaw=self.speed_yaw,
+                    speed_yaw=_speed_yaw(td),
+                    dt=self.cfg.dt,
+                )
+            prev = warp_bev(self.bev, motion, self.grid)
+            prev = prev * valid.view(b, 1, 1, 1).to(prev.dtype)
+        td.set(K.BEV_PREV_FEATURES, prev)
+        td.set(K.BEV_PREV_VALID, valid.view(b, 1))
+        return td
+
+    def write(self, td: TensorDictBase) -> None:
+        """Store this step's ``bev.features`` (detached) and pose for the next step."""
+        self.bev = td.get(K.BEV_FEATURES).detach()
+        if self.cfg.ego_motion == "pose":
+            self.ego2world = td.get(K.OBS_EGO2WORLD).float().detach()
+        else:
+            self.speed_yaw = _speed_yaw(td).detach()
+        self.valid = torch.ones(self.bev.shape[0], dtype=torch.bool, device=self.bev.device)
+
+
+@dataclass
+class PerceptionConfig:
+    """Camera rig size plus backbone, BEV encoder and memory settings.
+
+    Args:
+        num_cameras: N_cam the modules expect (contract check).
+        image_height: H of ``obs.images``.
+        image_width: W of ``obs.images``.
+        backbone: image backbone.
+        bev: BEV encoder.
+        memory: temporal memory.
+        keep_image_features: also write ``image.features`` (off saves memory in training).
+        validate_inputs: check the input keys against the contract on every call.
+    """
+
+    num_cameras: int = 6
+    image_height: int = 448
+    image_width: int = 800
+    backbone: BackboneConfig = field(default_factory=BackboneConfig.paper)
+    bev: BEVEncoderConfig = field(default_factory=BEVEncoderConfig.paper)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    keep_image_features: bool = True
+    validate_inputs: bool = True
+
+    @classmethod
+    def tiny(
+        cls, image_height: int = 128, image_width: int = 256, num_cameras: int = 6
+    ) -> PerceptionConfig:
+        """Small enough to train on a CPU: tiny ResNet, 64-wide 32 x 32 BEV over +-32 m."""
+        return cls(
+            num_cameras=num_cameras,
+            image_height=image_height,
+            image_width=image_width,
+            backbone=BackboneConfig.tiny(),
+            bev=BEVEncoderConfig.tiny(),
+        )
+
+    @classmethod
+    def paper(cls) -> PerceptionConfig:
+        """Paper sizes: 6 cameras at 448 x 800, 256-wide 100 x 100 BEV over +-40 m, 3 layers."""
+        return cls()
+
+
+class StreamingBEV(TensorDictModuleBase):
+    """Images -> image features -> BEV, with the streaming (or recurrent) memory.
+
+    Reads ``obs.images``, ``obs.intrinsics``, ``obs.cam2ego``, ``obs.ego.*``, ``obs.command``,
+    ``obs.ego2world``, ``is_init``; writes ``image.features`` (optional), ``bev.prev_features``,
+    ``bev.prev_valid``, ``bev.features``, ``bev.visible``. Works on ``[B]`` (one step) and
+    ``[B, T]`` (a snippet, step by step); an unbatched ``[]`` tensordict is treated as ``B = 1``.
+
+    Args:
+        image_encoder: writes ``image.features``.
+        bev_encoder: writes ``bev.features``.
+        memory: the cache of previous BEVs.
+
+    Keyword Args:
+        keep_image_features: keep ``image.features`` in the output.
+    """
+
+    def __init__(
+        self,
+        image_encoder: ImageEncoderModule,
+        bev_encoder: BEVEncoderModule,
+        memory: BEVMemory,
+        *,
+        keep_image_features: bool = True,
+    ):
+        super().__init__()
+        self.image_encoder, self.bev_encoder, self.memory = image_encoder, bev_encoder, memory
+        self.keep_image_features = keep_image_features
+        self.in_keys = list(
+            dict.fromkeys(
+                [*image_encoder.in_keys, *bev_encoder.in_keys, K.OBS_EGO2WORLD, K.IS_INIT]
+            )
+        )
+        self.out_keys = [K.BEV_PREV_FEATURES, K.BEV_PREV_VALID, K.BEV_FEATURES, K.BEV_VISIBLE]
+        if keep_image_features:
+            self.out_keys.insert(0, K.IMAGE_FEATURES)
+
+    @classmethod
+    def from_config(cls, cfg: PerceptionConfig) -> StreamingBEV:
+        """Build the three parts from a :class:`PerceptionConfig`."""
+        size = (cfg.image_height, cfg.image_width)
+        image = ImageEncoderModule(
+            ImageEncoder(cfg.backbone, cfg.bev.embed_dim),
+            num_cameras=cfg.num_cameras,
+            image_size=size,
+            validate_inputs=cfg.validate_inputs,
+        )
+        bev = BEVEncoderModule(
+            BEVEncoder(cfg.bev),
+            num_cameras=cfg.num_cameras,
+            image_size=size,
+            validate_inputs=cfg.validate_inputs,
+        )
+        memory = BEVMemory(cfg.memory, cfg.bev.grid, cfg.bev.embed_dim)
+        return cls(image, bev, memory, keep_image_features=cfg.keep_image_features)
+
+    @property
+    def mode(self) -> str:
+        """``"streaming"`` or ``"recurrent"`` (from the memory config)."""
+        return self.memory.cfg.mode
+
+    def train(self, mode: bool = True) -> StreamingBEV:
+        """Switch train/eval and clear the memory (the reference does the same)."""
+        super().train(mode)
+        self.memory.reset()
+        return self
+
+    def reset(self) -> None:
+        """Forget every stream (e.g. before a new closed-loop episode)."""
+        self.memory.reset()
+
+    def _encode(self, td: TensorDictBase, memory: BEVMemory) -> TensorDictBase:
+        memory.read(td)
+        self.image_encoder(td)
+        self.bev_encoder(td)
+        memory.write(td)
+        if not self.keep_image_features:
+            td.exclude(K.IMAGE_FEATURES, inplace=True)
+        return td
+
+    def forward_step(self, td: TensorDictBase) -> TensorDictBase:
+        """One step of ``[B]`` streams; the memory carries over to the next call."""
+        return self._encode(td, self.memory)
+
+    def forward_snippet(self, td: TensorDictBase) -> TensorDictBase:
+        """A ``[B, T]`` snippet, step by step along T; outputs are stacked to ``[B, T, ...]``."""
+        if td.batch_dims != 2:
+            raise ValueError(
+                f"StreamingBEV.forward_snippet expects batch_size [B, T], got {list(td.batch_size)}"
+            )
+        steps = []
+        for t in range(td.batch_size[1]):
+            frame = td[:, t]
+            if self.mode == "recurrent":
+                self._recurrent_history(td, t)
+                self._encode(frame, self._history_memory)
+            else:
+                self._encode(frame, self.memory)
+            steps.append(frame.select(*self.out_keys))
+        td.update(torch.stack(steps, dim=1))
+        return td
+
+    def _recurrent_history(self, td: TensorDictBase, t: int) -> None:
+        """Recompute the BEVs of the ``history`` frames before ``t`` without gradient (UniAD)."""
+        start = max(0, t - self.memory.cfg.history)
+        self._history_memory = BEVMemory(self.memory.cfg, self.memory.grid, self.memory.channels)
+        # the chain starts without history, like a UniAD sample; is_init inside it resets as usual
+        with torch.no_grad():
+            for s in range(start, t):
+                self._encode(td[:, s], self._history_memory)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        """Dispatch on ``td.batch_size``: ``[]`` / ``[B]`` one step, ``[B, T]`` a snippet."""
+        if td.batch_dims == 0:
+            out = self.forward_step(td.unsqueeze(0))
+            td.update(out.select(*self.out_keys).squeeze(0))
+            return td
+        if td.batch_dims == 1:
+            return self.forward_step(td)
+        if td.batch_dims == 2:
+            return self.forward_snippet(td)
+        raise ValueError(
+            f"StreamingBEV: batch_size must be [], [B] or [B, T], got {list(td.batch_size)}"
+        )
