@@ -70,9 +70,25 @@ def test_longitudinal_brake_rule_and_throttle():
         lon.desired_speed(np.zeros(0))
 
 
-def _drive(route, target_speed, seconds=25.0):
+class _WorldCar:
+    """bevad.world.dynamics' bicycle (40 deg max steer, actuator lags, no drag) behind Bicycle's API."""
+
+    def __init__(self):
+        from bevad.world.dynamics import KinematicBicycle
+
+        self.car = KinematicBicycle(np.zeros(3), 0.0)
+
+    @property
+    def state(self):
+        return np.array([*self.car.pose, self.car.speed])
+
+    def step(self, steer, throttle, brake):
+        self.car.step({"steer": steer, "throttle": throttle, "brake": brake}, DT)
+
+
+def _drive(route, target_speed, seconds=25.0, car=None):
     ctrl = StreamController()
-    car = Bicycle()
+    car = car or Bicycle()
     errors, speeds = [], []
     for _ in range(int(seconds / DT)):
         path, err = plan_from_route(route, car.state[:3])
@@ -85,8 +101,11 @@ def _drive(route, target_speed, seconds=25.0):
     return np.array(errors), np.array(speeds), car
 
 
-# Tolerance stated in docs/closed_loop.md: after a 10 s settling time the rear axle stays within
-# 0.05 m of a straight path and 0.25 m of a 30 m-radius circle, mean speed within 5 % of the plan.
+# Tolerances stated in docs/closed_loop.md. After a 10 s settling time, with the test bicycle
+# (70 deg max steer, rolling drag) the rear axle stays within 0.05 m of a straight path and 0.25 m
+# of a 30 m-radius circle, mean speed within 5 % of the plan. With the world's bicycle (40 deg max
+# steer, lags, no drag) within 0.05 m / 0.25 m (30 m radius) / 0.4 m (15 m radius); it coasts up to
+# 10 % above the planned speed, where the brake rule (ratio 1.1) takes over.
 @pytest.mark.parametrize("target_speed", [3.0, 6.0, 10.0])
 def test_follows_straight_path(target_speed):
     errors, speeds, _ = _drive(straight_route(), target_speed)
@@ -101,6 +120,16 @@ def test_follows_curved_path(target_speed):
     settled = slice(int(10 / DT), None)
     assert errors[settled].max() < 0.25
     assert abs(speeds[settled].mean() - target_speed) < 0.05 * target_speed
+
+
+@pytest.mark.parametrize(("radius", "tolerance"), [(1e6, 0.05), (30.0, 0.25), (15.0, 0.4)])
+@pytest.mark.parametrize("target_speed", [3.0, 6.0, 10.0])
+def test_follows_paths_with_world_dynamics(radius, tolerance, target_speed):
+    route = straight_route() if radius > 1e5 else circle_route(radius, turns=2.0)
+    errors, speeds, _ = _drive(route, target_speed, seconds=20.0, car=_WorldCar())
+    settled = slice(int(10 / DT), None)
+    assert errors[settled].max() < tolerance
+    assert target_speed * 0.95 < speeds[settled].mean() < target_speed * 1.1
 
 
 def test_recovers_from_lateral_offset():
