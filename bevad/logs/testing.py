@@ -1,0 +1,156 @@
+"""Hand-made scenes and episodes for tests, doctests and benchmarks (no world simulation needed).
+
+A straight two-way road with a junction ahead, a crosswalk, a stop line and a signal; the ego
+drives along it at constant speed among a car, a truck, a pedestrian, a cyclist, cones and a stop
+sign. Everything is a plain :mod:`bevad.world.types` record, rendered by the real renderer.
+
+Examples:
+    >>> info, frames = synthetic_episode(num_frames=3, width=32, height=16)
+    >>> len(frames), frames[0].images.shape
+    (3, (6, 16, 32, 3))
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import bevad
+from bevad.world.render import Renderer
+from bevad.world.rig import RigConfig, build_rig
+from bevad.world.types import (
+    EgoState,
+    EpisodeInfo,
+    Frame,
+    ObjectState,
+    StaticScene,
+    TrafficLightState,
+)
+
+__all__ = ["synthetic_episode", "synthetic_objects", "synthetic_scene"]
+
+FRAME_DT_NS = 100_000_000  # 10 Hz logging
+
+
+def synthetic_scene() -> StaticScene:
+    """A road along x (|y| < 7 m) crossing a road along y at x in [30, 44] m."""
+    rect = lambda x0, y0, x1, y1: np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)  # noqa: E731
+    polygons = [
+        (rect(-200, -40, 200, 40), "offroad"),
+        (rect(-200, -9.5, 200, 9.5), "sidewalk"),
+        (rect(27.5, -80, 46.5, 80), "sidewalk"),
+        (rect(-200, -7, 200, 7), "road"),
+        (rect(30, -80, 44, 80), "road"),
+        (rect(30, -7, 44, 7), "intersection"),
+        (rect(25, -7, 29, 7), "crosswalk"),
+        (rect(-60, 7, -30, 12), "parking"),
+    ]
+    lines = [
+        (np.array([[-200, 0.0], [24, 0]]), "yellow_solid"),
+        (np.array([[44, 0.0], [200, 0]]), "yellow_solid"),
+        (np.array([[-200, -3.5], [24, -3.5]]), "white_dashed"),
+        (np.array([[-200, 3.5], [24, 3.5]]), "white_dashed"),
+        (np.array([[24, -7.0], [24, 0]]), "stop_line"),
+        (np.array([[-200, -7.0], [30, -7]]), "kerb"),
+        (np.array([[-200, 7.0], [30, 7]]), "kerb"),
+    ]
+    return StaticScene(polygons, lines)
+
+
+def _obj(tid, category, kind, x, y, size, yaw=0.0, v=(0.0, 0.0), static=False) -> ObjectState:
+    size = np.asarray(size, float)
+    return ObjectState(
+        tid,
+        category,
+        kind,
+        np.array([x, y, size[2] / 2]),
+        size,
+        float(yaw),
+        np.asarray(v, float),
+        static,
+    )
+
+
+def synthetic_objects(t: float = 0.0) -> list[ObjectState]:
+    """Actors of every class at time ``t`` s (the car and cyclist move)."""
+    return [
+        _obj(1, "vehicle", "car", 18 + 4 * t, -1.75, (4.6, 1.9, 1.6), v=(4.0, 0)),
+        _obj(2, "vehicle", "truck", 60 - 6 * t, 1.75, (9.0, 2.5, 3.4), np.pi, v=(-6.0, 0)),
+        _obj(3, "vehicle", "emergency", -20, -5.25, (5.0, 2.0, 2.0)),
+        _obj(
+            4, "person", "pedestrian", 27, -4.0 + 1.2 * t, (0.5, 0.6, 1.75), np.pi / 2, v=(0, 1.2)
+        ),
+        _obj(5, "bike", "cyclist", 10 + 5 * t, -6.0, (1.8, 0.6, 1.7), v=(5.0, 0)),
+        _obj(6, "static_object", "cone", 12, 3.0, (0.4, 0.4, 0.7), static=True),
+        _obj(7, "static_object", "barrier", 14, 5.0, (2.0, 0.4, 1.0), static=True),
+        _obj(8, "traffic_sign.stop", "stop_sign", 23.5, -8.0, (0.1, 0.8, 2.3), np.pi, static=True),
+        _obj(9, "vehicle", "parked_car", -45, 9.5, (4.5, 1.9, 1.5), np.pi / 2, static=True),
+        _obj(10, "static_object", "construction", 21, 5.25, (2.0, 1.0, 1.2), static=True),
+    ]
+
+
+def synthetic_lights(t: float = 0.0) -> list[TrafficLightState]:
+    """One signal that turns from red to green at 1 s, and one green head across the junction."""
+    return [
+        TrafficLightState(
+            1,
+            "red" if t < 1.0 else "green",
+            np.array([29.0, -8.5, 4.2]),
+            [101],
+            np.array([[24.0, -7.0], [24.0, 0.0]]),
+        ),
+        TrafficLightState(2, "green", np.array([45.0, 8.5, 4.2]), [102, 103]),
+    ]
+
+
+def synthetic_episode(
+    num_frames: int = 5, width: int = 256, height: int = 128, seed: int = 0, render: bool = True
+) -> tuple[EpisodeInfo, list[Frame]]:
+    """An episode of ``num_frames`` 10 Hz frames, rendered with the six-camera rig.
+
+    Args:
+        num_frames: frames to make.
+        width: image width.
+        height: image height.
+        seed: stored in the info and used to start the timestamps.
+        render: draw the images (otherwise ``Frame.images`` stays None).
+
+    Returns:
+        ``(info, frames)``.
+    """
+    cameras = build_rig(RigConfig(width=width, height=height))
+    route = np.stack([np.linspace(-10, 80, 10), np.full(10, -1.75)], axis=1)
+    info = EpisodeInfo(
+        scenario="SyntheticStraight",
+        abilities=["Traffic Sign"],
+        parameters={"ego_speed": 5.0, "gap": 18.0},
+        map_id="synthetic-0",
+        seed=seed,
+        route=route,
+        route_lane_ids=[11, 12],
+        cameras=cameras,
+        software_version=bevad.__version__,
+        outcome={"success": True, "route_completion": 1.0},
+    )
+    renderer = Renderer(cameras, synthetic_scene()) if render else None
+    frames = []
+    t0 = 1_000_000_000 * (1 + seed)
+    for i in range(num_frames):
+        t = i * 0.1
+        speed = 5.0
+        pose = np.array([-5.0 + speed * t, -1.75, 0.0])
+        plan = np.stack([np.arange(1, 16) * 0.2 * speed, np.zeros(15), np.zeros(15)], axis=1)
+        frame = Frame(
+            timestamp_ns=t0 + i * FRAME_DT_NS,
+            index=i,
+            ego=EgoState(pose, speed, np.array([speed, 0.0]), np.array([0.1, 0.0]), 0.01 * i, 0.0),
+            command=3,
+            navsim_command=1,
+            objects=synthetic_objects(t),
+            traffic_lights=synthetic_lights(t),
+            expert_plan=plan,
+            control={"steer": 0.0, "throttle": 0.3, "brake": 0.0},
+        )
+        if renderer is not None:
+            frame.images = renderer.render_frame(frame)
+        frames.append(frame)
+    return info, frames

@@ -1,0 +1,786 @@
+"""Six-camera OpenCV renderer of the world: ground, markings, shaded 3-D actors, lights, sky.
+
+Every camera image is drawn on its own canvas with ``cv2.fillPoly`` / ``cv2.fillConvexPoly``:
+
+1. a sky gradient (precomputed per camera from each pixel's ray elevation), then a large off-road
+   ground quad, so the horizon is where the calibration puts it;
+2. the map's ground polygons (:class:`~bevad.world.types.StaticScene`, z = 0) in list order,
+   then painted markings as thin ground quads (solid and dashed lines, stop lines, zebra stripes),
+   then kerbs as 15 cm vertical strips;
+3. actors as sets of shaded boxes (class-distinct parts and colours), traffic-light heads with
+   their lit lamp, stop signs, sorted far to near (painter's algorithm); back faces are culled.
+
+Geometry is exactly :mod:`bevad.geometry`: world -> ego with the ego pose (rear axle), ego ->
+camera with the inverse of each ``cam2ego``, pinhole projection with the camera's intrinsics. So a
+box corner projected with the logged calibration lands on the drawn box. Polygons are clipped
+against the near plane in 3-D before projection (Sutherland-Hodgman), so geometry that passes
+behind the camera is drawn correctly. All vertices of a frame are transformed with one numpy call
+per camera, and polygons are culled by distance and by the view frustum before any drawing.
+
+Examples:
+    >>> import numpy as np
+    >>> from bevad.world.rig import RigConfig, build_rig
+    >>> from bevad.world.types import StaticScene
+    >>> road = np.array([[-50.0, -4], [50, -4], [50, 4], [-50, 4]])
+    >>> renderer = Renderer(build_rig(RigConfig(width=64, height=32)), StaticScene([(road, "road")]))
+    >>> renderer.render(np.zeros(3), [], []).shape
+    (6, 32, 64, 3)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from bevad.geometry import invert_se3, se2_to_se3
+from bevad.world.types import CameraSpec, Frame, ObjectState, StaticScene, TrafficLightState
+
+__all__ = ["RenderConfig", "RenderError", "Renderer", "clip_polygon_near"]
+
+log = logging.getLogger(__name__)
+
+_SHIFT = 4  # sub-pixel bits for cv2 polygon filling
+_SCALE = float(1 << _SHIFT)
+_MAXV = 8  # vertices per actor face (quads are padded by repeating the last vertex)
+
+SURFACE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "offroad": (96, 112, 72),
+    "sidewalk": (152, 150, 142),
+    "road": (72, 72, 76),
+    "intersection": (76, 76, 80),
+    "parking": (88, 88, 94),
+    "shoulder": (84, 84, 86),
+    "crosswalk": (72, 72, 76),
+}
+#: style -> (RGB, width m, dash m or None, gap m)
+LINE_STYLES: dict[str, tuple[tuple[int, int, int], float, float | None, float]] = {
+    "white_solid": ((225, 225, 220), 0.15, None, 0.0),
+    "white_dashed": ((225, 225, 220), 0.15, 3.0, 6.0),
+    "yellow_solid": ((230, 190, 40), 0.15, None, 0.0),
+    "yellow_dashed": ((230, 190, 40), 0.15, 3.0, 6.0),
+    "stop_line": ((235, 235, 230), 0.45, None, 0.0),
+    "kerb": ((185, 182, 175), 0.15, None, 0.0),
+}
+KERB_HEIGHT = 0.15
+_CAR_PALETTE = (
+    (170, 30, 35),
+    (30, 60, 150),
+    (210, 210, 215),
+    (35, 35, 38),
+    (120, 125, 130),
+    (20, 110, 60),
+    (200, 150, 40),
+    (90, 40, 110),
+)
+_SHIRT_PALETTE = ((200, 60, 60), (50, 140, 200), (230, 200, 60), (60, 170, 90), (240, 240, 240))
+_GLASS = (45, 55, 70)
+_LAMP_ON = {"red": (255, 40, 30), "yellow": (255, 200, 20), "green": (40, 255, 110)}
+_LAMP_OFF = {"red": (70, 25, 22), "yellow": (70, 60, 18), "green": (18, 62, 30)}
+
+
+class RenderError(ValueError):
+    """Bad renderer input (names the field, what was expected and what arrived)."""
+
+
+@dataclass
+class RenderConfig:
+    """Renderer settings.
+
+    Args:
+        max_distance: actors and ground polygons farther than this from the ego are skipped, m.
+        near: near-plane depth, m; geometry closer to a camera is clipped away.
+        ground_extent: half size of the off-road ground quad around the ego, m.
+        randomize: draw lighting and colours at random per :meth:`Renderer.randomize` call.
+        seed: seed of the first lighting draw when ``randomize`` is on.
+    """
+
+    max_distance: float = 120.0
+    near: float = 0.1
+    ground_extent: float = 600.0
+    randomize: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.near <= 0:
+            raise RenderError(f"RenderConfig.near must be > 0 m, got {self.near}")
+        if self.max_distance <= self.near:
+            raise RenderError(
+                f"RenderConfig.max_distance must exceed near, got {self.max_distance}"
+            )
+
+
+@dataclass
+class _Lighting:
+    sun: np.ndarray  # [3] unit vector towards the sun, world
+    ambient: float
+    diffuse: float
+    tint: np.ndarray  # [3] per-channel gain
+    sky_horizon: np.ndarray  # [3]
+    sky_zenith: np.ndarray  # [3]
+
+
+def _default_lighting() -> _Lighting:
+    sun = np.array([0.4, 0.3, 0.87])
+    return _Lighting(
+        sun / np.linalg.norm(sun),
+        0.55,
+        0.45,
+        np.ones(3),
+        np.array([200.0, 215.0, 230.0]),
+        np.array([90.0, 140.0, 205.0]),
+    )
+
+
+def clip_polygon_near(points: np.ndarray, near: float) -> np.ndarray:
+    """Clip a polygon in camera coordinates to ``z >= near`` (Sutherland-Hodgman, one plane).
+
+    Args:
+        points: ``[K, 3]`` vertices in the OpenCV camera frame, in polygon order.
+        near: the near-plane depth.
+
+    Returns:
+        ``[K', 3]`` vertices of the clipped polygon (``K' = 0`` when wholly behind the plane).
+
+    Examples:
+        >>> tri = np.array([[0.0, 0, -1], [1, 0, 1], [-1, 0, 1]])
+        >>> clip_polygon_near(tri, 0.0).round(3).tolist()
+        [[0.5, 0.0, 0.0], [1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [-0.5, 0.0, 0.0]]
+    """
+    d = points[:, 2] - near
+    nxt = np.concatenate([points[1:], points[:1]])
+    dn = np.concatenate([d[1:], d[:1]])
+    inside = d >= 0
+    cross = inside != (dn >= 0)
+    denom = np.where(cross, d - dn, 1.0)
+    t = np.where(cross, d / denom, 0.0)
+    inter = points + t[:, None] * (nxt - points)
+    cand = np.stack([points, inter], axis=1)  # per edge i: vertex i, then the crossing of i->i+1
+    return cand[np.stack([inside, cross], axis=1)]
+
+
+def _box_corners(center, size, yaw) -> np.ndarray:
+    """``[B, 3]`` centres, ``[B, 3]`` sizes, ``[B]`` yaws -> ``[B, 8, 3]`` world corners."""
+    signs = np.array(
+        [
+            [-1, -1, -1],
+            [1, -1, -1],
+            [1, 1, -1],
+            [-1, 1, -1],
+            [-1, -1, 1],
+            [1, -1, 1],
+            [1, 1, 1],
+            [-1, 1, 1],
+        ],
+        dtype=np.float64,
+    )
+    local = signs[None] * (size[:, None, :] / 2.0)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, local[..., 2]], -1) + center[:, None, :]
+
+
+# top, front (+x), back (-x), left (+y), right (-y); the bottom face is never seen from above.
+_BOX_FACES = np.array([[4, 5, 6, 7], [1, 2, 6, 5], [0, 3, 7, 4], [3, 2, 6, 7], [0, 1, 5, 4]])
+_BOX_NORMALS_LOCAL = np.array([[0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], float)
+
+
+class _FaceBuilder:
+    """Collects actor faces (polygons with a normal, colour and sort group) for one frame."""
+
+    def __init__(self) -> None:
+        self.box_c: list = []
+        self.box_s: list = []
+        self.box_yaw: list = []
+        self.box_rgb: list = []
+        self.box_emissive: list = []
+        self.box_group: list = []
+        self.extra: list = []  # (verts [k,3], normal [3], rgb, emissive, group)
+        self.group_centres: list = []
+
+    def new_group(self, centre) -> int:
+        self.group_centres.append(np.asarray(centre, float)[:3])
+        return len(self.group_centres) - 1
+
+    def box(self, group, obj_centre, yaw, offset, size, rgb, emissive=False) -> None:
+        """A part box: ``offset`` from the object's bottom centre in the object frame."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        ox, oy, oz = offset
+        self.box_c.append(
+            (obj_centre[0] + c * ox - s * oy, obj_centre[1] + s * ox + c * oy, oz + size[2] / 2.0)
+        )
+        self.box_s.append(size)
+        self.box_yaw.append(yaw)
+        self.box_rgb.append(rgb)
+        self.box_emissive.append(emissive)
+        self.box_group.append(group)
+
+    def polygon(self, group, verts, normal, rgb, emissive=False) -> None:
+        self.extra.append(
+            (np.asarray(verts, float), np.asarray(normal, float), rgb, emissive, group)
+        )
+
+    def build(self):
+        """-> verts [F, 8, 3], normals [F, 3], rgb [F, 3], emissive [F], group [F], centres [G, 3]."""
+        parts_v, parts_n = [], []
+        rgb, emis, group = [], [], []
+        if self.box_c:
+            yaw = np.asarray(self.box_yaw, float)
+            corners = _box_corners(
+                np.asarray(self.box_c, float), np.asarray(self.box_s, float), yaw
+            )
+            faces = corners[:, _BOX_FACES]  # [B, 5, 4, 3]
+            faces = np.concatenate([faces, np.repeat(faces[:, :, 3:4], _MAXV - 4, axis=2)], axis=2)
+            c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+            nl = _BOX_NORMALS_LOCAL[None]
+            normals = np.stack(
+                [
+                    c * nl[..., 0] - s * nl[..., 1],
+                    s * nl[..., 0] + c * nl[..., 1],
+                    nl[..., 2] + 0 * c,
+                ],
+                -1,
+            )
+            n_box = len(self.box_c)
+            parts_v.append(faces.reshape(-1, _MAXV, 3))
+            parts_n.append(normals.reshape(-1, 3))
+            rgb.append(np.repeat(np.asarray(self.box_rgb, float), 5, axis=0))
+            emis.append(np.repeat(np.asarray(self.box_emissive, bool), 5))
+            group.append(np.repeat(np.asarray(self.box_group, int), 5))
+            del n_box
+        for verts, normal, colour, emissive, g in self.extra:
+            pad = np.concatenate([verts, np.repeat(verts[-1:], _MAXV - len(verts), axis=0)])
+            parts_v.append(pad[None])
+            parts_n.append(normal[None])
+            rgb.append(np.asarray([colour], float))
+            emis.append(np.asarray([emissive]))
+            group.append(np.asarray([g]))
+        if not parts_v:
+            return None
+        return (
+            np.concatenate(parts_v),
+            np.concatenate(parts_n),
+            np.concatenate(rgb),
+            np.concatenate(emis),
+            np.concatenate(group),
+            np.asarray(self.group_centres, float).reshape(-1, 3),
+        )
+
+
+def _vehicle(fb, g, obj, colour, kind) -> None:
+    L, W, H = (float(v) for v in obj.size)
+    base = obj.center
+    yaw = obj.yaw
+    bottom = float(obj.center[2]) - H / 2.0
+    if kind == "truck":
+        fb.box(g, base, yaw, (0.37 * L, 0, bottom), (0.26 * L, W, 0.8 * H), colour)
+        fb.box(g, base, yaw, (-0.13 * L, 0, bottom), (0.72 * L, W, H), (205, 205, 198))
+        return
+    if kind == "bus":
+        fb.box(g, base, yaw, (0, 0, bottom), (L, W, 0.6 * H), (205, 70, 45))
+        fb.box(g, base, yaw, (0, 0, bottom + 0.6 * H), (L, W, 0.4 * H), _GLASS)
+        return
+    body = (240, 240, 240) if kind == "emergency" else colour
+    fb.box(g, base, yaw, (0, 0, bottom), (L, W, 0.55 * H), body)
+    cabin_h = 0.33 * H if kind == "emergency" else 0.45 * H
+    fb.box(g, base, yaw, (-0.05 * L, 0, bottom + 0.55 * H), (0.55 * L, 0.9 * W, cabin_h), _GLASS)
+    if kind == "emergency":
+        z = bottom + 0.88 * H
+        fb.box(g, base, yaw, (0, 0.22 * W, z), (0.12 * L, 0.4 * W, 0.12 * H), (255, 30, 30), True)
+        fb.box(g, base, yaw, (0, -0.22 * W, z), (0.12 * L, 0.4 * W, 0.12 * H), (40, 80, 255), True)
+
+
+def _person(fb, g, obj, shirt, cyclist) -> None:
+    L, W, H = (float(v) for v in obj.size)
+    base, yaw = obj.center, obj.yaw
+    bottom = float(obj.center[2]) - H / 2.0
+    if cyclist:
+        fb.box(g, base, yaw, (0, 0, bottom), (L, 0.25 * W, 0.45 * H), (30, 30, 32))
+        fb.box(
+            g, base, yaw, (0, 0, bottom + 0.45 * H), (0.35 * L, 0.8 * W, 0.4 * H), (235, 120, 20)
+        )
+    else:
+        fb.box(g, base, yaw, (0, 0, bottom), (0.6 * L, 0.7 * W, 0.45 * H), (40, 45, 90))
+        fb.box(g, base, yaw, (0, 0, bottom + 0.45 * H), (L, W, 0.4 * H), shirt)
+    fb.box(g, base, yaw, (0, 0, bottom + 0.85 * H), (0.35 * L, 0.5 * W, 0.15 * H), (225, 180, 150))
+
+
+def _static(fb, g, obj, kind) -> None:
+    L, W, H = (float(v) for v in obj.size)
+    base, yaw = obj.center, obj.yaw
+    bottom = float(obj.center[2]) - H / 2.0
+    if kind == "cone":
+        fb.box(g, base, yaw, (0, 0, bottom), (L, W, 0.1 * H), (255, 120, 10))
+        fb.box(g, base, yaw, (0, 0, bottom + 0.1 * H), (0.5 * L, 0.5 * W, 0.9 * H), (255, 120, 10))
+        fb.box(
+            g, base, yaw, (0, 0, bottom + 0.5 * H), (0.52 * L, 0.52 * W, 0.15 * H), (245, 245, 245)
+        )
+    elif kind == "barrier":
+        n = 4
+        for i in range(n):
+            x = -L / 2 + (i + 0.5) * L / n
+            rgb = (215, 35, 30) if i % 2 == 0 else (240, 240, 240)
+            fb.box(g, base, yaw, (x, 0, bottom), (L / n, W, H), rgb)
+    elif kind == "construction":
+        fb.box(g, base, yaw, (0, 0, bottom), (L, W, 0.7 * H), (240, 195, 35))
+        fb.box(g, base, yaw, (0, 0, bottom + 0.7 * H), (L, W, 0.3 * H), (30, 30, 30))
+    else:
+        fb.box(g, base, yaw, (0, 0, bottom), (L, W, H), (140, 135, 120))
+
+
+def _traffic_light(fb, position, state: str, facing: float) -> None:
+    """Pole plus a dark head; every side of the head shows three lamps, the active one lit."""
+    pos = np.asarray(position, float)
+    g = fb.new_group(pos)
+    head_h, head_w = 1.0, 0.35
+    pole_top = max(float(pos[2]) - head_h / 2.0, 0.1)
+    fb.box(g, pos, facing, (0, 0, 0), (0.12, 0.12, pole_top), (70, 70, 72))
+    fb.box(g, pos, facing, (0, 0, pole_top), (head_w, head_w, head_h), (28, 28, 30))
+    zc = pole_top + head_h / 2.0
+    half = 0.11
+    for side in range(4):
+        ang = facing + side * np.pi / 2.0
+        n = np.array([np.cos(ang), np.sin(ang), 0.0])
+        t = np.array([-np.sin(ang), np.cos(ang), 0.0])
+        centre_xy = pos[:2] + n[:2] * (head_w / 2.0 + 0.01)
+        for lamp, dz in (("red", 0.3), ("yellow", 0.0), ("green", -0.3)):
+            c = np.array([centre_xy[0], centre_xy[1], zc + dz])
+            up = np.array([0.0, 0.0, half])
+            quad = [c - t * half - up, c + t * half - up, c + t * half + up, c - t * half + up]
+            lit = lamp == state
+            fb.polygon(g, quad, n, (_LAMP_ON if lit else _LAMP_OFF)[lamp], emissive=lit)
+
+
+def _stop_sign(fb, obj) -> None:
+    """Pole plus a red octagon facing ``yaw`` (grey on the back)."""
+    pos = np.asarray(obj.center, float)
+    top = float(pos[2]) + float(obj.size[2]) / 2.0
+    g = fb.new_group(pos)
+    r = 0.38
+    zc = max(top - r, r + 0.3)
+    fb.box(g, pos, obj.yaw, (-0.04, 0, 0), (0.06, 0.06, zc), (150, 150, 152))
+    n = np.array([np.cos(obj.yaw), np.sin(obj.yaw), 0.0])
+    t = np.array([-np.sin(obj.yaw), np.cos(obj.yaw), 0.0])
+    ang = np.pi / 8 + np.arange(8) * np.pi / 4
+    centre = np.array([pos[0], pos[1], zc])
+    octo = centre + np.cos(ang)[:, None] * t * r + np.sin(ang)[:, None] * np.array([0, 0, r])
+    fb.polygon(g, octo[::-1], -n, (150, 150, 152))
+    fb.polygon(g, octo + n * 0.01, n, (200, 25, 30))
+    bar = [
+        centre + n * 0.02 + a * t * 0.26 + b * np.array([0, 0, 0.07])
+        for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+    ]
+    fb.polygon(g, bar, n, (245, 245, 245))
+
+
+def _dashes(xy: np.ndarray, dash: float, gap: float) -> list[np.ndarray]:
+    """Cut a polyline ``[K, 2]`` into dash segments ``[2, 2]`` (dash on, gap off)."""
+    seg = np.diff(xy, axis=0)
+    lens = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(lens)])
+    total = cum[-1]
+    out = []
+    start = 0.0
+    while start < total:
+        end = min(start + dash, total)
+        pts = np.stack(
+            [np.interp([start, end], cum, xy[:, 0]), np.interp([start, end], cum, xy[:, 1])], -1
+        )
+        out.append(pts)
+        start += dash + gap
+    return out
+
+
+def _ground_quad(a: np.ndarray, b: np.ndarray, width: float) -> np.ndarray | None:
+    d = b - a
+    n = np.linalg.norm(d)
+    if n < 1e-6:
+        return None
+    off = np.array([-d[1], d[0]]) / n * (width / 2.0)
+    q = np.stack([a - off, b - off, b + off, a + off])
+    return np.concatenate([q, np.zeros((4, 1))], axis=1)
+
+
+def _zebra(poly: np.ndarray) -> list[np.ndarray]:
+    """White stripes ``[4, 3]`` across a crosswalk polygon (0.5 m bars, 1 m pitch)."""
+    import shapely
+
+    shape = shapely.Polygon(poly)
+    if not shape.is_valid or shape.area <= 0:
+        return []
+    rect = np.asarray(shape.minimum_rotated_rectangle.exterior.coords)[:4]
+    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
+    # the long side spans the road: bars run across it, stepping along it
+    along, across = (e1, e2) if np.linalg.norm(e1) >= np.linalg.norm(e2) else (e2, e1)
+    origin = rect[0] if np.linalg.norm(e1) >= np.linalg.norm(e2) else rect[1]
+    length = np.linalg.norm(along)
+    u = along / length
+    out = []
+    for s in np.arange(0.25, length - 0.25, 1.0):
+        a, b = origin + u * s, origin + u * min(s + 0.5, length)
+        bar = shapely.Polygon([a, b, b + across, a + across]).intersection(shape)
+        if bar.geom_type == "Polygon" and bar.area > 0.01:
+            xy = np.asarray(bar.exterior.coords)[:-1]
+            out.append(np.concatenate([xy, np.zeros((len(xy), 1))], axis=1))
+    return out
+
+
+class Renderer:
+    """Draw the six camera images of a frame.
+
+    Args:
+        cameras: the rig (intrinsics, ``cam2ego``, size) in rig order; all one size.
+        scene: the map's ground polygons and markings, world coordinates.
+        config: renderer settings.
+    """
+
+    def __init__(
+        self, cameras: Sequence[CameraSpec], scene: StaticScene, config: RenderConfig | None = None
+    ) -> None:
+        if not cameras:
+            raise RenderError("Renderer needs at least one CameraSpec")
+        sizes = {(c.height, c.width) for c in cameras}
+        if len(sizes) != 1:
+            raise RenderError(f"all cameras must share one image size, got {sorted(sizes)}")
+        self.cameras = list(cameras)
+        self.config = config or RenderConfig()
+        self.height, self.width = sizes.pop()
+        self.K = np.stack([np.asarray(c.intrinsics, float) for c in cameras])  # [C, 3, 3]
+        self.cam2ego = np.stack([np.asarray(c.cam2ego, float) for c in cameras])  # [C, 4, 4]
+        self.ego2cam = invert_se3(self.cam2ego)
+        self._planes = self._frustum_planes()  # [C, 5, 4]
+        self._prepare_scene(scene)
+        self.lighting = _default_lighting()
+        self._rng = np.random.default_rng(self.config.seed)
+        if self.config.randomize:
+            self.randomize()
+        else:
+            self._apply_lighting()
+
+    # --- set-up --------------------------------------------------------------------------------
+    def _frustum_planes(self) -> np.ndarray:
+        """Half-spaces ``a.x + b.y + c.z + d >= 0`` (camera frame): near, left, right, top, bottom."""
+        planes = []
+        for K in self.K:
+            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+            w, h = self.width, self.height
+            planes.append(
+                [
+                    [0, 0, 1, -self.config.near],
+                    [fx, 0, cx, 0],
+                    [-fx, 0, w - cx, 0],
+                    [0, fy, cy, 0],
+                    [0, -fy, h - cy, 0],
+                ]
+            )
+        return np.asarray(planes, float)
+
+    def _prepare_scene(self, scene: StaticScene) -> None:
+        polys, surfaces = [], []
+        for i, item in enumerate(scene.polygons):
+            xy, surface = item
+            xy = np.asarray(xy, float)
+            if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 3:
+                raise RenderError(
+                    f"StaticScene.polygons[{i}]: expected [K>=3, 2] xy, got {xy.shape}"
+                )
+            if surface not in SURFACE_COLOURS:
+                raise RenderError(
+                    f"StaticScene.polygons[{i}]: unknown surface {surface!r}; "
+                    f"use one of {sorted(SURFACE_COLOURS)}"
+                )
+            polys.append(np.concatenate([xy, np.zeros((len(xy), 1))], axis=1))
+            surfaces.append(surface)
+        marks, mark_styles, kerbs = [], [], []
+        for i, item in enumerate(scene.lines):
+            xy, style = item
+            xy = np.asarray(xy, float)
+            if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2:
+                raise RenderError(f"StaticScene.lines[{i}]: expected [K>=2, 2] xy, got {xy.shape}")
+            if style not in LINE_STYLES:
+                raise RenderError(
+                    f"StaticScene.lines[{i}]: unknown style {style!r}; use one of {sorted(LINE_STYLES)}"
+                )
+            _, width, dash, gap = LINE_STYLES[style]
+            if style == "kerb":
+                for a, b in zip(xy[:-1], xy[1:], strict=False):
+                    if np.linalg.norm(b - a) > 1e-6:
+                        z0, z1 = np.zeros(1), np.full(1, KERB_HEIGHT)
+                        kerbs.append(
+                            np.stack([np.r_[a, z0], np.r_[b, z0], np.r_[b, z1], np.r_[a, z1]])
+                        )
+                continue
+            segments = _dashes(xy, dash, gap) if dash else [xy]
+            for seg in segments:
+                for a, b in zip(seg[:-1], seg[1:], strict=False):
+                    q = _ground_quad(a, b, width)
+                    if q is not None:
+                        marks.append(q)
+                        mark_styles.append(style)
+        for xy3, surface in zip(polys, surfaces, strict=False):
+            if surface == "crosswalk":
+                for bar in _zebra(xy3[:, :2]):
+                    marks.append(bar)
+                    mark_styles.append("white_solid")
+        self._surfaces = surfaces
+        self._mark_styles = mark_styles
+        # Ground polygons and markings share one flat vertex array so a frame transforms them in
+        # one call; kerbs are drawn after (vertical).
+        groups = polys + marks + kerbs
+        self._n_poly, self._n_mark, self._n_kerb = len(polys), len(marks), len(kerbs)
+        counts = np.array([len(g) for g in groups], dtype=np.int64)
+        self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._verts = np.concatenate(groups) if groups else np.zeros((0, 3))
+        if groups:
+            self._centres = np.stack([g[:, :2].mean(0) for g in groups])
+            self._radii = np.array(
+                [
+                    np.linalg.norm(g[:, :2] - c, axis=1).max()
+                    for g, c in zip(groups, self._centres, strict=False)
+                ]
+            )
+        else:
+            self._centres, self._radii = np.zeros((0, 2)), np.zeros(0)
+        log.debug(
+            "scene: %d polygons, %d marking quads, %d kerb strips",
+            *counts.shape,
+            len(marks),
+            len(kerbs),
+        )
+
+    def randomize(self, rng: np.random.Generator | int | None = None) -> None:
+        """Draw new lighting (sun, ambient, sky, colour tint); call once per episode.
+
+        Args:
+            rng: a generator or seed; defaults to the renderer's own seeded stream.
+        """
+        if rng is None:
+            rng = self._rng
+        elif not isinstance(rng, np.random.Generator):
+            rng = np.random.default_rng(rng)
+        az = rng.uniform(0, 2 * np.pi)
+        el = rng.uniform(np.radians(20), np.radians(75))
+        sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        day = rng.uniform(0.75, 1.1)
+        self.lighting = _Lighting(
+            sun=sun,
+            ambient=rng.uniform(0.45, 0.65),
+            diffuse=rng.uniform(0.3, 0.5),
+            tint=day * rng.uniform(0.92, 1.08, size=3),
+            sky_horizon=rng.uniform([180, 190, 200], [225, 230, 240]),
+            sky_zenith=rng.uniform([60, 110, 170], [120, 170, 230]),
+        )
+        self._apply_lighting()
+
+    def _apply_lighting(self) -> None:
+        lt = self.lighting
+        self._tint = lt.tint
+        surf = np.array([SURFACE_COLOURS[s] for s in self._surfaces], float).reshape(-1, 3)
+        mark = np.array([LINE_STYLES[s][0] for s in self._mark_styles], float).reshape(-1, 3)
+        kerb = np.tile(np.array(LINE_STYLES["kerb"][0], float), (self._n_kerb, 1))
+        ground_light = lt.ambient + lt.diffuse * max(lt.sun[2], 0.0)
+        kerb_light = lt.ambient + 0.5 * lt.diffuse
+        cols = np.concatenate([surf * ground_light, mark * ground_light, kerb * kerb_light])
+        self._colours = [tuple(int(v) for v in c) for c in np.clip(cols * lt.tint, 0, 255)]
+        self._offroad = tuple(
+            int(v)
+            for v in np.clip(np.array(SURFACE_COLOURS["offroad"]) * ground_light * lt.tint, 0, 255)
+        )
+        self._background = self._sky()
+
+    def _sky(self) -> np.ndarray:
+        """``[C, H, W, 3]`` sky gradient from each pixel ray's elevation (ego frame)."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(float) + 0.5
+        out = np.empty((len(self.cameras), self.height, self.width, 3), np.uint8)
+        lt = self.lighting
+        for i, K in enumerate(self.K):
+            rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+            rays = rays @ self.cam2ego[i, :3, :3].T
+            elev = rays[..., 2] / np.linalg.norm(rays, axis=-1)
+            w = np.clip(elev / 0.45, 0.0, 1.0)[..., None]
+            out[i] = np.clip(((1 - w) * lt.sky_horizon + w * lt.sky_zenith) * lt.tint, 0, 255)
+        return out
+
+    # --- per frame -----------------------------------------------------------------------------
+    def render_frame(self, frame: Frame) -> np.ndarray:
+        """Images of a :class:`~bevad.world.types.Frame` (``[N_cam, H, W, 3]`` RGB uint8)."""
+        return self.render(frame.ego.pose, frame.objects, frame.traffic_lights)
+
+    def render(
+        self,
+        ego_pose: np.ndarray,
+        objects: Sequence[ObjectState],
+        traffic_lights: Sequence[TrafficLightState] = (),
+    ) -> np.ndarray:
+        """Render every camera.
+
+        Args:
+            ego_pose: ``[3]`` world ``(x, y, heading)`` of the rear axle.
+            objects: actors and static objects (world boxes).
+            traffic_lights: signal heads with their state.
+
+        Returns:
+            ``[N_cam, H, W, 3]`` RGB uint8 images, rig order.
+        """
+        pose = np.asarray(ego_pose, float)
+        if pose.shape != (3,) or not np.isfinite(pose).all():
+            raise RenderError(f"ego_pose must be a finite [3] (x, y, heading), got {pose!r}")
+        world2cam = self.ego2cam @ invert_se3(se2_to_se3(pose))  # [C, 4, 4]
+        cam_centres = (se2_to_se3(pose) @ self.cam2ego)[:, :3, 3]  # [C, 3] world
+        images = self._background.copy()
+        self._draw_ground(images, pose, world2cam)
+        faces = self._actor_faces(pose, objects, traffic_lights)
+        if faces is not None:
+            self._draw_faces(images, world2cam, cam_centres, faces)
+        return images
+
+    def _project(self, cam_pts: np.ndarray, cam: int) -> np.ndarray:
+        """Camera points ``[..., 3]`` (z > 0) -> fixed-point pixel coords ``[..., 2]`` int32."""
+        z = np.maximum(cam_pts[..., 2:3], 1e-6)
+        uv = (cam_pts @ self.K[cam, :2].T) / z - 0.5  # pixel centres sit at +0.5
+        return np.clip(np.rint(uv * _SCALE), -(2**28), 2**28).astype(np.int32)
+
+    def _fill(self, img, cam_pts, cam, colour, convex) -> None:
+        if len(cam_pts) < 3:
+            return
+        pix = self._project(cam_pts, cam)
+        if convex:
+            cv2.fillConvexPoly(img, pix, colour, lineType=cv2.LINE_8, shift=_SHIFT)
+        else:
+            cv2.fillPoly(img, [pix], colour, lineType=cv2.LINE_8, shift=_SHIFT)
+
+    def _draw_ground(self, images, pose, world2cam) -> None:
+        near = self.config.near
+        e = self.config.ground_extent
+        quad = np.array([[-e, -e, 0], [e, -e, 0], [e, e, 0], [-e, e, 0]], float)
+        quad[:, :2] += pose[:2]
+        # distance cull against the ego (bounding circles), then one transform for all cameras
+        dist = np.linalg.norm(self._centres - pose[:2], axis=1) - self._radii
+        keep = np.flatnonzero(dist <= self.config.max_distance)
+        if len(keep):
+            counts = np.diff(self._offsets)[keep]
+            starts = self._offsets[keep]
+            sub_off = np.concatenate([[0], np.cumsum(counts)])
+            idx = np.repeat(starts - sub_off[:-1], counts) + np.arange(sub_off[-1])
+            verts = self._verts[idx]
+            convex = keep >= self._n_poly  # marking quads and kerb strips are convex
+        for c in range(len(self.cameras)):
+            img = images[c]
+            R, t = world2cam[c, :3, :3], world2cam[c, :3, 3]
+            self._fill(img, clip_polygon_near(quad @ R.T + t, near), c, self._offroad, True)
+            if not len(keep):
+                continue
+            pts = verts @ R.T + t  # [V, 3]
+            tests = pts @ self._planes[c, :, :3].T + self._planes[c, :, 3]  # [V, 5]
+            vis = (np.maximum.reduceat(tests, sub_off[:-1], axis=0) >= 0).all(axis=1)
+            behind = np.minimum.reduceat(tests[:, 0], sub_off[:-1]) < 0
+            pix = self._project(pts, c)  # garbage for vertices behind; those polygons are clipped
+            for j in np.flatnonzero(vis).tolist():
+                k = int(keep[j])
+                a, b = int(sub_off[j]), int(sub_off[j + 1])
+                if behind[j]:
+                    p = clip_polygon_near(pts[a:b], near)
+                    if len(p) < 3:
+                        continue
+                    q = self._project(p, c)
+                else:
+                    q = pix[a:b]
+                if convex[j]:
+                    cv2.fillConvexPoly(img, q, self._colours[k], cv2.LINE_8, _SHIFT)
+                else:
+                    cv2.fillPoly(img, [q], self._colours[k], cv2.LINE_8, _SHIFT)
+
+    def _actor_faces(self, pose, objects, traffic_lights):
+        fb = _FaceBuilder()
+        maxd = self.config.max_distance
+        light_xy = [np.asarray(tl.position, float)[:2] for tl in traffic_lights]
+        for tl in traffic_lights:
+            p = np.asarray(tl.position, float)
+            if np.hypot(*(p[:2] - pose[:2])) > maxd:
+                continue
+            if tl.state not in _LAMP_ON:
+                raise RenderError(
+                    f"traffic light {tl.light_id}: state {tl.state!r}, expected red, yellow or green"
+                )
+            facing = _light_facing(tl, p)
+            _traffic_light(fb, p, tl.state, facing)
+        for obj in objects:
+            centre = np.asarray(obj.center, float)
+            if np.hypot(*(centre[:2] - pose[:2])) > maxd:
+                continue
+            kind = (obj.kind or "").lower()
+            cat = obj.category or ""
+            if kind == "traffic_light" or cat.startswith("traffic_light"):
+                if any(np.hypot(*(centre[:2] - q)) < 1.5 for q in light_xy):
+                    continue  # already drawn from traffic_lights
+                state = cat.split(".")[-1] if "." in cat else "red"
+                top = centre.copy()
+                top[2] = centre[2] + float(obj.size[2]) / 2.0 - 0.5
+                _traffic_light(fb, top, state if state in _LAMP_ON else "red", obj.yaw)
+                continue
+            if kind == "stop_sign" or cat == "traffic_sign.stop":
+                _stop_sign(fb, obj)
+                continue
+            g = fb.new_group(centre)
+            tid = int(obj.track_id)
+            if kind in ("car", "parked_car", "truck", "bus", "emergency", "vehicle", "van") or (
+                cat == "vehicle" and kind not in ("cyclist", "pedestrian")
+            ):
+                _vehicle(fb, g, obj, _CAR_PALETTE[tid % len(_CAR_PALETTE)], kind)
+            elif kind in ("pedestrian", "person") or cat == "person":
+                _person(fb, g, obj, _SHIRT_PALETTE[tid % len(_SHIRT_PALETTE)], cyclist=False)
+            elif kind in ("cyclist", "bicycle", "bike") or cat == "bike":
+                _person(fb, g, obj, None, cyclist=True)
+            else:
+                _static(fb, g, obj, kind)
+        return fb.build()
+
+    def _draw_faces(self, images, world2cam, cam_centres, faces) -> None:
+        verts, normals, rgb, emissive, group, centres = faces
+        lt = self.lighting
+        light = lt.ambient + lt.diffuse * np.clip(normals @ lt.sun, 0.0, 1.0)
+        shade = np.where(emissive[:, None], rgb, rgb * light[:, None]) * self._tint
+        colours = np.clip(shade, 0, 255).astype(int).tolist()
+        centroid = verts[:, :4].mean(axis=1)  # [F, 3]; the padded vertices repeat corner 3
+        near = self.config.near
+        order_in_group = np.arange(len(verts))
+        for c in range(len(self.cameras)):
+            facing = np.einsum("fd,fd->f", cam_centres[c] - centroid, normals) > 1e-9
+            if not facing.any():
+                continue
+            R, t = world2cam[c, :3, :3], world2cam[c, :3, 3]
+            pts = verts @ R.T + t  # [F, 8, 3]
+            tests = pts @ self._planes[c, :, :3].T + self._planes[c, :, 3]  # [F, 8, 5]
+            vis = facing & (tests.max(axis=1) >= 0).all(axis=1)
+            idx = np.flatnonzero(vis)
+            if not len(idx):
+                continue
+            gdist = np.linalg.norm(centres - cam_centres[c], axis=1)
+            # painter's algorithm: far groups first; inside a group, parts in build order
+            idx = idx[np.lexsort((order_in_group[idx], -gdist[group[idx]]))]
+            behind = (tests[idx, :, 0].min(axis=1) < 0).tolist()
+            pix = self._project(pts[idx], c)  # [n, 8, 2]
+            img = images[c]
+            for n, f in enumerate(idx.tolist()):
+                if behind[n]:
+                    p = clip_polygon_near(pts[f], near)
+                    if len(p) < 3:
+                        continue
+                    q = self._project(p, c)
+                else:
+                    q = pix[n]
+                cv2.fillConvexPoly(img, q, colours[f], cv2.LINE_8, _SHIFT)
+
+
+def _light_facing(tl: TrafficLightState, position: np.ndarray) -> float:
+    """Yaw the head faces: towards its stop line when known (lamps show on every side anyway)."""
+    if tl.stop_line is not None:
+        mid = np.asarray(tl.stop_line, float).reshape(-1, 2).mean(axis=0)
+        d = mid - position[:2]
+        if np.hypot(*d) > 1e-6:
+            return float(np.arctan2(d[1], d[0]))
+    return 0.0
