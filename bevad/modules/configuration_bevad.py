@@ -1,0 +1,391 @@
+"""The BevAD policy config: grouped dataclasses, presets, and checks that quote the bad field.
+
+It sits beside the modeling code (LeRobot's ``configuration_*.py`` habit). ``PolicyConfig`` groups:
+
+* ``scene``: the interface with the perception half (BEV size and range, token width);
+* ``perception``: keyword arguments for the perception builder (owned by the perception modules);
+* ``head``: the DiT-style planning head;
+* ``planner``: point estimator or diffusion, representation, DDIM settings;
+* ``detection``: the auxiliary DETR-style head;
+* ``loss``: task weights.
+
+Presets (``PRESETS``): ``paper`` (the reference's BevAD-M sizes, bevad-reference.md sec. 2) and
+``tiny`` (trains on a laptop CPU). ``policy_config("tiny", ["head.num_layers=3"])`` applies dotted
+overrides through :func:`bevad.config.load_config`.
+
+Examples:
+    >>> cfg = policy_config("tiny", ["planner.kind=point"])
+    >>> cfg.planner.kind, cfg.head.d_model
+    ('point', 64)
+    >>> PlanningHeadConfig(d_model=64, num_heads=5)
+    Traceback (most recent call last):
+    ...
+    bevad.modules.configuration_bevad.PolicyConfigError: PlanningHeadConfig.num_heads = 5 must divide d_model = 64
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from bevad.config import config_to_dict, load_config
+
+__all__ = [
+    "PRESETS",
+    "DetectionConfig",
+    "LossConfig",
+    "PlannerConfig",
+    "PlanningHeadConfig",
+    "PolicyConfig",
+    "PolicyConfigError",
+    "SceneConfig",
+    "policy_config",
+    "register_preset",
+]
+
+PLANNER_KINDS = ("diffusion", "point")
+REPRESENTATION_NAMES = ("disentangled", "entangled", "navsim")
+SOLVERS = ("ddim", "dpm2m")
+
+
+class PolicyConfigError(ValueError):
+    """A policy config field holds a bad value; the message quotes the field and the value."""
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or value <= 0:
+            raise PolicyConfigError(
+                f"{type(obj).__name__}.{name} = {value!r} must be a positive number"
+            )
+
+
+def _unit_interval(obj: Any, name: str, *, closed: bool = True) -> None:
+    value = getattr(obj, name)
+    ok = 0.0 <= value <= 1.0 if closed else 0.0 <= value < 1.0
+    if not ok:
+        bound = "[0, 1]" if closed else "[0, 1)"
+        raise PolicyConfigError(f"{type(obj).__name__}.{name} = {value!r} must lie in {bound}")
+
+
+def _choice(obj: Any, name: str, choices: Sequence[str]) -> None:
+    value = getattr(obj, name)
+    if value not in choices:
+        raise PolicyConfigError(
+            f"{type(obj).__name__}.{name} = {value!r} is not one of {', '.join(choices)}"
+        )
+
+
+@dataclass
+class SceneConfig:
+    """What the planner and the detection head read from perception.
+
+    Args:
+        bev_channels: C of ``bev.features``.
+        bev_height: BEV rows.
+        bev_width: BEV columns.
+        bev_range: half the side of the square BEV area, metres (paper: 40).
+        token_dim: D of ``scene.tokens`` (must equal ``head.d_model``).
+    """
+
+    bev_channels: int = 256
+    bev_height: int = 100
+    bev_width: int = 100
+    bev_range: float = 40.0
+    token_dim: int = 512
+
+    def __post_init__(self) -> None:
+        _positive(self, "bev_channels", "bev_height", "bev_width", "bev_range", "token_dim")
+
+
+@dataclass
+class PlanningHeadConfig:
+    """DiT-style decoder (paper: 8 layers, width 512, 8 heads, FFN 2048, dropout 0.1).
+
+    Args:
+        num_layers: decoder blocks.
+        d_model: width D.
+        num_heads: attention heads.
+        ffn_dim: FFN hidden width.
+        dropout: dropout rate.
+        bev_attention: last-layer deformable attention into the BEV for the path queries.
+        bev_heads: its heads.
+        bev_points: its sampling points per head (reference: 16).
+        ego_dropout: probability of zeroing the ego-speed embedding per training sample
+            (reference ``cfg_p_uncond = 0.5``).
+        ego_status_at_inference: add the ego-speed embedding at inference. ``None`` follows the
+            reference: off for diffusion planners, on for the point estimator.
+    """
+
+    num_layers: int = 8
+    d_model: int = 512
+    num_heads: int = 8
+    ffn_dim: int = 2048
+    dropout: float = 0.1
+    bev_attention: bool = True
+    bev_heads: int = 8
+    bev_points: int = 16
+    ego_dropout: float = 0.5
+    ego_status_at_inference: bool | None = None
+
+    def __post_init__(self) -> None:
+        _positive(self, "num_layers", "d_model", "num_heads", "ffn_dim", "bev_heads", "bev_points")
+        if self.d_model % self.num_heads:
+            raise PolicyConfigError(
+                f"PlanningHeadConfig.num_heads = {self.num_heads} must divide d_model = {self.d_model}"
+            )
+        _unit_interval(self, "dropout", closed=False)
+        _unit_interval(self, "ego_dropout")
+
+
+@dataclass
+class PlannerConfig:
+    """Planner kind, plan representation and the DDIM settings.
+
+    Args:
+        kind: ``diffusion`` or ``point`` (point estimator).
+        representation: ``disentangled`` (path + speed), ``entangled`` or ``navsim``.
+        num_path_points: N_p.
+        path_spacing: metres between path points.
+        num_trajectory_steps: N_t.
+        trajectory_dt: seconds between trajectory steps.
+        num_navsim_poses: NAVSIM poses.
+        navsim_dt: seconds between NAVSIM poses.
+        num_commands: size of the one-hot command (CARLA: 6).
+        num_train_timesteps: T.
+        beta_start: first beta of the scaled-linear schedule.
+        beta_end: last beta.
+        rescale_zero_terminal_snr: zero-terminal-SNR rescale.
+        clip_sample: x0 clipping bound (0 = off).
+        num_inference_steps: S at inference (BevAD-M: 2); change at run time with
+            ``planner.num_inference_steps = S``.
+        timestep_resolution: the step is embedded as ``tau // resolution``.
+        solver: ``ddim`` (paper) or ``dpm2m``.
+        deterministic_seed: seed of the initial noise under ``DETERMINISTIC`` interaction type.
+    """
+
+    kind: str = "diffusion"
+    representation: str = "disentangled"
+    num_path_points: int = 30
+    path_spacing: float = 1.0
+    num_trajectory_steps: int = 15
+    trajectory_dt: float = 0.2
+    num_navsim_poses: int = 8
+    navsim_dt: float = 0.5
+    num_commands: int = 6
+    num_train_timesteps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    rescale_zero_terminal_snr: bool = True
+    clip_sample: float = 1.0
+    num_inference_steps: int = 2
+    timestep_resolution: int = 10
+    solver: str = "ddim"
+    deterministic_seed: int = 0
+
+    def __post_init__(self) -> None:
+        _choice(self, "kind", PLANNER_KINDS)
+        _choice(self, "representation", REPRESENTATION_NAMES)
+        _choice(self, "solver", SOLVERS)
+        _positive(
+            self,
+            "num_path_points",
+            "path_spacing",
+            "num_trajectory_steps",
+            "trajectory_dt",
+            "num_navsim_poses",
+            "navsim_dt",
+            "num_commands",
+            "num_train_timesteps",
+            "beta_start",
+            "beta_end",
+            "timestep_resolution",
+        )
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise PolicyConfigError(
+                f"PlannerConfig.num_inference_steps = {self.num_inference_steps!r} must lie in "
+                f"[1, num_train_timesteps = {self.num_train_timesteps}]"
+            )
+        if not self.beta_start < self.beta_end < 1.0:
+            raise PolicyConfigError(
+                f"PlannerConfig.beta_end = {self.beta_end!r} must lie in (beta_start = "
+                f"{self.beta_start!r}, 1)"
+            )
+
+
+@dataclass
+class DetectionConfig:
+    """The auxiliary DETR-style detection head (reference ``BevDetectionHead``).
+
+    Args:
+        enabled: build the head and its loss.
+        num_queries: Q (reference: 900).
+        num_layers: decoder layers with iterative box refinement (reference: 3).
+        d_model: query width (reference: 256 = the BEV width).
+        num_heads: self-attention and deformable heads.
+        ffn_dim: FFN width (reference: 512).
+        num_points: deformable sampling points per head (reference: 4).
+        dropout: dropout rate.
+        cls_cost: focal cost weight of the Hungarian matcher.
+        box_cost: L1 cost weight of the matcher.
+        cls_weight: sigmoid focal loss weight.
+        box_weight: L1 box loss weight.
+        focal_alpha: focal alpha.
+        focal_gamma: focal gamma.
+    """
+
+    enabled: bool = True
+    num_queries: int = 900
+    num_layers: int = 3
+    d_model: int = 256
+    num_heads: int = 8
+    ffn_dim: int = 512
+    num_points: int = 4
+    dropout: float = 0.1
+    cls_cost: float = 2.0
+    box_cost: float = 0.25
+    cls_weight: float = 2.0
+    box_weight: float = 0.25
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+    def __post_init__(self) -> None:
+        _positive(
+            self, "num_queries", "num_layers", "d_model", "num_heads", "ffn_dim", "num_points"
+        )
+        if self.d_model % self.num_heads:
+            raise PolicyConfigError(
+                f"DetectionConfig.num_heads = {self.num_heads} must divide d_model = {self.d_model}"
+            )
+        _unit_interval(self, "dropout", closed=False)
+        _unit_interval(self, "focal_alpha")
+
+
+@dataclass
+class LossConfig:
+    """Task weights (paper: lambda_det = 1, lambda_plan = 100; the BEV path loss: 1).
+
+    Args:
+        plan_weight: weight of each planning term (loss_path, loss_speed / loss_traj).
+        det_weight: multiplies the detection terms.
+        aux_path_weight: weight of the deformable layer's intermediate path loss.
+    """
+
+    plan_weight: float = 100.0
+    det_weight: float = 1.0
+    aux_path_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("plan_weight", "det_weight", "aux_path_weight"):
+            if getattr(self, name) < 0:
+                raise PolicyConfigError(f"LossConfig.{name} = {getattr(self, name)!r} must be >= 0")
+
+
+@dataclass
+class PolicyConfig:
+    """The whole BevAD policy.
+
+    Args:
+        scene: the perception interface.
+        head: the planning head.
+        planner: the planner.
+        detection: the detection head.
+        loss: task weights.
+        perception: keyword arguments of the perception builder (``bevad.policy``).
+        name: the preset this config came from (informational).
+    """
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    head: PlanningHeadConfig = field(default_factory=PlanningHeadConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    perception: dict[str, Any] = field(default_factory=dict)
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.scene.token_dim != self.head.d_model:
+            raise PolicyConfigError(
+                f"PolicyConfig.scene.token_dim = {self.scene.token_dim} must equal "
+                f"head.d_model = {self.head.d_model} (the tokenizer projects to the planner width)"
+            )
+        if self.head.bev_attention and self.scene.bev_channels % self.head.bev_heads:
+            raise PolicyConfigError(
+                f"PolicyConfig.head.bev_heads = {self.head.bev_heads} must divide "
+                f"scene.bev_channels = {self.scene.bev_channels}"
+            )
+        if self.detection.enabled and self.detection.d_model != self.scene.bev_channels:
+            raise PolicyConfigError(
+                f"PolicyConfig.detection.d_model = {self.detection.d_model} must equal "
+                f"scene.bev_channels = {self.scene.bev_channels} (queries attend into the BEV)"
+            )
+
+    def to_dict(self) -> dict:
+        """Plain nested dicts (for YAML / checkpoints)."""
+        return config_to_dict(self)
+
+
+PRESETS: dict[str, Callable[[], PolicyConfig]] = {}
+
+
+def register_preset(
+    name: str,
+) -> Callable[[Callable[[], PolicyConfig]], Callable[[], PolicyConfig]]:
+    """Decorator: register a zero-argument function returning a :class:`PolicyConfig`."""
+
+    def wrap(fn: Callable[[], PolicyConfig]) -> Callable[[], PolicyConfig]:
+        PRESETS[name] = fn
+        return fn
+
+    return wrap
+
+
+@register_preset("paper")
+def _paper() -> PolicyConfig:
+    """BevAD-M (reference ``scaling_diffusion.py``): 100 x 100 x 256 BEV, 8 x 512 DiT head, S = 2."""
+    return PolicyConfig(name="paper")
+
+
+@register_preset("tiny")
+def _tiny() -> PolicyConfig:
+    """A CPU-sized policy: 16 x 16 x 32 BEV, 2 x 64 head, 32 detection queries."""
+    return PolicyConfig(
+        scene=SceneConfig(bev_channels=32, bev_height=16, bev_width=16, token_dim=64),
+        head=PlanningHeadConfig(
+            num_layers=2, d_model=64, num_heads=4, ffn_dim=128, bev_heads=4, bev_points=4
+        ),
+        planner=PlannerConfig(),
+        detection=DetectionConfig(
+            num_queries=32, num_layers=2, d_model=32, num_heads=4, ffn_dim=64, num_points=4
+        ),
+        name="tiny",
+    )
+
+
+def policy_config(
+    preset: str | PolicyConfig = "tiny", overrides: Sequence[str] = ()
+) -> PolicyConfig:
+    """A preset with dotted overrides applied (``head.num_layers=4``).
+
+    Args:
+        preset: a name in :data:`PRESETS` or a config to start from.
+        overrides: ``key.sub=value`` strings.
+
+    Returns:
+        A checked :class:`PolicyConfig`.
+
+    Raises:
+        PolicyConfigError: on an unknown preset name.
+        bevad.config.ConfigError: on an unknown key or a bad value.
+    """
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise PolicyConfigError(
+                f"unknown policy preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}"
+            )
+        preset = PRESETS[preset]()
+    if not overrides:
+        return preset
+    return load_config(PolicyConfig, overrides=overrides, base=config_to_dict(preset))

@@ -1,0 +1,164 @@
+"""The BevAD training loss: named planning and detection terms in one tensordict.
+
+Planning (reference "Losses"): smooth-L1 (beta = 1) on the *normalised* plan groups, summed over
+coordinates and averaged over valid points, times ``plan_weight`` (paper lambda_plan = 100):
+``loss_path`` and ``loss_speed`` (disentangled; ``loss_speed`` is the distance profile, the
+reference's "traj" term) or ``loss_traj`` (entangled / NAVSIM). For a diffusion planner the
+prediction is the x0 estimate from a noised target, so this is the paper's eq. (diffusion-loss).
+The deformable layer's intermediate metric path adds ``loss_path_aux`` (weight 1, unnormalised).
+Detection: ``loss_det_cls``, ``loss_det_box`` and their ``_aux`` terms for earlier layers, times
+``det_weight`` (lambda_det = 1).
+
+Every term is already weighted; :meth:`BevADLoss.total` sums the ``loss_*`` entries.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from bevad.modules.configuration_bevad import DetectionConfig, LossConfig
+from bevad.modules.detection import detection_losses
+from bevad.modules.representations import PlanRepresentation
+from tensordict_specs import keys as K
+from tensordict_specs.validate import ContractError
+
+__all__ = ["GROUP_LOSS_NAMES", "BevADLoss", "masked_smooth_l1"]
+
+#: loss name of each plan group
+GROUP_LOSS_NAMES = {
+    "path": "loss_path",
+    "distance": "loss_speed",
+    "trajectory": "loss_traj",
+    "navsim_trajectory": "loss_traj",
+}
+
+
+def masked_smooth_l1(
+    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Smooth-L1 (beta 1) summed over the last dim and averaged over valid points.
+
+    Args:
+        pred: ``[B, N, c]``.
+        target: ``[B, N, c]``.
+        valid: bool ``[B, N]`` or None (all valid).
+
+    Returns:
+        A scalar (0 when no point is valid).
+
+    Examples:
+        >>> masked_smooth_l1(torch.tensor([[[0.5], [3.0]]]), torch.zeros(1, 2, 1)).item()
+        1.3125
+    """
+    per_point = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).sum(-1)
+    if valid is None:
+        return per_point.mean()
+    valid = valid.to(per_point.dtype)
+    return (per_point * valid).sum() / valid.sum().clamp(min=1.0)
+
+
+class BevADLoss(TensorDictModuleBase):
+    """Reads the planner's ``plan.normalized`` groups (and ``det.*``) plus targets; returns terms.
+
+    Args:
+        representation: the planner's representation (group names and target encoding).
+        loss: task weights.
+        detection: the detection config, or None when the policy has no detection head.
+
+    Examples:
+        >>> from bevad.modules.representations import DisentangledRepresentation
+        >>> rep = DisentangledRepresentation()
+        >>> td = TensorDict({K.TARGET_PATH: torch.zeros(2, 30, 2), K.TARGET_DISTANCE: torch.zeros(2, 15),
+        ...                  ("plan", "normalized", "path"): torch.zeros(2, 30, 2),
+        ...                  ("plan", "normalized", "distance"): torch.zeros(2, 15, 1)}, [2])
+        >>> out = BevADLoss(rep, LossConfig())(td)
+        >>> sorted(out.keys()), round(out["loss_path"].item(), 1)
+        (['loss_path', 'loss_speed'], 50.0)
+    """
+
+    def __init__(
+        self,
+        representation: PlanRepresentation,
+        loss: LossConfig | None = None,
+        detection: DetectionConfig | None = None,
+    ):
+        super().__init__()
+        self.representation = representation
+        self.loss_config = loss or LossConfig()
+        self.detection_config = detection
+        rep = representation
+        self.in_keys = [K.PLAN_NORMALIZED + (g,) for g in rep.groups] + [
+            key for pair in rep.target_keys.values() for key in pair if key is not None
+        ]
+        self.out_keys = sorted({GROUP_LOSS_NAMES[g] for g in rep.groups})
+        if detection is not None:
+            self.in_keys += [
+                K.DET_LAYER_LOGITS, K.DET_LAYER_CODES, K.TARGET_BOXES, K.TARGET_LABELS,
+                K.TARGET_BOX_MASK,
+            ]  # fmt: skip
+            self.out_keys += [
+                "loss_det_cls",
+                "loss_det_box",
+                "loss_det_cls_aux",
+                "loss_det_box_aux",
+            ]
+
+    @staticmethod
+    def total(losses: TensorDictBase) -> torch.Tensor:
+        """Sum of every ``loss_*`` entry (the terms are already weighted)."""
+        return sum(v for k, v in losses.items() if str(k).startswith("loss_"))
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        """Loss terms for ``td`` (any leading batch dims).
+
+        Raises:
+            ContractError: naming every missing prediction or target key.
+        """
+        rep, w = self.representation, self.loss_config
+        required = list(self.in_keys)
+        missing = [
+            f"{K.key_name(k)}: missing"
+            for k in required
+            if td.get(k, None) is None and k not in _OPTIONAL
+        ]
+        if missing:
+            raise ContractError(missing, "BevADLoss")
+        flat = td.reshape(-1) if td.batch_dims else td.unsqueeze(0)
+        targets = {
+            k: flat.get(k)
+            for pair in rep.target_keys.values()
+            for k in pair
+            if k in flat.keys(True)
+        }
+        x0 = rep.encode(targets)
+        valid = rep.valid(targets)
+        out = {}
+        for g in rep.groups:
+            term = w.plan_weight * masked_smooth_l1(
+                flat.get(K.PLAN_NORMALIZED + (g,)), x0[g], valid[g]
+            )
+            name = GROUP_LOSS_NAMES[g]
+            out[name] = out.get(name, 0.0) + term
+        aux = flat.get(K.PLAN_AUX_PATH, None)
+        if aux is not None and K.TARGET_PATH in flat.keys(True):
+            out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(
+                aux, flat.get(K.TARGET_PATH), flat.get(K.TARGET_PATH_VALID, None)
+            )
+        if self.detection_config is not None:
+            det = detection_losses(
+                flat.get(K.DET_LAYER_LOGITS),
+                flat.get(K.DET_LAYER_CODES),
+                flat.get(K.TARGET_BOXES),
+                flat.get(K.TARGET_LABELS),
+                flat.get(K.TARGET_BOX_MASK),
+                self.detection_config,
+                flat.get(K.TARGET_BOX_VELOCITY, None),
+            )
+            out.update({k: w.det_weight * v for k, v in det.items()})
+        return TensorDict(out, batch_size=[])
+
+
+_OPTIONAL = {K.TARGET_PATH_VALID, K.TARGET_TRAJECTORY_VALID, K.TARGET_NAVSIM_TRAJECTORY_VALID}

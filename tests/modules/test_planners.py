@@ -1,0 +1,168 @@
+"""Planners on contract fixtures: keys and shapes for [B] and [B, T], sampling, errors, overfit."""
+
+import time
+
+import pytest
+import torch
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from bevad.modules.configuration_bevad import policy_config
+from bevad.modules.planners import DiffusionPlanner, PlannerModule, PointPlanner, make_planner
+from tensordict_specs import ContractConfig, ContractError, plan_spec, validate
+from tensordict_specs import keys as K
+from tests.modules._planner_fixtures import planner_batch
+
+
+def _wake(module):
+    """Fresh output and modulation layers are zero; give them weights so inputs matter."""
+    for name, p in module.planner.named_parameters():
+        if name.startswith("decoders") or "adaLN_modulation" in name:
+            torch.nn.init.normal_(p, std=0.1)
+    return module
+
+
+def _module(*overrides):
+    cfg = policy_config("tiny", list(overrides))
+    torch.manual_seed(0)
+    return cfg, PlannerModule(make_planner(cfg.head, cfg.planner, cfg.scene))
+
+
+@pytest.mark.parametrize("kind", ["diffusion", "point"])
+@pytest.mark.parametrize("batch", [(3,), (2, 3)])
+@pytest.mark.parametrize("training", [True, False])
+def test_plan_keys_and_shapes(kind, batch, training):
+    cfg, module = _module(f"planner.kind={kind}")
+    module.train(training)
+    td = module(planner_batch(cfg, batch))
+    validate(td, plan_spec(ContractConfig()), where="test")
+    assert td[K.PLAN_DISTANCE].shape == (*batch, 15)
+    assert td[K.PLAN_TRAJECTORY_VALID].shape == (*batch, 15)
+    assert td[K.PLAN_NORMALIZED + ("path",)].shape == (*batch, 30, 2)
+    assert td[K.PLAN_AUX_PATH].shape == (*batch, 30, 2)
+    assert set(module.out_keys) <= set(td.keys(True))
+
+
+@pytest.mark.parametrize("rep", ["entangled", "navsim"])
+def test_other_representations_write_the_same_plan_keys(rep):
+    cfg, module = _module(f"planner.representation={rep}")
+    td = module.eval()(planner_batch(cfg, (2,)))
+    validate(td, plan_spec(ContractConfig()), where="test")
+    if rep == "navsim":
+        assert td[K.PLAN_NAVSIM_TRAJECTORY].shape == (2, 8, 3)
+
+
+def test_diffusion_sampling_calls_head_s_times_and_deterministic_mode_repeats():
+    cfg, module = _module()
+    _wake(module).eval()
+    td = planner_batch(cfg, (2,))
+    calls = []
+    handle = module.planner.head.register_forward_hook(lambda *a: calls.append(1))
+    for steps in (2, 5):
+        calls.clear()
+        module.num_inference_steps = steps
+        module(td.clone())
+        assert len(calls) == steps
+    handle.remove()
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        a = module(td.clone())[K.PLAN_PATH]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        b = module(td.clone())[K.PLAN_PATH]
+    assert torch.equal(a, b)
+    c = module(td.clone())[K.PLAN_PATH]  # random mode: fresh noise
+    d = module(td.clone())[K.PLAN_PATH]
+    assert not torch.equal(c, d)
+    with pytest.raises(ValueError, match="num_steps must be an int"):
+        module.num_inference_steps = 0
+
+
+def test_ego_status_flags_follow_the_reference():
+    cfg, diff = _module()
+    _, point = _module("planner.kind=point")
+    assert diff.planner.ego_status_at_inference is False
+    assert point.planner.ego_status_at_inference is True
+    _, forced = _module("head.ego_status_at_inference=true")
+    assert forced.planner.ego_status_at_inference is True
+    # at inference the diffusion planner ignores the ego speed, the point estimator does not
+    td = planner_batch(cfg, (2,))
+    td2 = td.clone()
+    td2[K.OBS_EGO_SPEED] = td2[K.OBS_EGO_SPEED] + 5
+    for module, ignores in ((diff, True), (point, False)):
+        _wake(module).eval()
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            a, b = module(td.clone())[K.PLAN_PATH], module(td2.clone())[K.PLAN_PATH]
+        assert torch.equal(a, b) is ignores
+
+
+def test_bad_inputs_give_contract_errors():
+    cfg, module = _module()
+    td = planner_batch(cfg, (2,))
+    del td[K.SCENE_TOKENS]
+    with pytest.raises(ContractError, match=r"(?s)DiffusionPlanner: .*scene.tokens: missing"):
+        module(td)
+    td = planner_batch(cfg, (2,))
+    td[K.SCENE_TOKENS] = torch.zeros(2, 12, 7)
+    td[K.OBS_COMMAND] = torch.zeros(2, 4, dtype=torch.bool)
+    with pytest.raises(ContractError, match=r"(?s)scene.tokens: shape \[2, 12, 7\].*obs.command"):
+        module(td)
+    td = planner_batch(cfg, (2,))
+    td[K.BEV_FEATURES] = torch.zeros(2, 5, 16, 16)
+    with pytest.raises(
+        ContractError, match=r"bev.features: shape \[2, 5, 16, 16\], expected \[..., 32, H, W\]"
+    ):
+        module(td)
+
+
+def test_set_keys_renames_inputs():
+    cfg, module = _module("planner.kind=point")
+    td = planner_batch(cfg, (2,))
+    td["my_tokens"] = td.pop(K.SCENE_TOKENS)
+    module.set_keys(tokens="my_tokens")
+    assert "my_tokens" in module.in_keys
+    assert module(td)[K.PLAN_PATH].shape == (2, 30, 2)
+    with pytest.raises(KeyError, match="unknown planner key name 'tokenz'"):
+        module.set_keys(tokenz="x")
+
+
+def _overfit(kind, steps, lr=3e-3):
+    from bevad.modules.losses import BevADLoss
+
+    cfg, module = _module(f"planner.kind={kind}", "head.dropout=0.0")
+    loss_fn = BevADLoss(module.planner.representation, cfg.loss)
+    td = planner_batch(cfg, (4,))
+    opt = torch.optim.AdamW(module.parameters(), lr=lr)
+    gen_state = torch.random.get_rng_state()
+    torch.manual_seed(0)
+    history = []
+    module.train()
+    for _ in range(steps):
+        losses = loss_fn(module(td.clone()))
+        total = losses["loss_path"] + losses["loss_speed"]
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        history.append(total.item())
+    torch.random.set_rng_state(gen_state)
+    return history
+
+
+def test_tiny_point_planner_overfits_a_fixed_batch():
+    start = time.perf_counter()
+    history = _overfit("point", 200)
+    first, last = sum(history[:5]) / 5, sum(history[-10:]) / 10
+    assert last < first / 10, (first, last)
+    assert time.perf_counter() - start < 30
+
+
+@pytest.mark.slow
+def test_tiny_diffusion_planner_overfits_a_fixed_batch():
+    history = _overfit("diffusion", 300)
+    first, last = sum(history[:5]) / 5, sum(history[-20:]) / 20
+    assert last < first / 10, (first, last)
+
+
+def test_point_and_diffusion_classes():
+    cfg = policy_config("tiny")
+    assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), DiffusionPlanner)
+    cfg = policy_config("tiny", ["planner.kind=point"])
+    assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), PointPlanner)
