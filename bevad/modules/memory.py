@@ -396,7 +396,7 @@ class StreamingBEV(TensorDictModuleBase):
                 self._encode(frame, self._history_memory)
             else:
                 self._encode(frame, self.memory)
-            steps.append(frame.select(*self.out_keys))
+            steps.append(frame.select(*self.out_keys, strict=False))
         td.update(torch.stack(steps, dim=1))
         return td
 
@@ -413,7 +413,7 @@ class StreamingBEV(TensorDictModuleBase):
         """Dispatch on ``td.batch_size``: ``[]`` / ``[B]`` one step, ``[B, T]`` a snippet."""
         if td.batch_dims == 0:
             out = self.forward_step(td.unsqueeze(0))
-            td.update(out.select(*self.out_keys).squeeze(0))
+            td.update(out.select(*self.out_keys, strict=False).squeeze(0))
             return td
         if td.batch_dims == 1:
             return self.forward_step(td)
