@@ -1,0 +1,255 @@
+"""A small nuPlan-style map interface: layers of polygons with string ids, STRtree queries.
+
+The scorer needs only what NAVSIM's ``PDMDrivableMap`` stores (``pdms.md`` 3.7): roadblock,
+intersection and carpark polygons, the lane polygons inside the roadblocks and the lane-connector
+polygons inside the roadblock connectors, plus lane centerlines (baselines), speed limits and
+successor links for PDM-Closed. Both the built-in world's maps and real nuPlan maps are turned
+into one :class:`MapAPI`.
+
+Examples:
+    >>> from shapely.geometry import box
+    >>> m = MapAPI("toy", {MapLayer.ROADBLOCK: {"100": box(0, -4, 50, 4)}})
+    >>> m.ids_at(10.0, 0.0, MapLayer.ROADBLOCK)
+    ['100']
+    >>> m.ids_at(10.0, 9.0, MapLayer.ROADBLOCK)
+    []
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Polygon
+from shapely.strtree import STRtree
+
+__all__ = ["DrivableMap", "MapAPI", "MapError", "MapLayer"]
+
+
+class MapError(ValueError):
+    """A map that cannot be used for scoring (unknown layer, bad geometry, missing id)."""
+
+
+class MapLayer(str, Enum):
+    """nuPlan ``SemanticMapLayer`` names used here."""
+
+    LANE = "LANE"
+    LANE_CONNECTOR = "LANE_CONNECTOR"
+    ROADBLOCK = "ROADBLOCK"
+    ROADBLOCK_CONNECTOR = "ROADBLOCK_CONNECTOR"
+    INTERSECTION = "INTERSECTION"
+    CARPARK_AREA = "CARPARK_AREA"
+    CROSSWALK = "CROSSWALK"
+    STOP_LINE = "STOP_LINE"
+    WALKWAYS = "WALKWAYS"
+
+    @classmethod
+    def parse(cls, name: str | MapLayer) -> MapLayer:
+        if isinstance(name, MapLayer):
+            return name
+        try:
+            return cls(str(name).upper())
+        except ValueError:
+            valid = ", ".join(m.value for m in cls)
+            raise MapError(f"unknown map layer {name!r}; valid layers: {valid}") from None
+
+
+@dataclass
+class _Layer:
+    ids: list[str]
+    geoms: np.ndarray  # object array of shapely polygons
+    tree: STRtree | None = None
+    index: dict[str, int] = field(default_factory=dict)
+
+    def strtree(self) -> STRtree:
+        if self.tree is None:
+            self.tree = STRtree(self.geoms)
+        return self.tree
+
+
+class MapAPI:
+    """Polygons by layer with string ids, lane graph and centerlines.
+
+    Args:
+        name: map id (``us-nv-las-vegas-strip``, a world map id, ...).
+        layers: ``{layer: {id: Polygon}}``.
+        baselines: ``{lane_or_connector_id: LineString}`` centerlines in the driving direction.
+        parents: ``{lane_id: roadblock_id, lane_connector_id: roadblock_connector_id}``.
+        successors: ``{lane_or_connector_id: [next ids]}``.
+        speed_limits: ``{lane_or_connector_id: m/s}``; missing means unknown.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        layers: Mapping[MapLayer | str, Mapping[str, Polygon]],
+        *,
+        baselines: Mapping[str, LineString] | None = None,
+        parents: Mapping[str, str] | None = None,
+        successors: Mapping[str, Iterable[str]] | None = None,
+        speed_limits: Mapping[str, float] | None = None,
+    ) -> None:
+        self.name = name
+        self._layers: dict[MapLayer, _Layer] = {}
+        for layer_name, objects in layers.items():
+            layer = MapLayer.parse(layer_name)
+            ids = [str(i) for i in objects]
+            geoms = np.array(list(objects.values()), dtype=object)
+            bad = [i for i, g in zip(ids, geoms, strict=True) if not isinstance(g, Polygon)]
+            if bad:
+                raise MapError(f"map {name!r} layer {layer.value}: ids {bad[:5]} are not Polygons")
+            self._layers[layer] = _Layer(ids, geoms, index={i: k for k, i in enumerate(ids)})
+        self.baselines = {str(k): v for k, v in (baselines or {}).items()}
+        self.parents = {str(k): str(v) for k, v in (parents or {}).items()}
+        self.successors = {str(k): [str(s) for s in v] for k, v in (successors or {}).items()}
+        self.speed_limits = {str(k): float(v) for k, v in (speed_limits or {}).items()}
+        self._children: dict[str, list[str]] = {}
+        for child, parent in self.parents.items():
+            self._children.setdefault(parent, []).append(child)
+
+    def __repr__(self) -> str:
+        counts = ", ".join(f"{k.value}={len(v.ids)}" for k, v in self._layers.items())
+        return f"MapAPI({self.name!r}, {counts})"
+
+    @property
+    def layers(self) -> list[MapLayer]:
+        return list(self._layers)
+
+    def _layer(self, layer: MapLayer | str) -> _Layer | None:
+        return self._layers.get(MapLayer.parse(layer))
+
+    def ids(self, layer: MapLayer | str) -> list[str]:
+        """All ids of ``layer`` (empty when the map has no such layer)."""
+        data = self._layer(layer)
+        return [] if data is None else list(data.ids)
+
+    def polygons(self, layer: MapLayer | str) -> np.ndarray:
+        """Object array of the layer's polygons, in the order of :meth:`ids`."""
+        data = self._layer(layer)
+        return np.empty(0, dtype=object) if data is None else data.geoms
+
+    def get_polygon(self, object_id: str, layer: MapLayer | str) -> Polygon | None:
+        """The polygon of ``object_id`` in ``layer``, or None (like nuPlan's ``get_map_object``)."""
+        data = self._layer(layer)
+        if data is None or str(object_id) not in data.index:
+            return None
+        return data.geoms[data.index[str(object_id)]]
+
+    def children(self, parent_id: str) -> list[str]:
+        """Lanes of a roadblock / lane connectors of a roadblock connector."""
+        return list(self._children.get(str(parent_id), []))
+
+    def proximal_ids(self, x: float, y: float, radius: float, layer: MapLayer | str) -> list[str]:
+        """Ids whose geometry intersects the square ``x +- radius, y +- radius`` (nuPlan's rule)."""
+        data = self._layer(layer)
+        if data is None or not data.ids:
+            return []
+        window = shapely.box(x - radius, y - radius, x + radius, y + radius)
+        hits = np.sort(data.strtree().query(window, predicate="intersects"))
+        return [data.ids[i] for i in hits]
+
+    def ids_at(self, x: float, y: float, layer: MapLayer | str) -> list[str]:
+        """Ids of ``layer`` polygons that contain the point strictly (nuPlan ``is_in_layer``)."""
+        data = self._layer(layer)
+        if data is None or not data.ids:
+            return []
+        hits = np.sort(data.strtree().query(shapely.points(x, y), predicate="within"))
+        return [data.ids[i] for i in hits]
+
+    # -- serialisation: plain types + WKB, loadable by the restricted unpickler ------------------
+    def to_dict(self) -> dict:
+        """Plain-type form (WKB bytes for geometry) of the map; inverse of :meth:`from_dict`."""
+        return {
+            "name": self.name,
+            "layers": {
+                k.value: {i: shapely.to_wkb(g) for i, g in zip(v.ids, v.geoms, strict=True)}
+                for k, v in self._layers.items()
+            },
+            "baselines": {k: shapely.to_wkb(v) for k, v in self.baselines.items()},
+            "parents": dict(self.parents),
+            "successors": {k: list(v) for k, v in self.successors.items()},
+            "speed_limits": dict(self.speed_limits),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> MapAPI:
+        try:
+            layers = {
+                k: {i: shapely.from_wkb(g) for i, g in v.items()} for k, v in data["layers"].items()
+            }
+            return cls(
+                data["name"],
+                layers,
+                baselines={k: shapely.from_wkb(v) for k, v in data.get("baselines", {}).items()},
+                parents=data.get("parents"),
+                successors=data.get("successors"),
+                speed_limits=data.get("speed_limits"),
+            )
+        except (KeyError, shapely.errors.GEOSException) as err:
+            raise MapError(
+                f"map dict is malformed ({err!r}); expected MapAPI.to_dict() output"
+            ) from err
+
+
+#: Layer codes of :class:`DrivableMap` rows.
+DRIVABLE_TYPES = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_AREA)
+LANE_TYPES = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
+
+
+class DrivableMap:
+    """NAVSIM's ``PDMDrivableMap`` around one ego position (``pdms.md`` 3.7).
+
+    Rows are: roadblocks, the lanes of those roadblocks, the lane connectors of the proximal
+    roadblock connectors (the connector polygons themselves are not stored), intersections and
+    carparks, all within the square window ``radius`` around ``(x, y)``.
+
+    Attributes:
+        ids: ``[R]`` str ids. types: ``[R]`` MapLayer values. geoms: ``[R]`` polygons.
+    """
+
+    def __init__(self, map_api: MapAPI, x: float, y: float, radius: float = 100.0) -> None:
+        ids: list[str] = []
+        types: list[MapLayer] = []
+        geoms: list[Polygon] = []
+
+        def add(object_id: str, layer: MapLayer) -> None:
+            poly = map_api.get_polygon(object_id, layer)
+            if poly is not None:
+                ids.append(object_id)
+                types.append(layer)
+                geoms.append(poly)
+
+        for rb in map_api.proximal_ids(x, y, radius, MapLayer.ROADBLOCK):
+            add(rb, MapLayer.ROADBLOCK)
+            for lane in map_api.children(rb):
+                add(lane, MapLayer.LANE)
+        for rbc in map_api.proximal_ids(x, y, radius, MapLayer.ROADBLOCK_CONNECTOR):
+            for lc in map_api.children(rbc):
+                add(lc, MapLayer.LANE_CONNECTOR)
+        for layer in (MapLayer.INTERSECTION, MapLayer.CARPARK_AREA):
+            for obj in map_api.proximal_ids(x, y, radius, layer):
+                add(obj, layer)
+        self.ids = np.array(ids, dtype=object)
+        self.types = np.array([t.value for t in types], dtype=object)
+        self.geoms = np.array(geoms, dtype=object)
+        self.tree = STRtree(self.geoms) if geoms else None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def points_in_polygons(self, xy: np.ndarray) -> np.ndarray:
+        """Strict containment of ``[P, 2]`` points: bool ``[R, P]`` (NAVSIM's orientation)."""
+        out = np.zeros((len(self), len(xy)), dtype=bool)
+        if self.tree is None or len(xy) == 0:
+            return out
+        # One bulk STRtree query instead of NAVSIM's per-polygon loop; 'within' is strict too.
+        point_idx, poly_idx = self.tree.query(shapely.points(xy), predicate="within")
+        out[poly_idx, point_idx] = True
+        return out
+
+    def mask(self, layers: Iterable[MapLayer]) -> np.ndarray:
+        """Bool ``[R]``: rows of any of ``layers``."""
+        return np.isin(self.types, [MapLayer(lay).value for lay in layers])

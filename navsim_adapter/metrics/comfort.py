@@ -1,0 +1,163 @@
+"""Comfort (``pdms.md`` 1.9), history comfort HC and extended comfort EC (2.2).
+
+Everything works on batches ``[B, T, 11]`` of state arrays at once (``scipy.signal.savgol_filter``
+along the time axis), so the comfort of all scenes of a batch costs a few filter calls.
+
+Examples:
+    >>> import numpy as np
+    >>> from navsim_adapter.simulation import StateIndex
+    >>> states = np.zeros((1, 41, 11)); states[0, :, StateIndex.ACCELERATION_X] = 2.5
+    >>> comfort_checks(states).tolist()  # lon. acceleration 2.5 >= 2.40 fails, the rest pass
+    [[False, True, True, True, True, True]]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from navsim_adapter.simulation import PACIFICA, StateIndex
+
+__all__ = [
+    "COMFORT_CHECKS",
+    "ComfortWindows",
+    "V1_WINDOWS",
+    "V2_WINDOWS",
+    "comfort_checks",
+    "extended_comfort",
+    "history_states",
+    "shift_acceleration_to_center",
+]
+
+#: Order of the columns returned by :func:`comfort_checks`.
+COMFORT_CHECKS = ("lon_accel", "lat_accel", "jerk", "lon_jerk", "yaw_accel", "yaw_rate")
+
+BOUNDS = {
+    "lon_accel": (-4.05, 2.40),
+    "lat_accel": (-4.89, 4.89),
+    "jerk": (-8.37, 8.37),
+    "lon_jerk": (-4.13, 4.13),
+    "yaw_accel": (-1.93, 1.93),
+    "yaw_rate": (-0.95, 0.95),
+}
+
+
+@dataclass(frozen=True)
+class ComfortWindows:
+    """Savitzky-Golay window lengths; ``None`` means the whole sequence (``n_time``)."""
+
+    accel: int | None  # lon/lat acceleration check
+    jerk_accel: int  # acceleration smoothing before the jerk derivative
+    jerk_deriv: int | None  # derivative window of the jerk
+    yaw: int = 5  # the helper's default: window_length is never passed on
+
+
+V1_WINDOWS = ComfortWindows(accel=None, jerk_accel=8, jerk_deriv=None)
+V2_WINDOWS = ComfortWindows(accel=8, jerk_accel=8, jerk_deriv=15)
+
+
+def _accel(states: np.ndarray, coord: str, window: int) -> np.ndarray:
+    n = states.shape[1]
+    if coord == "x":
+        a = states[..., StateIndex.ACCELERATION_X]
+    elif coord == "y":
+        a = states[..., StateIndex.ACCELERATION_Y]
+    else:
+        a = np.hypot(states[..., StateIndex.ACCELERATION_X], states[..., StateIndex.ACCELERATION_Y])
+    return np.round(savgol_filter(a, window_length=min(window, n), polyorder=2, axis=-1), 8)
+
+
+def _derivative(y: np.ndarray, dt: float, window: int, poly: int, deriv: int) -> np.ndarray:
+    window = min(window, y.shape[-1])
+    return savgol_filter(y, window_length=window, polyorder=poly, deriv=deriv, delta=dt, axis=-1)
+
+
+def _unwrap(headings: np.ndarray) -> np.ndarray:
+    """nuPlan ``_phase_unwrap``: remove 2 pi jumps using rounded differences."""
+    adjust = np.zeros_like(headings)
+    adjust[..., 1:] = np.cumsum(np.round(np.diff(headings, axis=-1) / (2 * np.pi)), axis=-1)
+    return headings - 2 * np.pi * adjust
+
+
+def signals(states: np.ndarray, windows: ComfortWindows, dt: float = 0.1) -> dict[str, np.ndarray]:
+    """The six smoothed comfort signals, each ``[B, T]``."""
+    n = states.shape[1]
+    acc_w = n if windows.accel is None else windows.accel
+    jerk_w = n if windows.jerk_deriv is None else windows.jerk_deriv
+    heading = _unwrap(states[..., StateIndex.HEADING])
+    mag = _accel(states, "magnitude", windows.jerk_accel)
+    lon = _accel(states, "x", windows.jerk_accel)
+    return {
+        "lon_accel": _accel(states, "x", acc_w),
+        "lat_accel": _accel(states, "y", acc_w),
+        "jerk": np.round(_derivative(mag, dt, jerk_w, 2, 1), 8),
+        "lon_jerk": np.round(_derivative(lon, dt, jerk_w, 2, 1), 8),
+        "yaw_accel": np.round(_derivative(heading, dt, windows.yaw, 3, 2), 8),
+        "yaw_rate": np.round(_derivative(heading, dt, windows.yaw, 2, 1), 8),
+    }
+
+
+def comfort_checks(
+    states: np.ndarray, windows: ComfortWindows = V1_WINDOWS, dt: float = 0.1
+) -> np.ndarray:
+    """Bool ``[B, 6]``: each bound of :data:`COMFORT_CHECKS` holds strictly on every sample."""
+    sig = signals(states, windows, dt)
+    out = [
+        np.all((sig[k] > BOUNDS[k][0]) & (sig[k] < BOUNDS[k][1]), axis=-1) for k in COMFORT_CHECKS
+    ]
+    return np.stack(out, axis=-1)
+
+
+def shift_acceleration_to_center(states: np.ndarray, offset: float | None = None) -> np.ndarray:
+    """Rear-axle -> vehicle-centre accelerations: a_x + d (w^2 + dw), a_y unchanged (nuPlan)."""
+    d = PACIFICA.rear_axle_to_center if offset is None else offset
+    out = states.copy()
+    w = states[..., StateIndex.ANGULAR_VELOCITY]
+    dw = states[..., StateIndex.ANGULAR_ACCELERATION]
+    out[..., StateIndex.ACCELERATION_X] += d * (w**2 + dw)
+    return out
+
+
+def history_states(past_poses: np.ndarray, past_dynamics: np.ndarray) -> np.ndarray:
+    """The 14 logged states HC prepends (-1.5 ... -0.2 s), ``[B, 14, 11]``.
+
+    Args:
+        past_poses: ``[B, 4, 3]`` map-frame poses at -1.5, -1.0, -0.5, 0 s.
+        past_dynamics: ``[B, 4, 4]`` (vx, vy, ax, ay) at those times.
+    """
+    t_src = np.array([-1.5, -1.0, -0.5, 0.0])
+    t_dst = np.round(np.arange(-1.5, 0.0 - 1e-9, 0.1), 6)[:-1]  # 15 samples, last dropped
+    poses = past_poses.copy()
+    poses[..., 2] = np.unwrap(poses[..., 2], axis=-1)
+    idx = np.clip(np.searchsorted(t_src, t_dst, side="right") - 1, 0, 2)
+    frac = ((t_dst - t_src[idx]) / 0.5)[None, :, None]
+    src = np.concatenate([poses, past_dynamics], axis=-1)  # [B, 4, 7]
+    vals = src[:, idx] + frac * (src[:, idx + 1] - src[:, idx])
+    out = np.zeros((len(past_poses), len(t_dst), StateIndex.SIZE))
+    out[..., :7] = vals
+    return out
+
+
+def extended_comfort(current: np.ndarray, previous: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """``[B]`` EC in {0, 1}: RMS differences over the 3.5 s overlap of consecutive plans."""
+    cur, prev = current[:, :-5], previous[:, 5:]
+    thresholds = {"accel": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_accel": 0.1}
+
+    def sig(s: np.ndarray) -> dict[str, np.ndarray]:
+        heading = _unwrap(s[..., StateIndex.HEADING])
+        mag = _accel(s, "magnitude", 8)
+        return {
+            "accel": mag,
+            "jerk": _derivative(mag, dt, 15, 2, 1),
+            "yaw_rate": _derivative(heading, dt, 5, 2, 1),
+            "yaw_accel": _derivative(heading, dt, 5, 2, 2),
+        }
+
+    a, b = sig(cur), sig(prev)
+    ok = np.ones(len(cur), dtype=bool)
+    for key, thr in thresholds.items():
+        rms = np.sqrt(np.mean((a[key] - b[key]) ** 2, axis=-1))
+        ok &= rms <= thr
+    return ok.astype(np.float64)

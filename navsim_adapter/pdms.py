@@ -1,0 +1,408 @@
+"""PDMS v1.1 and EPDMS v2: per-proposal metrics, aggregation, and the batch scorer.
+
+``score_batch(scenes, plans)`` is the whole per-sample pipeline of NAVSIM's ``pdm_score``
+(``pdms.md`` 1.1): each plan (8 ego-frame poses at 0.5 s) and the scene's EP reference
+(PDM-Closed, or ``scene.reference_poses``) are interpolated to 41 states, simulated together with
+the LQR tracker + bicycle, scored, and aggregated. All proposals of all scenes of a batch are
+simulated in one vectorised call. A bad plan or scene gives an invalid row with its error; the
+other rows are unaffected.
+
+Examples:
+    >>> import numpy as np
+    >>> aggregate_v1({"nc": np.array([1.0]), "dac": np.array([1.0]), "ttc": np.array([0.0]),
+    ...               "ep": np.array([0.5]), "comfort": np.array([1.0]), "ddc": np.array([1.0])})
+    array([0.375])
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from shapely.geometry import LineString
+
+from navsim_adapter.map_api import DrivableMap
+from navsim_adapter.metrics.areas import dac, ddc, ego_areas
+from navsim_adapter.metrics.boxes import ego_corners
+from navsim_adapter.metrics.collisions import no_at_fault_collision, time_to_collision
+from navsim_adapter.metrics.comfort import (
+    V2_WINDOWS,
+    comfort_checks,
+    extended_comfort,
+    history_states,
+    shift_acceleration_to_center,
+)
+from navsim_adapter.metrics.progress import (
+    normalize_progress_v1,
+    normalize_progress_v2,
+    raw_progress,
+)
+from navsim_adapter.metrics.traffic import (
+    centerline_deviation,
+    lane_keeping,
+    red_light_polygons,
+    traffic_light_compliance,
+)
+from navsim_adapter.scene import Observation, Scene, SceneError
+from navsim_adapter.simulation import (
+    LQRConfig,
+    StateIndex,
+    initial_state_array,
+    interpolate_poses,
+    simulate,
+)
+
+__all__ = [
+    "V1_COLUMNS",
+    "V2_COLUMNS",
+    "PlanError",
+    "ScorerConfig",
+    "aggregate_v1",
+    "aggregate_v2",
+    "average_row",
+    "check_plan",
+    "proposal_metrics",
+    "score_batch",
+]
+
+log = logging.getLogger(__name__)
+
+#: NAVSIM v1.1 CSV columns (after ``token``, ``valid``), ``pdms.md`` 1.2.
+V1_COLUMNS = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "comfort",
+    "driving_direction_compliance",
+    "score",
+)
+#: EPDMS columns, enum order of ``MultiMetricIndex`` then ``WeightedMetricIndex``.
+V2_COLUMNS = (
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "traffic_light_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "lane_keeping",
+    "history_comfort",
+    "extended_comfort",
+    "score",
+)
+_V1_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "ddc", "score")
+_V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score")
+
+
+class PlanError(ValueError):
+    """A plan that cannot be scored (wrong shape, NaN, unknown token)."""
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """Scoring parameters (NAVSIM defaults; ``pdms.md`` 1.2, 2.1).
+
+    Attributes:
+        version: ``"v1.1"`` (PDMS, navtest leaderboard) or ``"v2"`` (one-stage EPDMS).
+        navsim_exact: reproduce the official code's quirks (LQR banded matrix, pinv).
+        progress_distance_threshold: EP normalisation threshold, m.
+        weights_v1: (TTC, EP, C, DDC) weights; the denominator is their sum.
+        weights_v2: (EP, TTC, LK, HC, EC) weights.
+        map_radius: half-size of the square map window around the ego centre.
+        human_penalty_filter: v2 false-positive filter (agent column set to 1 where human is 0).
+        human_filter_recompute: recompute the score after filtering (devkit ``359c7f7``, 2025-09);
+            False reproduces the earlier behaviour where only the displayed columns changed.
+    """
+
+    version: str = "v1.1"
+    navsim_exact: bool = True
+    progress_distance_threshold: float = 5.0
+    weights_v1: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 0.0)
+    weights_v2: tuple[float, float, float, float, float] = (5.0, 5.0, 2.0, 2.0, 2.0)
+    map_radius: float = 100.0
+    human_penalty_filter: bool = True
+    human_filter_recompute: bool = True
+    lqr: LQRConfig = field(default_factory=LQRConfig)
+
+    def __post_init__(self) -> None:
+        if self.version not in ("v1.1", "v2"):
+            raise ValueError(f"ScorerConfig.version={self.version!r}; use 'v1.1' or 'v2'")
+        if self.lqr.navsim_exact != self.navsim_exact:
+            object.__setattr__(self, "lqr", replace(self.lqr, navsim_exact=self.navsim_exact))
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return V1_COLUMNS if self.version == "v1.1" else V2_COLUMNS
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return _V1_KEYS if self.version == "v1.1" else _V2_KEYS
+
+
+def check_plan(token: str, poses, num_poses: int = 8) -> np.ndarray:
+    """``[8, 3]`` float64 plan or :class:`PlanError` naming the token and the problem."""
+    try:
+        arr = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise PlanError(f"plan for token {token!r} is not numeric: {err}") from None
+    if arr.shape != (num_poses, 3):
+        raise PlanError(
+            f"plan for token {token!r} has shape {arr.shape}; expected ({num_poses}, 3) poses "
+            "(x, y, heading) at 0.5 s in the ego frame"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise PlanError(f"plan for token {token!r} contains NaN/inf")
+    return arr
+
+
+# -- per-proposal metrics ------------------------------------------------------------------------
+def proposal_metrics(
+    scene: Scene,
+    states: np.ndarray,
+    observation: Observation,
+    *,
+    version: str = "v1.1",
+    drivable: DrivableMap | None = None,
+    centerline: LineString | None = None,
+    map_radius: float = 100.0,
+) -> dict[str, np.ndarray]:
+    """Un-normalised metrics of ``[P, T, 11]`` simulated proposals of one scene.
+
+    Returns:
+        ``{"nc", "dac", "ddc", "ttc", "comfort", "raw_progress"}`` each ``[P]``; v2 adds
+        ``"tlc"`` and ``"lk"``.
+    """
+    corners = ego_corners(states[..., :3])
+    if drivable is None:
+        center = corners[0, 0, 4]
+        drivable = DrivableMap(scene.map_api, float(center[0]), float(center[1]), map_radius)
+    if centerline is None:
+        centerline = LineString(scene.centerline[:, :2])
+    areas = ego_areas(corners, states[..., :2], drivable, scene.route_lane_ids)
+    v2 = version == "v2"
+    out = {
+        "nc": no_at_fault_collision(states, corners, areas, observation),
+        "dac": dac(areas),
+        "ddc": ddc(corners, areas, v2=v2),
+        "ttc": time_to_collision(
+            states, corners, areas, observation, num_states=32 if v2 else None
+        ),
+        "raw_progress": raw_progress(corners, centerline),
+    }
+    if not v2:
+        out["comfort"] = comfort_checks(states).all(-1).astype(np.float64)
+    else:
+        reds = red_light_polygons(
+            scene.map_api,
+            scene.traffic_light_ids,
+            scene.traffic_light_red,
+            scene.route_lane_ids,
+            states.shape[1],
+        )
+        out["tlc"] = traffic_light_compliance(corners, reds)
+        dev = centerline_deviation(corners, centerline)
+        out["lk"] = lane_keeping(dev, areas.center_in_intersection)
+    return out
+
+
+def aggregate_v1(m: Mapping[str, np.ndarray], weights=(5.0, 5.0, 2.0, 0.0)) -> np.ndarray:
+    """``NC * DAC * (5 TTC + 5 EP + 2 C + 0 DDC) / 12`` per proposal (``pdms.md`` 1.2)."""
+    w_ttc, w_ep, w_c, w_ddc = weights
+    weighted = w_ttc * m["ttc"] + w_ep * m["ep"] + w_c * m["comfort"] + w_ddc * m["ddc"]
+    return m["nc"] * m["dac"] * weighted / sum(weights)
+
+
+def aggregate_v2(
+    m: Mapping[str, np.ndarray], weights=(5.0, 5.0, 2.0, 2.0, 2.0), with_ec: bool = True
+) -> np.ndarray:
+    """``NC DAC DDC TLC (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16``; EC dropped -> ``/ 14``."""
+    w_ep, w_ttc, w_lk, w_hc, w_ec = weights
+    weighted = w_ep * m["ep"] + w_ttc * m["ttc"] + w_lk * m["lk"] + w_hc * m["hc"]
+    total = w_ep + w_ttc + w_lk + w_hc
+    if with_ec:
+        weighted = weighted + w_ec * m["ec"]
+        total += w_ec
+    return m["nc"] * m["dac"] * m["ddc"] * m["tlc"] * weighted / total
+
+
+def _nan_row(cfg: ScorerConfig, token: str, error: str) -> dict:
+    row = {"token": token, "valid": False, "error": error}
+    row.update({k: float("nan") for k in cfg.keys})
+    return row
+
+
+# -- the batch scorer ----------------------------------------------------------------------------
+def reference_poses(scene: Scene) -> tuple[np.ndarray, float]:
+    """The scene's EP reference as ego-frame poses and their interval (PDM-Closed by default)."""
+    if scene.reference_poses is not None:
+        return np.asarray(scene.reference_poses, dtype=np.float64), float(scene.reference_interval)
+    from navsim_adapter.pdm_closed import plan_pdm_closed
+
+    return plan_pdm_closed(scene), 0.1
+
+
+def _simulate_rows(
+    scenes: Sequence[Scene],
+    poses: Sequence[np.ndarray],
+    intervals: Sequence[float],
+    cfg: ScorerConfig,
+) -> np.ndarray:
+    """Interpolate + simulate one proposal per scene, grouped by pose interval."""
+    out = np.zeros((len(scenes), 41, StateIndex.SIZE))
+    origin = np.stack([s.ego.pose for s in scenes]) if scenes else np.zeros((0, 3))
+    init = initial_state_array(
+        origin,
+        np.stack([s.ego.velocity for s in scenes]) if scenes else np.zeros((0, 2)),
+        np.stack([s.ego.acceleration for s in scenes]) if scenes else np.zeros((0, 2)),
+    )
+    groups: dict[tuple[float, int], list[int]] = {}
+    for i, (p, dt) in enumerate(zip(poses, intervals, strict=True)):
+        groups.setdefault((dt, len(p)), []).append(i)
+    for (dt, _), idx in groups.items():
+        ref = interpolate_poses(np.stack([poses[i] for i in idx]), origin[idx], interval=dt)
+        out[idx] = simulate(ref, init[idx], cfg.lqr)
+    return out
+
+
+def score_batch(
+    scenes: Sequence[Scene],
+    plans: Mapping[str, object] | Sequence[object],
+    cfg: ScorerConfig | None = None,
+) -> list[dict]:
+    """Score plans on scenes; one row per scene (NAVSIM's per-token result).
+
+    Args:
+        scenes: the scoring scenes.
+        plans: ``{token: [8, 3] poses}`` or a sequence aligned with ``scenes``.
+        cfg: scorer configuration.
+
+    Returns:
+        Rows ``{"token", "valid", "error", <metric keys of cfg.keys>}``; invalid rows carry NaN
+        metrics and the error message.
+    """
+    cfg = cfg or ScorerConfig()
+    if not isinstance(plans, Mapping):
+        if len(plans) != len(scenes):
+            raise PlanError(f"got {len(plans)} plans for {len(scenes)} scenes; pass one per scene")
+        plans = {s.token: p for s, p in zip(scenes, plans, strict=True)}
+    rows: dict[int, dict] = {}
+    ok: list[int] = []
+    agent_poses: list[np.ndarray] = []
+    ref_poses: list[tuple[np.ndarray, float]] = []
+    for i, scene in enumerate(scenes):
+        try:
+            scene.validate()
+            if scene.token not in plans:
+                raise PlanError(f"no plan for token {scene.token!r}")
+            agent_poses.append(check_plan(scene.token, plans[scene.token]))
+            ref_poses.append(reference_poses(scene))
+            ok.append(i)
+        except (SceneError, PlanError) as err:
+            log.warning("%s", err)
+            rows[i] = _nan_row(cfg, scene.token, str(err))
+    good = [scenes[i] for i in ok]
+    v2 = cfg.version == "v2"
+    # Rows: references, agents, and (v2 filter) the logged human future.
+    all_scenes = good + good + (good if v2 else [])
+    all_poses = (
+        [r[0] for r in ref_poses] + agent_poses + ([s.human_future for s in good] if v2 else [])
+    )
+    all_dt = [r[1] for r in ref_poses] + [0.5] * len(good) + ([0.5] * len(good) if v2 else [])
+    states = _simulate_rows(all_scenes, all_poses, all_dt, cfg)
+    n = len(good)
+    ref_states, agent_states = states[:n], states[n : 2 * n]
+    human_states = states[2 * n :] if v2 else None
+    if not v2:
+        comfort = comfort_checks(agent_states).all(-1).astype(np.float64)
+    else:
+        hc = _history_comfort(good, agent_states)
+        token_row = {s.token: k for k, s in enumerate(good)}
+    for k, (i, scene) in enumerate(zip(ok, good, strict=True)):
+        try:
+            if not v2:
+                rows[i] = _score_v1(scene, ref_states[k], agent_states[k], comfort[k], cfg)
+            else:
+                prev = token_row.get(scene.previous_token) if scene.previous_token else None
+                ec = (
+                    float(
+                        extended_comfort(agent_states[k : k + 1], agent_states[prev : prev + 1])[0]
+                    )
+                    if prev is not None
+                    else None
+                )
+                rows[i] = _score_v2(
+                    scene, ref_states[k], agent_states[k], human_states[k], hc[k], ec, cfg
+                )
+        except (SceneError, PlanError, ValueError) as err:
+            log.warning("scene %r: %s", scene.token, err)
+            rows[i] = _nan_row(cfg, scene.token, f"scene {scene.token!r}: {err}")
+    return [rows[i] for i in range(len(scenes))]
+
+
+def _pair_metrics(scene: Scene, pair: np.ndarray, cfg: ScorerConfig) -> dict[str, np.ndarray]:
+    obs = scene.observation if cfg.version == "v1.1" else scene.observation.truncated(41)
+    return proposal_metrics(scene, pair, obs, version=cfg.version, map_radius=cfg.map_radius)
+
+
+def _score_v1(scene, ref, agent, comfort, cfg: ScorerConfig) -> dict:
+    m = _pair_metrics(scene, np.stack([ref, agent]), cfg)
+    m["comfort"] = np.array([m["comfort"][0], comfort])
+    m["ep"] = normalize_progress_v1(
+        m["raw_progress"], m["nc"] * m["dac"], cfg.progress_distance_threshold
+    )
+    m["score"] = aggregate_v1(m, cfg.weights_v1)
+    row = {"token": scene.token, "valid": True, "error": ""}
+    row.update({k: float(m[k][1]) for k in _V1_KEYS})
+    return row
+
+
+def _history_comfort(scenes: Sequence[Scene], agent_states: np.ndarray) -> np.ndarray:
+    """HC per scene: the 14 logged past states + 41 simulated ones, v2 windows, at the centre."""
+    out = np.ones(len(scenes))
+    idx = [k for k, s in enumerate(scenes) if s.human_past is not None]
+    if idx:
+        past = history_states(
+            np.stack([scenes[k].human_past for k in idx]),
+            np.stack([scenes[k].human_past_dynamics for k in idx]),
+        )
+        full = np.concatenate([past, agent_states[idx]], axis=1)
+        full = shift_acceleration_to_center(full)
+        # Treated as uniform 0.1 s although -0.2 -> 0 is 0.2 s (a quirk of the official code).
+        out[idx] = comfort_checks(full, V2_WINDOWS).all(-1).astype(np.float64)
+    return out
+
+
+def _score_v2(scene, ref, agent, human, hc, ec, cfg: ScorerConfig) -> dict:
+    def group(second: np.ndarray, second_hc: float, second_ec) -> dict[str, float]:
+        m = _pair_metrics(scene, np.stack([ref, second]), cfg)
+        mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
+        m["ep"] = normalize_progress_v2(m["raw_progress"], mult, cfg.progress_distance_threshold)
+        vals = {k: float(m[k][1]) for k in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk")}
+        vals["hc"] = second_hc
+        vals["ec"] = float("nan") if second_ec is None else second_ec
+        return vals
+
+    agent_vals = group(agent, hc, ec)
+    if cfg.human_penalty_filter:
+        human_vals = group(human, 1.0, 1.0)  # the human is scored without a past: HC = 1
+        shown = {k: (1.0 if human_vals[k] == 0.0 else v) for k, v in agent_vals.items()}
+        scored = shown if cfg.human_filter_recompute else agent_vals
+    else:
+        shown = scored = agent_vals
+    arr = {k: np.array([v]) for k, v in scored.items()}
+    score = float(aggregate_v2(arr, cfg.weights_v2, with_ec=ec is not None)[0])
+    row = {"token": scene.token, "valid": True, "error": ""}
+    row.update(shown)
+    row["score"] = score
+    return row
+
+
+def average_row(rows: Sequence[Mapping], keys: Sequence[str]) -> dict:
+    """NAVSIM's ``average`` row: NaN-skipping mean of each metric; valid = all rows valid."""
+    out: dict = {"token": "average", "valid": bool(all(r["valid"] for r in rows)), "error": ""}
+    for k in keys:
+        vals = np.array([r[k] for r in rows], dtype=np.float64)
+        out[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+    return out

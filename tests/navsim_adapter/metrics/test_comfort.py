@@ -1,0 +1,91 @@
+"""Comfort: each of the six strict bounds failing alone, HC history, EC (``pdms.md`` 1.9, 2.2)."""
+
+import numpy as np
+import pytest
+
+from navsim_adapter.metrics.comfort import (
+    COMFORT_CHECKS,
+    V2_WINDOWS,
+    comfort_checks,
+    extended_comfort,
+    history_states,
+    shift_acceleration_to_center,
+)
+from navsim_adapter.simulation import StateIndex
+
+T = np.arange(41) * 0.1
+
+
+def states(ax=0.0, ay=0.0, heading=0.0):
+    s = np.zeros((1, 41, StateIndex.SIZE))
+    s[0, :, StateIndex.ACCELERATION_X] = ax
+    s[0, :, StateIndex.ACCELERATION_Y] = ay
+    s[0, :, StateIndex.HEADING] = heading
+    return s
+
+
+CASES = {
+    # constant 2.40 is not < 2.40 (strict); everything else is constant -> zero derivatives
+    "lon_accel": states(ax=2.40),
+    "lat_accel": states(ay=4.89),
+    # |a_y| ramps at 9 m/s^3 while a_y alternates in sign: the 41-window quadratic fit of a_y
+    # stays near 0 (|lat| 3.8 < 4.89) but the jerk of the magnitude is 9.46 > 8.37
+    "jerk": states(ay=(-1.0) ** np.arange(41) * 9.0 * T),
+    # a_x = 1.5 (t - 2)^2 - 3.7 lies in (-3.7, 2.3), inside the bounds, but its derivative at
+    # the ends is +-6 > 4.13; |a_x| has a W shape whose fitted slope stays < 8.37
+    "lon_jerk": states(ax=1.5 * (T - 2) ** 2 - 3.7),
+    # 0.2 sin(4t): rate <= 0.8 < 0.95, acceleration up to 3.2 > 1.93
+    "yaw_accel": states(heading=0.2 * np.sin(4 * T)),
+    # 0.96 rad/s >= 0.95
+    "yaw_rate": states(heading=0.96 * T),
+}
+
+
+@pytest.mark.parametrize("name", COMFORT_CHECKS)
+def test_each_bound_fails_alone(name):
+    result = comfort_checks(CASES[name])[0]
+    expected = [check != name for check in COMFORT_CHECKS]
+    assert result.tolist() == expected
+
+
+def test_just_inside_bounds_pass():
+    assert comfort_checks(states(ax=2.39, ay=4.88, heading=0.94 * T)).all()
+    assert comfort_checks(states(ax=-4.04)).all()
+    assert not comfort_checks(states(ax=-4.05)).all()
+
+
+def test_heading_wrap_does_not_break_yaw_rate():
+    h = 0.5 * T + 3.0
+    wrapped = (h + np.pi) % (2 * np.pi) - np.pi
+    assert comfort_checks(states(heading=wrapped)).all()
+
+
+def test_history_has_fourteen_states_from_minus_1_5_to_minus_0_2():
+    poses = np.array([[[-15.0, 0, 0], [-10.0, 0, 0], [-5.0, 0, 0], [0.0, 0, 0]]])
+    dyn = np.tile([10.0, 0.0, 0.0, 0.0], (1, 4, 1))
+    past = history_states(poses, dyn)
+    assert past.shape == (1, 14, StateIndex.SIZE)
+    np.testing.assert_allclose(past[0, :, 0], np.arange(-15.0, -1.9, 1.0))
+    np.testing.assert_allclose(past[0, :, StateIndex.VELOCITY_X], 10.0)
+
+
+def test_acceleration_shift_to_centre():
+    s = states(ax=1.0)
+    s[..., StateIndex.ANGULAR_VELOCITY] = 0.5
+    s[..., StateIndex.ANGULAR_ACCELERATION] = 0.25
+    out = shift_acceleration_to_center(s, offset=2.0)
+    np.testing.assert_allclose(out[..., StateIndex.ACCELERATION_X], 1.0 + 2.0 * (0.25 + 0.25))
+
+
+def test_v2_windows_pass_a_smooth_history():
+    assert comfort_checks(np.concatenate([states()[:, :14], states()], 1), V2_WINDOWS).all()
+
+
+def test_extended_comfort_compares_the_overlap():
+    cur = states(ax=1.0)
+    assert extended_comfort(cur, cur).tolist() == [1.0]
+    prev = states(ax=1.0)
+    prev[0, 5:, StateIndex.ACCELERATION_X] = 1.6  # overlap differs by 0.6 <= 0.7
+    assert extended_comfort(cur, prev).tolist() == [1.0]
+    prev[0, 5:, StateIndex.ACCELERATION_X] = 1.8  # 0.8 > 0.7
+    assert extended_comfort(cur, prev).tolist() == [0.0]
