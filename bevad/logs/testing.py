@@ -26,7 +26,7 @@ from bevad.world.types import (
     TrafficLightState,
 )
 
-__all__ = ["synthetic_episode", "synthetic_objects", "synthetic_scene"]
+__all__ = ["SyntheticSource", "synthetic_episode", "synthetic_objects", "synthetic_scene"]
 
 FRAME_DT_NS = 100_000_000  # 10 Hz logging
 
@@ -134,10 +134,11 @@ def synthetic_episode(
     renderer = Renderer(cameras, synthetic_scene()) if render else None
     frames = []
     t0 = 1_000_000_000 * (1 + seed)
+    rng = np.random.default_rng(seed)
+    start, speed = -5.0 - rng.uniform(0, 10) * (seed > 0), 5.0 + rng.uniform(0, 3) * (seed > 0)
     for i in range(num_frames):
         t = i * 0.1
-        speed = 5.0
-        pose = np.array([-5.0 + speed * t, -1.75, 0.0])
+        pose = np.array([start + speed * t, -1.75, 0.0])
         plan = np.stack([np.arange(1, 16) * 0.2 * speed, np.zeros(15), np.zeros(15)], axis=1)
         frame = Frame(
             timestamp_ns=t0 + i * FRAME_DT_NS,
@@ -154,3 +155,40 @@ def synthetic_episode(
             frame.images = renderer.render_frame(frame)
         frames.append(frame)
     return info, frames
+
+
+class SyntheticSource:
+    """An :class:`bevad.world.collect.EpisodeSource` of synthetic episodes (no world needed).
+
+    Episodes alternate between two scenario names; the expert "fails" every fifth episode, so the
+    summary table has something to count.
+
+    Args:
+        num_frames: frames per episode.
+    """
+
+    scenarios = ("SyntheticStraight", "SyntheticJunction")
+
+    def __init__(self, num_frames: int = 5) -> None:
+        self.num_frames = num_frames
+
+    def plan(self, episodes, split, seed, scenarios):
+        from bevad.world.collect import CollectError, EpisodeTask, episode_seed
+
+        if split is not None:
+            sizes = {"tiny": 2, "small": 4}
+            if split not in sizes:
+                raise CollectError(f"unknown split {split!r}; synthetic splits: {sorted(sizes)}")
+            episodes = sizes[split]
+        names = [self.scenarios[i % 2] for i in range(episodes)]
+        tasks = [EpisodeTask(i, episode_seed(seed, i), n) for i, n in enumerate(names)]
+        return [t for t in tasks if scenarios is None or t.scenario in scenarios]
+
+    def run(self, task, cameras):
+        from bevad.world.collect import Episode
+
+        h, w = cameras[0].height, cameras[0].width
+        info, frames = synthetic_episode(self.num_frames, w, h, seed=task.seed, render=False)
+        info.scenario = task.scenario
+        info.outcome = {"success": task.index % 5 != 4, "route_completion": 1.0}
+        return Episode(info, {"synthetic": True}, synthetic_scene(), frames)

@@ -456,6 +456,7 @@ class Renderer:
         self._prepare_scene(scene)
         self.lighting = _default_lighting()
         self._rng = np.random.default_rng(self.config.seed)
+        self._default_lit = True
         if self.config.randomize:
             self.randomize()
         else:
@@ -575,6 +576,14 @@ class Renderer:
             sky_zenith=rng.uniform([60, 110, 170], [120, 170, 230]),
         )
         self._apply_lighting()
+        self._default_lit = False
+
+    def reset_lighting(self) -> None:
+        """Back to the fixed default lighting."""
+        if not self._default_lit:
+            self.lighting = _default_lighting()
+            self._apply_lighting()
+            self._default_lit = True
 
     def _apply_lighting(self) -> None:
         lt = self.lighting

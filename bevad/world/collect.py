@@ -1,0 +1,453 @@
+"""``bevad collect``: run scenario episodes with the privileged expert and log each as one MCAP file.
+
+    bevad collect --out logs/ --episodes 8 --seed 0
+    bevad collect --out logs/ --split train_1k --workers 2
+    bevad collect --out logs/ --episodes 4 --scenario RedLight --scenario StopSign --height 256 --width 512
+
+Each episode ``i`` gets its own seed (from ``--seed`` and ``i``) and the fixed name
+``episode_<i>.mcap``, so a run can be stopped and started again: complete logs are skipped (never
+overwritten), partial ``*.mcap.partial`` files are removed, and the files that result are byte for
+byte those of an uninterrupted run. Episodes run in a process pool (``--workers``), or on Ray
+(``--backend ray``, ``pip install 'bevad[ray]'``). At the end a table gives episodes, frames and
+expert success per scenario.
+
+Where the episodes come from is an :class:`EpisodeSource`: :class:`WorldSource` runs the built-in
+world (scenario sampler, traffic, expert); tests and benchmarks use a synthetic source.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing as mp
+import os
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from bevad.world.render import RenderConfig, Renderer
+from bevad.world.rig import RigConfig, build_rig
+from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
+
+__all__ = [
+    "CollectConfig",
+    "CollectError",
+    "CollectResult",
+    "Episode",
+    "EpisodeSource",
+    "EpisodeTask",
+    "WorldSource",
+    "add_parser",
+    "collect",
+    "episode_path",
+    "episode_seed",
+    "format_summary",
+    "run",
+]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("process", "ray")
+
+
+class CollectError(ValueError):
+    """Bad collection settings or an output directory in a state we will not touch."""
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode to collect: its index in the run, its seed, and what the source planned."""
+
+    index: int
+    seed: int
+    scenario: str = ""
+    spec: Any = None  # the source's own description (route + scenario parameters), picklable
+
+
+@dataclass
+class Episode:
+    """What a source hands the logger: facts, the map and the frames (images not yet drawn).
+
+    ``info.outcome`` may be filled by the source while ``frames`` is consumed.
+    """
+
+    info: EpisodeInfo
+    map_dict: dict | None
+    scene: StaticScene
+    frames: Iterable[Frame]
+
+
+class EpisodeSource(Protocol):
+    """Plans and simulates episodes (must be picklable for worker processes)."""
+
+    def plan(
+        self, episodes: int | None, split: str | None, seed: int, scenarios: Sequence[str] | None
+    ) -> list[EpisodeTask]:
+        """The run's episodes, in order, with per-episode seeds."""
+        ...
+
+    def run(self, task: EpisodeTask, cameras: list[CameraSpec]) -> Episode:
+        """Simulate one planned episode recorded by ``cameras``."""
+        ...
+
+
+@dataclass
+class CollectConfig:
+    """Settings of one collection run.
+
+    Args:
+        out: output directory (created).
+        episodes: number of episodes; or give ``split``.
+        split: a named split of the scenario sampler instead of a count.
+        seed: run seed; episode ``i`` uses :func:`episode_seed` ``(seed, i)``.
+        scenarios: only these scenario types (None: all).
+        width: image width of every camera.
+        height: image height.
+        workers: worker processes (1 runs in this process).
+        backend: ``process`` (concurrent.futures) or ``ray``.
+        jpeg_quality: JPEG quality of the logged images.
+        compression: MCAP chunk compression (``lz4``, ``zstd``, ``none``).
+        randomize_lighting: draw lighting and colours per episode (seeded by the episode).
+        progress: show a tqdm bar.
+    """
+
+    out: Path = Path("logs")
+    episodes: int | None = None
+    split: str | None = None
+    seed: int = 0
+    scenarios: tuple[str, ...] | None = None
+    width: int = 256
+    height: int = 128
+    workers: int = 1
+    backend: str = "process"
+    jpeg_quality: int = 90
+    compression: str = "lz4"
+    randomize_lighting: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if (self.episodes is None) == (self.split is None):
+            raise CollectError("give exactly one of --episodes N or --split NAME")
+        if self.episodes is not None and (not isinstance(self.episodes, int) or self.episodes < 1):
+            raise CollectError(f"--episodes must be a positive int, got {self.episodes!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise CollectError(f"--workers must be >= 1, got {self.workers!r}")
+        if self.backend not in BACKENDS:
+            raise CollectError(f"--backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
+        if self.seed < 0:
+            raise CollectError(f"--seed must be >= 0, got {self.seed}")
+        RigConfig(width=self.width, height=self.height)  # validates the resolution
+
+
+@dataclass
+class EpisodeResult:
+    """What one finished (or skipped) episode reports back."""
+
+    index: int
+    path: Path
+    scenario: str
+    frames: int
+    success: bool | None
+    skipped: bool = False
+
+
+@dataclass
+class CollectResult:
+    """All episodes of a run, in index order."""
+
+    episodes: list[EpisodeResult] = field(default_factory=list)
+
+    def table(self) -> list[dict[str, Any]]:
+        """Rows per scenario: episodes, frames, expert successes and success rate; then a total."""
+        rows: dict[str, dict[str, Any]] = {}
+        for e in self.episodes:
+            r = rows.setdefault(
+                e.scenario, {"scenario": e.scenario, "episodes": 0, "frames": 0, "success": 0}
+            )
+            r["episodes"] += 1
+            r["frames"] += e.frames
+            r["success"] += int(bool(e.success))
+        out = [rows[k] for k in sorted(rows)]
+        total = {
+            "scenario": "total",
+            "episodes": sum(r["episodes"] for r in out),
+            "frames": sum(r["frames"] for r in out),
+            "success": sum(r["success"] for r in out),
+        }
+        for r in [*out, total]:
+            r["success_rate"] = r["success"] / r["episodes"] if r["episodes"] else 0.0
+        return [*out, total]
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of a run seeded ``seed`` (independent streams per episode).
+
+    Examples:
+        >>> episode_seed(0, 1) == episode_seed(0, 1) != episode_seed(0, 2)
+        True
+    """
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, np.uint32)[0])
+
+
+def episode_path(out: Path, index: int) -> Path:
+    """``out/episode_<index:06d>.mcap``."""
+    return Path(out) / f"episode_{index:06d}.mcap"
+
+
+def format_summary(result: CollectResult) -> str:
+    """The per-scenario table as aligned text."""
+    rows = result.table()
+    width = max([len("scenario"), *(len(r["scenario"]) for r in rows)])
+    lines = [f"{'scenario':<{width}}  episodes   frames  expert success"]
+    for r in rows:
+        if r["scenario"] == "total":
+            lines.append("-" * len(lines[0]))
+        lines.append(
+            f"{r['scenario']:<{width}}  {r['episodes']:>8} {r['frames']:>8}  "
+            f"{r['success']:>4}/{r['episodes']:<4} ({100 * r['success_rate']:5.1f} %)"
+        )
+    return "\n".join(lines)
+
+
+# --- one episode (runs in a worker) ------------------------------------------------------------
+_RENDERERS: dict[tuple, Renderer] = {}
+
+
+def _renderer(scene_key: str, scene: StaticScene, cameras: list[CameraSpec]) -> Renderer:
+    """Cache renderers per map and rig in each worker (scene preparation is the costly part)."""
+    key = (scene_key, cameras[0].width, cameras[0].height, len(cameras))
+    if key not in _RENDERERS:
+        if len(_RENDERERS) > 8:
+            _RENDERERS.clear()
+        _RENDERERS[key] = Renderer(cameras, scene, RenderConfig())
+    return _RENDERERS[key]
+
+
+def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) -> EpisodeResult:
+    """Simulate, render and log one episode into ``episode_path(cfg.out, task.index)``."""
+    from bevad.logs.writer import LogWriter
+
+    cameras = build_rig(RigConfig(width=cfg.width, height=cfg.height))
+    episode = source.run(task, cameras)
+    renderer = _renderer(episode.info.map_id, episode.scene, cameras)
+    if cfg.randomize_lighting:
+        renderer.randomize(task.seed)  # seeded by the episode: resumed runs draw the same
+    else:
+        renderer.reset_lighting()
+    path = episode_path(cfg.out, task.index)
+    with LogWriter(
+        path,
+        episode.info,
+        episode.map_dict,
+        jpeg_quality=cfg.jpeg_quality,
+        compression=cfg.compression,
+    ) as writer:
+        for frame in episode.frames:
+            frame.images = renderer.render_frame(frame)
+            writer.write_frame(frame)
+            frame.images = None  # keep memory flat on long episodes
+        writer.close(episode.info.outcome)
+    success = episode.info.outcome.get("success")
+    return EpisodeResult(task.index, path, episode.info.scenario, writer.num_frames, success)
+
+
+def _existing(path: Path) -> EpisodeResult:
+    """Summarise a complete log already on disk (resume)."""
+    from bevad.logs.reader import LogError, LogReader
+
+    index = int(path.stem.split("_")[-1])
+    try:
+        reader = LogReader(path, decode_images=False)
+    except LogError as err:
+        raise CollectError(
+            f"{path} exists but is not a complete log ({err}); it is never overwritten: "
+            f"delete it to collect episode {index} again"
+        ) from err
+    return EpisodeResult(
+        index,
+        path,
+        reader.info.scenario,
+        int(reader.num_frames or 0),
+        reader.info.outcome.get("success"),
+        skipped=True,
+    )
+
+
+def _worker_init() -> None:
+    # one BLAS/OpenMP thread per worker: the pool already uses the cores
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+
+
+def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectResult:
+    """Collect the run's episodes into ``cfg.out`` (resumable; see the module docstring).
+
+    Args:
+        cfg: the run settings.
+        source: where episodes come from; defaults to the built-in world (:class:`WorldSource`).
+
+    Returns:
+        Every episode of the run (collected now or found complete), in index order.
+    """
+    source = source if source is not None else WorldSource()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    for partial in sorted(cfg.out.glob("*.mcap.partial")):
+        log.info("removing partial log %s (interrupted run)", partial)
+        partial.unlink()
+    tasks = source.plan(cfg.episodes, cfg.split, cfg.seed, cfg.scenarios)
+    if not tasks:
+        raise CollectError(
+            f"no episodes to collect for split={cfg.split!r} scenarios={cfg.scenarios!r}"
+        )
+    results: dict[int, EpisodeResult] = {}
+    todo = []
+    for task in tasks:
+        path = episode_path(cfg.out, task.index)
+        if path.exists():
+            results[task.index] = _existing(path)
+        else:
+            todo.append(task)
+    if results:
+        log.info("resuming: %d of %d episodes already complete", len(results), len(tasks))
+    bar = tqdm(
+        total=len(tasks), initial=len(results), desc="collect", unit="ep", disable=not cfg.progress
+    )
+    try:
+        for res in _execute(todo, source, cfg):
+            results[res.index] = res
+            bar.update(1)
+            bar.set_postfix(frames=sum(r.frames for r in results.values()))
+    finally:
+        bar.close()
+    return CollectResult([results[i] for i in sorted(results)])
+
+
+def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
+    if not tasks:
+        return
+    if cfg.backend == "ray":
+        yield from _execute_ray(tasks, source, cfg)
+        return
+    if cfg.workers == 1:
+        for task in tasks:
+            yield run_episode(task, source, cfg)
+        return
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init) as pool:
+        futures = [pool.submit(run_episode, task, source, cfg) for task in tasks]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
+    try:
+        import ray
+    except ImportError as err:
+        raise CollectError(
+            "--backend ray needs Ray, which is not installed: pip install 'bevad[ray]' "
+            "(or use the default --backend process)"
+        ) from err
+    if not ray.is_initialized():
+        ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(run_episode)
+    pending = [remote.remote(task, source, cfg) for task in tasks]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+# --- the built-in world ------------------------------------------------------------------------
+class WorldSource:
+    """Episodes from the built-in world: the scenario sampler plans, the simulator runs the expert.
+
+    It calls the world core's documented entry points: ``bevad.world.scenarios.plan_episodes``
+    (count or split, seed, scenario filter -> scenario instances) and
+    ``bevad.world.sim.simulate_episode`` (instance, cameras, seed -> info, map, frames).
+    """
+
+    def plan(self, episodes, split, seed, scenarios):
+        try:
+            from bevad.world import scenarios as world_scenarios
+        except ImportError as err:
+            raise CollectError(
+                "the built-in world's scenario sampler (bevad.world.scenarios) is not available"
+            ) from err
+        instances = world_scenarios.plan_episodes(
+            episodes=episodes, split=split, seed=seed, scenarios=scenarios
+        )
+        return [
+            EpisodeTask(i, episode_seed(seed, i), getattr(inst, "scenario", ""), inst)
+            for i, inst in enumerate(instances)
+        ]
+
+    def run(self, task, cameras):
+        from bevad.world import sim
+
+        result = sim.simulate_episode(task.spec, cameras=cameras, seed=task.seed)
+        return Episode(result.info, result.map_dict, result.scene, result.frames)
+
+
+# --- CLI ---------------------------------------------------------------------------------------
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "collect",
+        help="run scenarios with the expert and write one MCAP log per episode",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--episodes", type=int, help="number of episodes")
+    what.add_argument("--split", help="a named split of the scenario sampler")
+    p.add_argument("--seed", type=int, default=0, help="run seed (episode seeds derive from it)")
+    p.add_argument(
+        "--scenario", action="append", dest="scenarios", help="only this scenario type (repeatable)"
+    )
+    p.add_argument("--width", type=int, default=256, help="camera image width (default 256)")
+    p.add_argument("--height", type=int, default=128, help="camera image height (default 128)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--backend", choices=BACKENDS, default="process", help="process pool or Ray")
+    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4")
+    p.add_argument("--randomize-lighting", action="store_true", help="per-episode lighting/colours")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = CollectConfig(
+        out=args.out,
+        episodes=args.episodes,
+        split=args.split,
+        seed=args.seed,
+        scenarios=tuple(args.scenarios) if args.scenarios else None,
+        width=args.width,
+        height=args.height,
+        workers=args.workers,
+        backend=args.backend,
+        jpeg_quality=args.jpeg_quality,
+        compression=args.compression,
+        randomize_lighting=args.randomize_lighting,
+        progress=not args.no_progress,
+    )
+    result = collect(cfg)
+    print(format_summary(result))
+    skipped = sum(e.skipped for e in result.episodes)
+    print(f"{len(result.episodes)} logs in {cfg.out} ({skipped} already complete)")
+    return 0

@@ -1,0 +1,139 @@
+import argparse
+import importlib.util
+
+import pytest
+
+from bevad.logs.reader import LogReader
+from bevad.logs.testing import SyntheticSource
+from bevad.world import collect as C
+from bevad.world.collect import CollectConfig, CollectError, collect, episode_path, format_summary
+
+
+def _cfg(out, **kw):
+    base = dict(out=out, episodes=5, seed=7, width=64, height=32, progress=False)
+    base.update(kw)
+    return CollectConfig(**base)
+
+
+def _files(d):
+    return {p.name: p.read_bytes() for p in sorted(d.glob("*.mcap"))}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    result = collect(_cfg(out), SyntheticSource(num_frames=3))
+    return out, result
+
+
+def test_collect_writes_one_readable_log_per_episode(reference):
+    out, result = reference
+    assert [e.index for e in result.episodes] == [0, 1, 2, 3, 4]
+    assert sorted(_files(out)) == [f"episode_{i:06d}.mcap" for i in range(5)]
+    reader = LogReader(episode_path(out, 1))
+    assert reader.info.scenario == "SyntheticJunction" and reader.num_frames == 3
+    assert reader.info.seed == C.episode_seed(7, 1)
+    assert reader.cameras[0].width == 64 and len(reader.cameras) == 6
+    rows = {r["scenario"]: r for r in result.table()}
+    assert rows["SyntheticStraight"]["episodes"] == 3 and rows["SyntheticJunction"]["episodes"] == 2
+    assert rows["total"] == {
+        "scenario": "total",
+        "episodes": 5,
+        "frames": 15,
+        "success": 4,
+        "success_rate": 0.8,
+    }
+    text = format_summary(result)
+    assert "SyntheticStraight" in text and "4/5" in text
+
+
+def test_resumed_collection_equals_uninterrupted(reference, tmp_path):
+    ref_dir, _ = reference
+    ref = _files(ref_dir)
+    # an "interrupted" run: two complete logs, one partial file from a killed worker
+    collect(_cfg(tmp_path, episodes=2), SyntheticSource(num_frames=3))
+    kept = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.mcap")}
+    (tmp_path / "episode_000002.mcap.partial").write_bytes(b"\x89MCAP0\r\n half a log")
+    result = collect(_cfg(tmp_path), SyntheticSource(num_frames=3))
+    assert [e.skipped for e in result.episodes] == [True, True, False, False, False]
+    assert not list(tmp_path.glob("*.partial"))
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept  # complete logs are not rewritten
+    assert _files(tmp_path) == ref  # byte for byte
+    assert result.table() == collect(_cfg(tmp_path), SyntheticSource(num_frames=3)).table()
+
+
+def test_process_pool_gives_the_same_files(reference, tmp_path):
+    ref_dir, _ = reference
+    result = collect(_cfg(tmp_path, workers=2), SyntheticSource(num_frames=3))
+    assert len(result.episodes) == 5
+    assert _files(tmp_path) == _files(ref_dir)
+
+
+def test_a_broken_complete_name_is_never_overwritten(tmp_path):
+    episode_path(tmp_path, 0).write_bytes(b"not a log")
+    with pytest.raises(
+        CollectError, match=r"episode_000000\.mcap exists but is not a complete log.*delete it"
+    ):
+        collect(_cfg(tmp_path), SyntheticSource(num_frames=2))
+    assert episode_path(tmp_path, 0).read_bytes() == b"not a log"
+
+
+def test_split_and_scenario_filter(tmp_path):
+    result = collect(_cfg(tmp_path, episodes=None, split="small"), SyntheticSource(num_frames=2))
+    assert len(result.episodes) == 4
+    only = collect(
+        _cfg(tmp_path / "f", scenarios=("SyntheticJunction",)), SyntheticSource(num_frames=2)
+    )
+    assert {e.scenario for e in only.episodes} == {"SyntheticJunction"}
+    assert [e.index for e in only.episodes] == [1, 3]
+    with pytest.raises(CollectError, match="unknown split 'huge'"):
+        collect(_cfg(tmp_path, episodes=None, split="huge"), SyntheticSource())
+    with pytest.raises(CollectError, match="no episodes"):
+        collect(_cfg(tmp_path / "g", scenarios=("Nope",)), SyntheticSource())
+
+
+def test_bad_settings_are_named(tmp_path):
+    with pytest.raises(CollectError, match="exactly one of --episodes N or --split NAME"):
+        CollectConfig(out=tmp_path, episodes=2, split="small")
+    with pytest.raises(CollectError, match="--workers"):
+        CollectConfig(out=tmp_path, episodes=2, workers=0)
+    with pytest.raises(CollectError, match="--backend 'dask'"):
+        CollectConfig(out=tmp_path, episodes=2, backend="dask")
+    with pytest.raises(CollectError, match="--episodes"):
+        CollectConfig(out=tmp_path, episodes=0)
+    with pytest.raises(ValueError, match="width"):
+        CollectConfig(out=tmp_path, episodes=1, width=2)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_ray_backend_without_ray_says_how_to_install(tmp_path):
+    with pytest.raises(CollectError, match=r"pip install 'bevad\[ray\]'"):
+        collect(_cfg(tmp_path, backend="ray"), SyntheticSource(num_frames=2))
+
+
+def test_cli_parser_and_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(C, "WorldSource", lambda: SyntheticSource(num_frames=2))
+    parser = argparse.ArgumentParser()
+    C.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(
+        [
+            "collect",
+            "--out",
+            str(tmp_path),
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+            "--width",
+            "64",
+            "--height",
+            "32",
+            "--no-progress",
+        ]
+    )
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "total" in out and "2 logs in" in out
+    assert LogReader(episode_path(tmp_path, 1)).info.seed == C.episode_seed(3, 1)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["collect", "--out", str(tmp_path)])  # neither --episodes nor --split
