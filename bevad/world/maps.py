@@ -207,10 +207,14 @@ class _Builder:
         top = max(self.nodes[grid[i, ny - 1]][1] for i in range(nx))
         y_h = top + 62.0
         t1, t2 = grid[1, ny - 1], grid[2, ny - 1]
-        hw = self._node([self.nodes[grid[0, ny - 1]][0], y_h], junction=True)
-        he = self._node([self.nodes[grid[nx - 1, ny - 1]][0], y_h], junction=True)
-        s1 = self._node([self.nodes[t1][0] - 75.0, y_h], junction=False)
-        s2 = self._node([self.nodes[t2][0] + 75.0, y_h], junction=False)
+        nw, ne = self.nodes[grid[0, ny - 1]], self.nodes[grid[nx - 1, ny - 1]]
+        # the highway overhangs the town by 150 m each side, joined by two right-angle bends
+        hw = self._node([nw[0] - 150.0, y_h], junction=True)
+        he = self._node([ne[0] + 150.0, y_h], junction=True)
+        w2 = self._node([nw[0] - 150.0, nw[1]], junction=True)
+        e2 = self._node([ne[0] + 150.0, ne[1]], junction=True)
+        s1 = self._node([self.nodes[t1][0] - 60.0, y_h], junction=False)
+        s2 = self._node([self.nodes[t2][0] + 60.0, y_h], junction=False)
         n = int(rng.choice(self.cfg.highway_lanes))
         speed = float(rng.choice(self.cfg.highway_speed))
         segs = []
@@ -227,17 +231,8 @@ class _Builder:
                     speed,
                 )
             )
-        for corner, end in ((grid[0, ny - 1], hw), (grid[nx - 1, ny - 1], he)):
-            self._add_road(
-                corner,
-                end,
-                np.stack([self.nodes[corner], self.nodes[end]]),
-                2,
-                2,
-                None,
-                None,
-                16.67,
-            )
+        for a, b in ((grid[0, ny - 1], w2), (w2, hw), (grid[nx - 1, ny - 1], e2), (e2, he)):
+            self._add_road(a, b, np.stack([self.nodes[a], self.nodes[b]]), 2, 2, None, None, 16.67)
         # ramps: one lane, one way; their lane joins the rightmost eastbound lane at a split node
         y_lane = y_h - (n - 0.5) * LANE_WIDTH
         self._ramps = (segs, t1, t2, s1, s2, y_lane)

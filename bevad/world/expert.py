@@ -1,0 +1,397 @@
+"""The privileged rule-based expert, in the spirit of PDM-Lite.
+
+It sees the whole world (every actor, signal state and the route) and drives the ego:
+
+* **lateral**: pure pursuit on the route centerline plus a lateral offset profile it adds to
+  bypass blocked lanes (same-direction neighbour, or the oncoming lane when oncoming traffic
+  leaves a gap), to nudge past cyclists or an opening door, and to make room for an emergency
+  vehicle coming from behind;
+* **longitudinal**: IDM towards the nearest obstacle in a corridor of ego width along that path
+  (vehicles, pedestrians and their 1-2 s predictions, static objects), towards stop lines it may
+  not cross (red light, stop sign, right of way from :mod:`bevad.world.rules`, merges), with a
+  target speed from the speed limit and the path curvature;
+* **route lane changes** only start when the target lane has a gap; otherwise they are postponed.
+
+It returns the controls, its plan (ego-frame poses 0.2 s apart) and the navigation commands.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from bevad.geometry import world_to_local_poses
+from bevad.world.actors import idm
+from bevad.world.dynamics import controls_from_targets
+from bevad.world.path import CHANGE_LENGTH, RoutePath
+
+if TYPE_CHECKING:  # pragma: no cover
+    from bevad.world.sim import World
+
+__all__ = ["Expert", "ExpertConfig"]
+
+
+@dataclass
+class ExpertConfig:
+    """Expert tuning (SI units)."""
+
+    a_max: float = 2.0
+    b_comf: float = 3.0
+    headway: float = 1.0
+    min_gap: float = 3.0
+    static_gap: float = 7.0  # stop further back from a blocker, to leave room to swerve round it
+    lat_accel: float = 2.2  # curve speed: v = sqrt(lat_accel / curvature)
+    corridor_margin: float = 0.35
+    plan_steps: int = 20
+    plan_dt: float = 0.2
+    speed_factor: float = 1.0
+
+
+@dataclass
+class _Offset:
+    a: float  # ramp-in start (route s)
+    b: float  # fully shifted
+    c: float  # hold until
+    e: float  # back to zero
+    d: float  # metres, left positive
+    tag: str = ""
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        def smooth(u):
+            u = np.clip(u, 0.0, 1.0)
+            return 3 * u**2 - 2 * u**3
+
+        up = smooth((s - self.a) / max(self.b - self.a, 1e-3))
+        down = 1.0 - smooth((s - self.c) / max(self.e - self.c, 1e-3))
+        return self.d * np.minimum(up, down)
+
+
+@dataclass
+class Expert:
+    """Drives the ego of a :class:`~bevad.world.sim.World` with privileged information."""
+
+    world: World
+    config: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self):
+        w = self.world
+        self.path = RoutePath(w.map, w.route_lanes, w.route_start_s, w.route_end_s)
+        self.s = 0.0
+        self.offsets: list[_Offset] = []
+        self.stop_timer = 0.0
+        self.yielding: _Offset | None = None
+        self.wait_since: float | None = None
+
+    # --- helpers -------------------------------------------------------------------------------
+    def offset(self, s: np.ndarray | float) -> np.ndarray:
+        s = np.asarray(s, float)
+        out = np.zeros_like(s)
+        for o in self.offsets:
+            out = out + o.at(s)
+        return out
+
+    def ref_pose(self, s: np.ndarray | float) -> np.ndarray:
+        p = self.path.sample(s)
+        d = self.offset(s)
+        p = np.array(p, copy=True)
+        p[..., 0] -= np.sin(p[..., 2]) * d
+        p[..., 1] += np.cos(p[..., 2]) * d
+        return p
+
+    def _objects(self, s: float):
+        """Objects near the ego projected onto the path: dicts with s range, lateral range."""
+        w = self.world
+        ego_xy = w.ego.pose[:2]
+        rows = []
+        for o in w.objects:
+            if np.hypot(*(o.center[:2] - ego_xy)) > 90.0:
+                continue
+            hl, hw = o.size[0] / 2, o.size[1] / 2
+            c, si = math.cos(o.yaw), math.sin(o.yaw)
+            corners = o.center[:2] + np.array(
+                [[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]]
+            ) @ np.array([[c, si], [-si, c]])
+            pts = [corners]
+            if not o.is_static and o.category in ("person", "bike"):
+                pts += [corners + o.velocity * dt for dt in (0.5, 1.0, 1.5, 2.0)]
+            rows.append((o, np.vstack(pts)))
+        if not rows:
+            return []
+        allpts = np.vstack([p for _, p in rows])
+        ps, pd = self.path.project_many(allpts, s - 20.0, s + 80.0)
+        out, k = [], 0
+        for o, p in rows:
+            n = len(p)
+            ss, dd = ps[k : k + n], pd[k : k + n] - self.offset(ps[k : k + n])
+            k += n
+            out.append(
+                {
+                    "obj": o,
+                    "s0": float(ss.min()),
+                    "s1": float(ss.max()),
+                    "d0": float(dd.min()),
+                    "d1": float(dd.max()),
+                    "dc": float(dd[:4].mean()),
+                }
+            )
+        return out
+
+    def _blocking(self, rows, s: float, half: float):
+        ego = self.world.params
+        lo, hi = s - ego.rear_overhang, s + ego.front_overhang
+        hits = []
+        for r in rows:
+            if r["s1"] < lo or r["s0"] > s + 80.0 or r["s0"] >= self.path.length + 5.0:
+                continue
+            if r["d1"] < -half or r["d0"] > half:
+                continue
+            if r["s0"] < hi and r["s1"] > lo:
+                # beside or overlapping us: only a blocker if it is ahead of our centre
+                if r["s0"] < s:
+                    continue
+            hits.append(r)
+        return hits
+
+    def _lane_clear(
+        self, rows, s_lo: float, s_hi: float, d_lo: float, d_hi: float, oncoming_time: float = 0.0
+    ) -> bool:
+        for r in rows:
+            o = r["obj"]
+            if o.is_static or o.category == "person":
+                continue
+            if r["d1"] < d_lo or r["d0"] > d_hi:
+                continue
+            speed = float(np.hypot(*o.velocity))
+            reach = speed * oncoming_time
+            if r["s1"] > s_lo - (reach if r["s0"] < s_lo else 0.0) and r["s0"] < s_hi + reach:
+                return False
+        return True
+
+    # --- decisions -----------------------------------------------------------------------------
+    def _maybe_bypass(self, rows, hits, s: float, v: float) -> None:
+        w = self.world
+        static = [
+            h
+            for h in hits
+            if h["obj"].is_static
+            or (
+                h["obj"].category == "bike"
+                and float(np.hypot(*h["obj"].velocity)) < 0.6 * max(v, 3.0)
+            )
+        ]
+        if not static or any(o.tag == "bypass" and o.e > s for o in self.offsets):
+            return
+        first = min(static, key=lambda h: h["s0"])
+        if first["s0"] - (s + w.params.front_overhang) > 40.0:
+            return
+        cluster = [
+            h
+            for h in rows
+            if h["obj"].is_static
+            and first["s0"] - 1.0 <= h["s0"] <= first["s0"] + 40.0
+            and h["d1"] > -w.params.width
+        ]
+        s_end = max(h["s1"] for h in cluster + [first])
+        need = max(h["d1"] for h in cluster + [first]) + w.params.width / 2 + 0.6
+        lane = w.map.lanes[self.path.lane_at(first["s0"])]
+        side = w.map.lanes.get(lane.left_id) if lane.left_id is not None else None
+        if side is not None and side.kind == "driving":
+            shift, onc = max(need, lane.width), 0.0
+        elif lane.opposite_id is not None:
+            shift, onc = need, (s_end - s + 30.0) / max(v, 5.0)
+        else:
+            shift, onc = need, 0.0
+        if shift > lane.width * 1.25:
+            return
+        if shift > 0.8:
+            if not self._lane_clear(
+                rows,
+                s - 25.0,
+                s_end + 25.0,
+                w.params.width / 2 + 0.2,
+                shift + lane.width / 2 + 0.5,
+                onc,
+            ):
+                return
+        ramp = float(np.clip(v * 2.0, 8.0, 16.0))
+        b = first["s0"] - w.params.front_overhang - 1.0
+        a = min(b - 4.0, max(s, b - ramp))
+        c = s_end + w.params.rear_overhang + 2.0
+        self.offsets.append(_Offset(a, b, c, c + ramp, shift, "bypass"))
+
+    def _maybe_yield(self, rows, s: float) -> None:
+        w = self.world
+        behind = [
+            r
+            for r in rows
+            if r["obj"].kind == "emergency" and s - 60.0 < r["s1"] < s and abs(r["dc"]) < 2.0
+        ]
+        if self.yielding is not None:
+            em = [r for r in rows if r["obj"].kind == "emergency"]
+            passed = not em or all(r["s0"] > s + w.params.front_overhang + 8.0 for r in em)
+            if passed and self.yielding.c > s + 15.0:
+                self.yielding.c, self.yielding.e = s + 2.0, s + 16.0
+            return
+        if not behind:
+            return
+        lane = w.map.lanes[self.path.lane_at(s)]
+        for nid, sign in ((lane.right_id, -1.0), (lane.left_id, 1.0)):
+            side = w.map.lanes.get(nid) if nid is not None else None
+            if side is None or side.kind != "driving":
+                continue
+            lo, hi = sorted((sign * 0.5 * lane.width, sign * 1.5 * lane.width))
+            if self._lane_clear(
+                [r for r in rows if r["obj"].kind != "emergency"], s - 15.0, s + 25.0, lo, hi
+            ):
+                self.yielding = _Offset(
+                    s + 1.0, s + 16.0, s + 400.0, s + 415.0, sign * lane.width, "yield"
+                )
+                self.offsets.append(self.yielding)
+                return
+
+    def _route_change_gap(self, rows, s: float, v: float) -> None:
+        """Postpone a route lane change whose target lane is occupied."""
+        for k, seg in enumerate(self.path.segments):
+            if not seg.change or not (0.0 <= seg.s1 - s <= 6.0):
+                continue
+            lane = self.world.map.lanes[seg.lane_id]
+            lo, hi = sorted((seg.change * 0.5 * lane.width, seg.change * 1.8 * lane.width))
+            if self._lane_clear(rows, s - 18.0 - 1.5 * v, s + 20.0, lo, hi):
+                return
+            lane_s = seg.lane_s0 + (s - seg.s0)
+            if lane_s + 8.0 < lane.length - CHANGE_LENGTH - 1.0:
+                change_at = dict(self.path.change_at)
+                change_at[k] = lane_s + 8.0
+                w = self.world
+                self.path = RoutePath(
+                    w.map, self.path.lane_ids, self.path.start_s, w.route_end_s, change_at
+                )
+                self.s, _ = self.path.project(w.ego.pose[:2], self.s)
+            return
+
+    def _stop_constraints(self, s: float, v: float) -> float:
+        """Distance from the front bumper to the nearest line the ego may not cross."""
+        w = self.world
+        front = s + w.params.front_overhang
+        best = math.inf
+        for seg in self.path.segments:
+            if seg.s1 < front - 0.5:
+                continue
+            if seg.s0 > front + 70.0:
+                break
+            lane = w.map.lanes[seg.lane_id]
+            if lane.is_connector:
+                to_line = seg.s0 - front
+                if to_line < -0.5:
+                    break
+                rules = w.rules
+                if not rules.must_stop_for_light(lane.id, w.t, to_line, v) and to_line < 60.0:
+                    rules.note_approach("ego", lane.id, max(to_line, 0.0) / max(v, 1.0))
+                commit = v * v / (2 * 2.5) + v * 0.6 + 4.0
+                if to_line < commit:
+                    stopped = False
+                    if rules.control(lane.id) == "stop":
+                        if v < 0.3 and to_line < 5.0:
+                            self.stop_timer += w.dt
+                            if self.stop_timer > 0.5:
+                                rules.note_waiting("ego", lane.id, w.t)
+                        else:
+                            self.stop_timer = 0.0
+                        stopped = self.stop_timer > 1.0
+                    if not rules.request("ego", lane.id, w.t, to_line, v, stopped):
+                        best = min(best, max(to_line - 0.5, 0.05))
+                elif (
+                    rules.must_stop_for_light(lane.id, w.t, to_line, v)
+                    or rules.control(lane.id) == "stop"
+                ):
+                    best = min(best, max(to_line - 0.5, 0.05))
+                break
+            if lane.yield_to:
+                end = seg.s1 - front
+                if 0.0 < end < 40.0 and w.traffic.last_occ is not None:
+                    if w.traffic._merge_blocked(lane, w.traffic.last_occ, end, v):
+                        best = min(best, max(end - 1.0, 0.05))
+        return best
+
+    def _target_speed(self, s: float) -> float:
+        w = self.world
+        ahead = np.arange(0.0, 45.0, 3.0)
+        poses = self.ref_pose(s + ahead)
+        dh = np.abs(np.diff(np.unwrap(poses[:, 2]))) / 3.0
+        v_curve = np.sqrt(self.config.lat_accel / np.maximum(dh, 1e-4))
+        v_lim = np.array([w.map.lanes[self.path.lane_at(x)].speed_limit for x in s + ahead[:-1]])
+        allowed = np.sqrt(np.minimum(v_curve, v_lim) ** 2 + 2 * 2.0 * ahead[:-1])
+        return float(allowed.min()) * self.config.speed_factor
+
+    # --- act -----------------------------------------------------------------------------------
+    def act(self) -> tuple[dict[str, float], np.ndarray]:
+        """One decision: ``(control, plan [plan_steps, 3] ego-frame poses)``."""
+        w, cfg = self.world, self.config
+        ego = w.ego
+        v = ego.speed
+        self.s, _ = self.path.project(ego.pose[:2], self.s)
+        s = self.s
+        self.offsets = [o for o in self.offsets if o.e > s - 5.0]
+        if self.yielding is not None and self.yielding not in self.offsets:
+            self.yielding = None
+        rows = self._objects(s)
+        half = w.params.width / 2 + cfg.corridor_margin
+        self._route_change_gap(rows, s, v)
+        self._maybe_yield(rows, s)
+        hits = self._blocking(rows, s, half)
+        self._maybe_bypass(rows, hits, s, v)
+        hits = self._blocking(self._objects(s), s, half) if self.offsets else hits
+        front = s + w.params.front_overhang
+        gap, lead_v, min_gap = math.inf, 0.0, cfg.min_gap
+        for h in hits:
+            d = h["s0"] - front
+            if d < gap:
+                o = h["obj"]
+                heading = self.path.sample(h["s0"])[2]
+                gap = max(d, 0.05)
+                lead_v = max(
+                    0.0, float(o.velocity @ np.array([math.cos(heading), math.sin(heading)]))
+                )
+                min_gap = cfg.static_gap if o.is_static else cfg.min_gap
+        line = self._stop_constraints(s, v)
+        if line < gap:
+            gap, lead_v, min_gap = line, 0.0, 0.5
+        end_gap = self.path.length - s + 2.0
+        if end_gap < gap:
+            gap, lead_v, min_gap = end_gap, 0.0, 0.5
+        v_des = self._target_speed(s)
+        accel = idm(v, v_des, gap, lead_v, cfg.a_max, cfg.b_comf, cfg.headway, min_gap)
+        if v < 0.5 and gap < min_gap + 0.5:
+            accel = min(accel, -1.0)  # hold the brake while waiting
+        accel = max(accel, -w.params.max_decel)
+        # pure pursuit on the (offset) reference, from the rear axle
+        look = float(np.clip(3.0 + 0.7 * v, 5.0, 18.0))
+        target = self.ref_pose(s + look)
+        dx, dy = target[0] - ego.pose[0], target[1] - ego.pose[1]
+        c, si = math.cos(ego.pose[2]), math.sin(ego.pose[2])
+        lx, ly = c * dx + si * dy, -si * dx + c * dy
+        alpha = math.atan2(ly, max(lx, 0.1))
+        dist = max(math.hypot(lx, ly), 1.0)
+        steer = math.atan2(2.0 * w.params.wheelbase * math.sin(alpha), dist)
+        control = controls_from_targets(accel, steer, w.params)
+        return control, self._plan(s, v, accel, gap, lead_v, min_gap, v_des)
+
+    def _plan(self, s, v, accel, gap, lead_v, min_gap, v_des) -> np.ndarray:
+        cfg = self.config
+        out = np.zeros(cfg.plan_steps)
+        travelled, t = 0.0, 0.0
+        sub = 4
+        h = cfg.plan_dt / sub
+        for k in range(cfg.plan_steps):
+            for _ in range(sub):
+                g = gap - travelled + lead_v * t if math.isfinite(gap) else math.inf
+                a = idm(v, v_des, max(g, 0.05), lead_v, cfg.a_max, cfg.b_comf, cfg.headway, min_gap)
+                v = max(0.0, v + a * h)
+                travelled += v * h
+                t += h
+            out[k] = travelled
+        poses = self.ref_pose(s + out)
+        return world_to_local_poses(poses, self.world.ego.pose).astype(np.float32)
