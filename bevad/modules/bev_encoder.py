@@ -265,6 +265,7 @@ class SpatialCrossAttention(nn.Module):
             cfg.embed_dim, cfg.num_heads, num_levels=1, num_points=cfg.num_points
         )
         self.dropout = nn.Dropout(cfg.dropout)
+        self.rebatch = True  # False: every camera processes every query (same result, slower)
 
     def forward(
         self,
@@ -290,21 +291,41 @@ class SpatialCrossAttention(nn.Module):
         q, d = anchors.shape[2], anchors.shape[3]
         offsets, weights = self.attn.offsets_and_weights(query + pos, [(h, w)])
         m, p = offsets.shape[2], offsets.shape[4]
-        # offsets depend on the query only; reference points differ per camera
-        offsets = offsets.unsqueeze(1).expand(b, n, q, m, 1, p, 2).reshape(b * n, q, m, 1, p, 2)
-        locations = add_offsets(anchors.reshape(b * n, q, 1, d, 2), offsets)
-        keep = (
-            anchor_valid.view(b, n, q, 1, 1, 1, d)
-            .expand(b, n, q, 1, 1, p // d, d)
-            .reshape(b, n, q, 1, 1, p)
-        )
-        weights = (weights.unsqueeze(1) * keep.to(weights.dtype)).reshape(b * n, q, m, 1, p)
-        value = self.attn.split_heads(features.reshape(b * n, c, h, w))
-        sampled = deformable_sample([value], locations, weights).view(b, n, q, c)
         hit = anchor_valid.any(-1)  # [B, N, Q]
-        count = hit.sum(1).clamp(min=1).unsqueeze(-1).to(sampled.dtype)
-        fused = (sampled * hit.unsqueeze(-1).to(sampled.dtype)).sum(1) / count
-        return query + self.dropout(self.attn.output_proj(fused))
+        if self.rebatch:
+            # BEVFormer's rebatching: each camera only processes the queries it sees (about a
+            # quarter of the grid for a 6-camera rig), padded to the largest count.
+            length = max(int(hit.sum(-1).max()), 1)
+            order = torch.argsort((~hit).to(torch.uint8), dim=-1, stable=True)[..., :length]
+            taken = torch.gather(hit, 2, order)  # [B, N, L]; False = padding
+        else:
+            length = q
+            order = torch.arange(q, device=query.device).expand(b, n, q)
+            taken = hit
+
+        def pick(t: torch.Tensor, shared: bool = False) -> torch.Tensor:
+            """``[B, N, Q, ...]`` (or ``[B, Q, ...]`` if shared by the cameras) -> ``[B, N, L, ...]``."""
+            if shared:
+                t = t.unsqueeze(1).expand(b, n, *t.shape[1:])
+            idx = order.view(b, n, length, *([1] * (t.dim() - 3))).expand(
+                b, n, length, *t.shape[3:]
+            )
+            return torch.gather(t, 2, idx)
+
+        sel_offsets = pick(offsets, shared=True).reshape(b * n, length, m, 1, p, 2)
+        locations = add_offsets(pick(anchors).reshape(b * n, length, 1, d, 2), sel_offsets)
+        keep = pick(anchor_valid) & taken.unsqueeze(-1)  # [B, N, L, D]
+        keep = keep.view(b, n, length, 1, 1, 1, d).expand(b, n, length, 1, 1, p // d, d)
+        sel_weights = pick(weights, shared=True) * keep.reshape(b, n, length, 1, 1, p).to(
+            weights.dtype
+        )
+        value = self.attn.split_heads(features.reshape(b * n, c, h, w))
+        sampled = deformable_sample([value], locations, sel_weights.reshape(b * n, length, m, 1, p))
+        sampled = sampled.view(b, n, length, c) * taken.unsqueeze(-1).to(sampled.dtype)
+        index = order.reshape(b, n * length, 1).expand(b, n * length, c)
+        summed = torch.zeros_like(query).scatter_add(1, index, sampled.reshape(b, n * length, c))
+        count = hit.sum(1).clamp(min=1).unsqueeze(-1).to(summed.dtype)
+        return query + self.dropout(self.attn.output_proj(summed / count))
 
 
 class BEVEncoderLayer(nn.Module):

@@ -66,27 +66,27 @@ def deformable_sample(
         )
     # grid_sample wants [-1, 1]; align_corners=False keeps pixel centres at (i + 0.5) / size.
     grids = 2.0 * sampling_locations - 1.0
-    sampled = []
+    # [B*M, 1, Q, L, P]
+    weights = attention_weights.permute(0, 2, 1, 3, 4).reshape(
+        batch * num_heads, 1, num_queries, num_levels, num_points
+    )
+    out = None
     for level, level_value in enumerate(value):
         b, m, d_h, h, w = level_value.shape
         # [B*M, D_h, H, W] sampled at [B*M, Q, P, 2] -> [B*M, D_h, Q, P]
         grid = (
             grids[:, :, :, level].permute(0, 2, 1, 3, 4).reshape(b * m, num_queries, num_points, 2)
         )
-        out = F.grid_sample(
+        sampled = F.grid_sample(
             level_value.reshape(b * m, d_h, h, w),
             grid,
             mode="bilinear",
             padding_mode="zeros",
             align_corners=False,
         )
-        sampled.append(out)
-    # [B*M, D_h, Q, L, P] weighted by [B*M, 1, Q, L, P]
-    stacked = torch.stack(sampled, dim=-2)
-    weights = attention_weights.permute(0, 2, 1, 3, 4).reshape(
-        batch * num_heads, 1, num_queries, num_levels, num_points
-    )
-    out = (stacked * weights).sum(dim=(-1, -2))  # [B*M, D_h, Q]
+        # accumulate per level: no [.., L, P] stack (the biggest tensor here)
+        term = (sampled * weights[..., level, :]).sum(-1)  # [B*M, D_h, Q]
+        out = term if out is None else out + term
     d_h = out.shape[1]
     return out.view(batch, num_heads * d_h, num_queries).transpose(1, 2).contiguous()
 

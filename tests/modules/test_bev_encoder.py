@@ -195,3 +195,15 @@ def test_config_presets_and_validation():
         BEVEncoderConfig(num_points=6)
     with pytest.raises(ValueError, match="x_range must be"):
         BEVEncoderConfig(x_range=(5.0, -5.0))
+
+
+def test_rebatched_cross_attention_equals_full():
+    enc = _encoder().eval()
+    td = random_tensordict(SPEC, (2,))
+    args = (_features(b=2), td[K.OBS_INTRINSICS], td[K.OBS_CAM2EGO])
+    kw = dict(image_size=(32, 64), dynamics=ego_dynamics(td))
+    fast, _ = enc(*args, **kw)
+    for layer in enc.layers:
+        layer.spatial.rebatch = False
+    full, _ = enc(*args, **kw)
+    torch.testing.assert_close(fast, full, rtol=1e-4, atol=1e-5)
