@@ -2,8 +2,13 @@
 
 It sits beside the modeling code (LeRobot's ``configuration_*.py`` habit). ``PolicyConfig`` groups:
 
-* ``scene``: the interface with the perception half (BEV size and range, token width);
-* ``perception``: keyword arguments for the perception builder (owned by the perception modules);
+* ``perception``: backbone, BEV encoder and memory (:class:`bevad.modules.memory.PerceptionConfig`,
+  owned by the perception modules); ``None`` builds a planner-only policy that reads the BEV and
+  scene tokens from the tensordict;
+* ``tokenizer``: the scene tokenizer (:class:`bevad.modules.tokenizer.SceneTokenizerConfig`) or
+  ``None``;
+* ``scene``: what the planning half reads (BEV size and range, token width); checked against
+  ``perception`` and ``tokenizer`` when they are set;
 * ``head``: the DiT-style planning head;
 * ``planner``: point estimator or diffusion, representation, DDIM settings;
 * ``detection``: the auxiliary DETR-style head;
@@ -16,7 +21,7 @@ overrides through :func:`bevad.config.load_config`.
 Examples:
     >>> cfg = policy_config("tiny", ["planner.kind=point"])
     >>> cfg.planner.kind, cfg.head.d_model
-    ('point', 64)
+    ('point', 128)
     >>> PlanningHeadConfig(d_model=64, num_heads=5)
     Traceback (most recent call last):
     ...
@@ -30,6 +35,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bevad.config import config_to_dict, load_config
+from bevad.modules.memory import PerceptionConfig
+from bevad.modules.tokenizer import SceneTokenizerConfig
 
 __all__ = [
     "PRESETS",
@@ -288,24 +295,55 @@ class PolicyConfig:
     """The whole BevAD policy.
 
     Args:
-        scene: the perception interface.
+        perception: backbone + BEV encoder + memory, or None (planner-only policy).
+        tokenizer: the scene tokenizer, or None (scene tokens come from the tensordict).
+        scene: the planning half's view of the BEV and the tokens.
         head: the planning head.
         planner: the planner.
         detection: the detection head.
         loss: task weights.
-        perception: keyword arguments of the perception builder (``bevad.policy``).
         name: the preset this config came from (informational).
     """
 
+    perception: PerceptionConfig | None = field(default_factory=PerceptionConfig.paper)
+    tokenizer: SceneTokenizerConfig | None = field(default_factory=SceneTokenizerConfig.paper)
     scene: SceneConfig = field(default_factory=SceneConfig)
     head: PlanningHeadConfig = field(default_factory=PlanningHeadConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    perception: dict[str, Any] = field(default_factory=dict)
     name: str = "custom"
 
+    def _agree(self, ours: str, theirs: str, a: Any, b: Any) -> None:
+        if a != b:
+            raise PolicyConfigError(
+                f"PolicyConfig.{ours} = {a!r} must equal {theirs} = {b!r}; set both (e.g. "
+                f"{ours}={b!r})"
+            )
+
     def __post_init__(self) -> None:
+        sc = self.scene
+        r = sc.bev_range
+        if self.perception is not None:
+            bev = self.perception.bev
+            self._agree(
+                "scene.bev_channels", "perception.bev.embed_dim", sc.bev_channels, bev.embed_dim
+            )
+            self._agree(
+                "scene.bev_height", "perception.bev.bev_height", sc.bev_height, bev.bev_height
+            )
+            self._agree("scene.bev_width", "perception.bev.bev_width", sc.bev_width, bev.bev_width)
+            for axis in ("x_range", "y_range"):
+                self._agree(
+                    "scene.bev_range", f"perception.bev.{axis} half-width",
+                    (-r, r), tuple(float(v) for v in getattr(bev, axis)),
+                )  # fmt: skip
+        if self.tokenizer is not None:
+            tok = self.tokenizer
+            self._agree("scene.bev_channels", "tokenizer.in_dim", sc.bev_channels, tok.in_dim)
+            self._agree("scene.token_dim", "tokenizer.d_model", sc.token_dim, tok.d_model)
+            self._agree("scene.bev_height", "tokenizer.bev_height", sc.bev_height, tok.bev_height)
+            self._agree("scene.bev_width", "tokenizer.bev_width", sc.bev_width, tok.bev_width)
         if self.scene.token_dim != self.head.d_model:
             raise PolicyConfigError(
                 f"PolicyConfig.scene.token_dim = {self.scene.token_dim} must equal "
@@ -350,15 +388,19 @@ def _paper() -> PolicyConfig:
 
 @register_preset("tiny")
 def _tiny() -> PolicyConfig:
-    """A CPU-sized policy: 16 x 16 x 32 BEV, 2 x 64 head, 32 detection queries."""
+    """A CPU-sized policy: tiny ResNet, 32 x 32 x 64 BEV over +-32 m, 8 x 8 tokens, 2 x 128 head."""
     return PolicyConfig(
-        scene=SceneConfig(bev_channels=32, bev_height=16, bev_width=16, token_dim=64),
+        perception=PerceptionConfig.tiny(),
+        tokenizer=SceneTokenizerConfig.tiny(),
+        scene=SceneConfig(
+            bev_channels=64, bev_height=32, bev_width=32, bev_range=32.0, token_dim=128
+        ),
         head=PlanningHeadConfig(
-            num_layers=2, d_model=64, num_heads=4, ffn_dim=128, bev_heads=4, bev_points=4
+            num_layers=2, d_model=128, num_heads=4, ffn_dim=256, bev_heads=4, bev_points=4
         ),
         planner=PlannerConfig(),
         detection=DetectionConfig(
-            num_queries=32, num_layers=2, d_model=32, num_heads=4, ffn_dim=64, num_points=4
+            num_queries=32, num_layers=2, d_model=64, num_heads=4, ffn_dim=128, num_points=4
         ),
         name="tiny",
     )

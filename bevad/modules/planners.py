@@ -174,7 +174,7 @@ class PointPlanner(_PlannerBase):
         >>> from bevad.modules.configuration_bevad import policy_config
         >>> cfg = policy_config("tiny", ["head.bev_attention=false"])
         >>> planner = PointPlanner(cfg.head, cfg.planner, cfg.scene).eval()
-        >>> ctx = SceneContext(torch.randn(2, 9, 64), torch.zeros(2, 9, dtype=torch.bool), None,
+        >>> ctx = SceneContext(torch.randn(2, 9, 128), torch.zeros(2, 9, dtype=torch.bool), None,
         ...                    torch.eye(6)[:2].bool(), torch.ones(2, 1))
         >>> groups, aux = planner(ctx)
         >>> {g: tuple(v.shape) for g, v in groups.items()}
@@ -200,7 +200,7 @@ class DiffusionPlanner(_PlannerBase):
         >>> from bevad.modules.configuration_bevad import policy_config
         >>> cfg = policy_config("tiny", ["head.bev_attention=false"])
         >>> planner = DiffusionPlanner(cfg.head, cfg.planner, cfg.scene).eval()
-        >>> ctx = SceneContext(torch.randn(2, 9, 64), torch.zeros(2, 9, dtype=torch.bool), None,
+        >>> ctx = SceneContext(torch.randn(2, 9, 128), torch.zeros(2, 9, dtype=torch.bool), None,
         ...                    torch.eye(6)[:2].bool(), torch.ones(2, 1))
         >>> groups, _ = planner.sample(ctx, num_steps=2)
         >>> tuple(groups["path"].shape), bool(groups["path"].abs().max() <= 1)
@@ -291,7 +291,9 @@ def make_planner(head: PlanningHeadConfig, planner: PlannerConfig, scene: SceneC
 class PlannerModule(TensorDictModuleBase):
     """TensorDict wrapper: scene + ego inputs -> plan keys, for any leading batch dims.
 
-    In training mode, with the representation's targets present, a diffusion planner predicts x0
+    In training mode, with the representation's targets present (``target.path`` and
+    ``target.distance``, or ``target.trajectory``, or ``target.navsim_trajectory``; they are not
+    in ``in_keys`` because inference never needs them), a diffusion planner predicts x0
     from a noised target (the loss reads ``plan.normalized``); otherwise it samples. A point
     planner always runs its one pass. Input problems raise one
     :class:`~tensordict_specs.validate.ContractError` naming each key.
@@ -299,13 +301,17 @@ class PlannerModule(TensorDictModuleBase):
     Args:
         planner: a :class:`PointPlanner` or :class:`DiffusionPlanner`.
 
+    Keyword Args:
+        use_positions: add ``scene.positions`` to the cross-attention keys. Turn off when the
+            tokenizer already added them to the tokens (``SceneTokenizerConfig.add_positions``).
+
     Examples:
         >>> from bevad.modules.configuration_bevad import policy_config
         >>> cfg = policy_config("tiny", ["planner.kind=point"])
         >>> module = PlannerModule(make_planner(cfg.head, cfg.planner, cfg.scene)).eval()
-        >>> td = TensorDict({K.SCENE_TOKENS: torch.randn(2, 3, 9, 64),
+        >>> td = TensorDict({K.SCENE_TOKENS: torch.randn(2, 3, 9, 128),
         ...                  K.SCENE_MASK: torch.zeros(2, 3, 9, dtype=torch.bool),
-        ...                  K.BEV_FEATURES: torch.randn(2, 3, 32, 16, 16),
+        ...                  K.BEV_FEATURES: torch.randn(2, 3, 64, 32, 32),
         ...                  K.OBS_COMMAND: torch.eye(6)[torch.zeros(2, 3).long()].bool(),
         ...                  K.OBS_EGO_SPEED: torch.ones(2, 3, 1)}, batch_size=[2, 3])
         >>> module(td)[K.PLAN_TRAJECTORY].shape
@@ -322,9 +328,10 @@ class PlannerModule(TensorDictModuleBase):
         "bev": K.BEV_FEATURES,
     }
 
-    def __init__(self, planner: PointPlanner | DiffusionPlanner):
+    def __init__(self, planner: PointPlanner | DiffusionPlanner, *, use_positions: bool = True):
         super().__init__()
         self.planner = planner
+        self.use_positions = use_positions
         self.keys = dict(self.default_keys)
         self._refresh_keys()
 
@@ -342,13 +349,20 @@ class PlannerModule(TensorDictModuleBase):
         return self
 
     def _refresh_keys(self) -> None:
-        names = ["tokens", "mask", "positions", "command", "speed"]
+        names = (
+            ["tokens", "mask"]
+            + (["positions"] if self.use_positions else [])
+            + [
+                "command",
+                "speed",
+            ]
+        )
         if self.planner.head.has_bev_attention:
             names.append("bev")
         rep = self.planner.representation
-        self.in_keys = [self.keys[n] for n in names] + [
-            key for pair in rep.target_keys.values() for key in pair if key is not None
-        ]
+        # targets are read too, in training, but stay out of in_keys: inference does not need them
+        # and select_subsequence(in_keys=...) should not ask for them.
+        self.in_keys = [self.keys[n] for n in names]
         self.out_keys = [
             K.PLAN_PATH, K.PLAN_SPEED, K.PLAN_DISTANCE, K.PLAN_TRAJECTORY, K.PLAN_TRAJECTORY_VALID,
             *[K.PLAN_NORMALIZED + (g,) for g in self.planner.groups],
@@ -414,7 +428,7 @@ class PlannerModule(TensorDictModuleBase):
         def flat(x, trailing):
             return None if x is None else x.reshape(-1, *x.shape[lead:]) if trailing else x
 
-        positions = got["positions"]
+        positions = got["positions"] if self.use_positions else None
         return SceneContext(
             tokens=flat(tokens, True),
             mask=flat(mask, True),

@@ -106,9 +106,9 @@ def test_bad_inputs_give_contract_errors():
     with pytest.raises(ContractError, match=r"(?s)scene.tokens: shape \[2, 12, 7\].*obs.command"):
         module(td)
     td = planner_batch(cfg, (2,))
-    td[K.BEV_FEATURES] = torch.zeros(2, 5, 16, 16)
+    td[K.BEV_FEATURES] = torch.zeros(2, 5, 32, 32)
     with pytest.raises(
-        ContractError, match=r"bev.features: shape \[2, 5, 16, 16\], expected \[..., 32, H, W\]"
+        ContractError, match=r"bev.features: shape \[2, 5, 32, 32\], expected \[..., 64, H, W\]"
     ):
         module(td)
 
@@ -127,7 +127,10 @@ def test_set_keys_renames_inputs():
 def _overfit(kind, steps, lr=3e-3):
     from bevad.modules.losses import BevADLoss
 
-    cfg, module = _module(f"planner.kind={kind}", "head.dropout=0.0")
+    cfg, module = _module(
+        f"planner.kind={kind}", "head.dropout=0.0", "perception=null", "tokenizer=null",
+        "scene.token_dim=64", "head.d_model=64", "head.ffn_dim=128",
+    )  # fmt: skip
     loss_fn = BevADLoss(module.planner.representation, cfg.loss)
     td = planner_batch(cfg, (4,))
     opt = torch.optim.AdamW(module.parameters(), lr=lr)
@@ -148,7 +151,7 @@ def _overfit(kind, steps, lr=3e-3):
 
 def test_tiny_point_planner_overfits_a_fixed_batch():
     start = time.perf_counter()
-    history = _overfit("point", 200)
+    history = _overfit("point", 60)  # falls ~30x by step 50, ~1000x by 100
     first, last = sum(history[:5]) / 5, sum(history[-10:]) / 10
     assert last < first / 10, (first, last)
     assert time.perf_counter() - start < 30
@@ -156,7 +159,7 @@ def test_tiny_point_planner_overfits_a_fixed_batch():
 
 @pytest.mark.slow
 def test_tiny_diffusion_planner_overfits_a_fixed_batch():
-    history = _overfit("diffusion", 300)
+    history = _overfit("diffusion", 150)  # random t per step: noisier, ~300x by step 100
     first, last = sum(history[:5]) / 5, sum(history[-20:]) / 20
     assert last < first / 10, (first, last)
 
