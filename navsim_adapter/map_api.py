@@ -101,6 +101,7 @@ class MapAPI:
             bad = [i for i, g in zip(ids, geoms, strict=True) if not isinstance(g, Polygon)]
             if bad:
                 raise MapError(f"map {name!r} layer {layer.value}: ids {bad[:5]} are not Polygons")
+            shapely.prepare(geoms)  # point-in-polygon tests reuse the prepared form
             self._layers[layer] = _Layer(ids, geoms, index={i: k for k, i in enumerate(ids)})
         self.baselines = {str(k): v for k, v in (baselines or {}).items()}
         self.parents = {str(k): str(v) for k, v in (parents or {}).items()}
@@ -235,7 +236,7 @@ class DrivableMap:
         self.ids = np.array(ids, dtype=object)
         self.types = np.array([t.value for t in types], dtype=object)
         self.geoms = np.array(geoms, dtype=object)
-        self.tree = STRtree(self.geoms) if geoms else None
+        self.bounds = shapely.bounds(self.geoms).reshape(-1, 4)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -243,11 +244,21 @@ class DrivableMap:
     def points_in_polygons(self, xy: np.ndarray) -> np.ndarray:
         """Strict containment of ``[P, 2]`` points: bool ``[R, P]`` (NAVSIM's orientation)."""
         out = np.zeros((len(self), len(xy)), dtype=bool)
-        if self.tree is None or len(xy) == 0:
+        if len(self) == 0 or len(xy) == 0:
             return out
-        # One bulk STRtree query instead of NAVSIM's per-polygon loop; 'within' is strict too.
-        point_idx, poly_idx = self.tree.query(shapely.points(xy), predicate="within")
-        out[poly_idx, point_idx] = True
+        x, y = xy[:, 0], xy[:, 1]
+        b = self.bounds
+        # Bounding-box prefilter in numpy, then the exact test on the prepared polygons only
+        # for candidate points (contains_xy is strict, like NAVSIM's vectorized.contains).
+        cand = (
+            (x[None] > b[:, :1])
+            & (x[None] < b[:, 2:3])
+            & (y[None] > b[:, 1:2])
+            & (y[None] < b[:, 3:4])
+        )
+        for r in np.nonzero(cand.any(axis=1))[0]:
+            idx = np.nonzero(cand[r])[0]
+            out[r, idx] = shapely.contains_xy(self.geoms[r], x[idx], y[idx])
         return out
 
     def mask(self, layers: Iterable[MapLayer]) -> np.ndarray:

@@ -59,7 +59,7 @@ class IDMConfig:
 
 @dataclass(frozen=True)
 class PDMClosedConfig:
-    lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)
+    lateral_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)  # centerline first, as in PDM-Closed
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     fallback_speed_limit: float = 15.0
     num_poses: int = 40
@@ -125,67 +125,104 @@ def _red_obstacles(scene: Scene) -> list:
     return out
 
 
+def _red_arcs(scene: Scene, path: LineString) -> list[float]:
+    """Arc lengths where ``path`` enters red on-route connectors at t = 0 (stopped leaders)."""
+    out = []
+    for poly in _red_obstacles(scene):
+        inter = shapely.intersection(path, poly)
+        if not inter.is_empty:
+            coords = shapely.get_coordinates(inter)
+            out.append(float(np.min(shapely.line_locate_point(path, shapely.points(coords)))))
+    return out
+
+
 def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.ndarray:
-    """``[15, num_poses + 1, 3]`` map-frame proposal poses at 0.1 s (index 0 at t = 0)."""
+    """``[15, num_poses + 1, 3]`` map-frame proposal poses at 0.1 s (index 0 at t = 0).
+
+    The IDM runs for all proposals at once; object arc positions and corridor membership are
+    computed for every step in one shapely call per path.
+    """
     center = scene.centerline[:, :2]
     limit = _speed_limit(scene, cfg)
     speed0 = float(np.hypot(*scene.ego.velocity))
     front = PACIFICA.front_length
     half_w = PACIFICA.width / 2
-    reds = _red_obstacles(scene)
-    out = []
+    n_steps = cfg.num_poses
+    fracs = np.asarray(cfg.speed_fractions)
+    n_obj = len(forecast)
+    paths, s0s, obj_s, obj_near, red_s = [], [], [], [], []
+    boxes = _boxes_at(forecast, slice(0, n_steps)) if n_obj else None  # [K, N]
     for offset in cfg.lateral_offsets:
-        path_xy = _offset_path(center, offset)
-        path = LineString(path_xy)
-        s0 = float(path.project(shapely.Point(*scene.ego.pose[:2])))
-        corridor_dist = half_w
-        n_obj = len(forecast)
-        for frac in cfg.speed_fractions:
-            target = max(frac * limit, 0.1)
-            s, v = s0, speed0
-            traj_s = [s]
-            lead_gap, lead_v = np.inf, 0.0
-            for k in range(cfg.num_poses):
-                if k % cfg.leader_every == 0:
-                    lead_gap, lead_v = np.inf, 0.0
-                    if n_obj:
-                        boxes = _boxes_at(forecast, k)
-                        near = shapely.distance(boxes, path) <= corridor_dist
-                        if near.any():
-                            cen = shapely.points(forecast.xy[k, near])
-                            s_obj = shapely.line_locate_point(path, cen)
-                            half_len = forecast.size[near, 0] / 2
-                            gaps = s_obj - half_len - (s + front)
-                            ahead = s_obj > s
-                            if ahead.any():
-                                j = np.argmin(np.where(ahead, gaps, np.inf))
-                                lead_gap = gaps[j]
-                                vel = forecast.velocity[k, near][j]
-                                lead_v = float(np.linalg.norm(vel))
-                    for poly in reds:
-                        if shapely.intersects(poly, path):
-                            s_red = float(path.project(poly.centroid)) - 0.0
-                            gap = s_red - (s + front)
-                            if s_red > s and gap < lead_gap:
-                                lead_gap, lead_v = gap, 0.0
-                accel = _idm(v, target, lead_gap, lead_v, cfg.idm)
-                v = max(0.0, v + accel * cfg.dt)
-                s = s + v * cfg.dt
-                traj_s.append(s)
-            pts = shapely.line_interpolate_point(path, np.asarray(traj_s))
-            xy = shapely.get_coordinates(pts)
-            ahead_pts = shapely.get_coordinates(
-                shapely.line_interpolate_point(path, np.asarray(traj_s) + 0.5)
+        path = LineString(_offset_path(center, offset))
+        paths.append(path)
+        s0s.append(float(path.project(shapely.Point(*scene.ego.pose[:2]))))
+        if n_obj:
+            obj_s.append(shapely.line_locate_point(path, shapely.points(forecast.xy[:n_steps])))
+            obj_near.append(shapely.distance(boxes, path) <= half_w)
+        red_s.append(_red_arcs(scene, path))
+    n_paths = len(paths)
+    path_of = np.repeat(np.arange(n_paths), len(fracs))  # [P]
+    target = np.maximum(np.tile(fracs, n_paths) * limit, 0.1)
+    s = np.asarray(s0s)[path_of].astype(np.float64)
+    v = np.full(len(s), speed0)
+    traj = np.zeros((len(s), n_steps + 1))
+    traj[:, 0] = s
+    obj_speed = np.linalg.norm(forecast.velocity[:n_steps], axis=-1) if n_obj else None
+    half_len = forecast.size[:, 0] / 2 if n_obj else None
+    red = [np.asarray(r) for r in red_s]
+    idm = cfg.idm
+    gap = np.full(len(s), np.inf)
+    lead_v = np.zeros(len(s))
+    for k in range(n_steps):
+        if k % cfg.leader_every == 0:
+            gap = np.full(len(s), np.inf)
+            lead_v = np.zeros(len(s))
+            if n_obj:
+                so = np.stack(obj_s)[path_of, k]  # [P, N]
+                near = np.stack(obj_near)[path_of, k]
+                gaps = np.where(
+                    near & (so > s[:, None]), so - half_len - (s[:, None] + front), np.inf
+                )
+                j = np.argmin(gaps, axis=1)
+                gap = gaps[np.arange(len(s)), j]
+                lead_v = np.where(np.isfinite(gap), obj_speed[k, j], 0.0)
+            for p_idx in range(n_paths):
+                for sr in red[p_idx]:
+                    rows = (path_of == p_idx) & (sr > s)
+                    g = sr - (s + front)
+                    better = rows & (g < gap)
+                    gap = np.where(better, g, gap)
+                    lead_v = np.where(better, 0.0, lead_v)
+        free = 1.0 - (v / target) ** idm.exponent
+        s_star = (
+            idm.min_gap
+            + v * idm.headway
+            + v * (v - lead_v) / (2 * np.sqrt(idm.accel_max * idm.decel_max))
+        )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inter = np.where(
+                np.isfinite(gap), (np.maximum(s_star, 0.0) / np.maximum(gap, 1e-3)) ** 2, 0.0
             )
-            d = ahead_pts - xy
-            heading = np.arctan2(d[:, 1], d[:, 0])
-            poses = np.concatenate([xy, heading[:, None]], -1)
-            poses[0] = scene.ego.pose
-            out.append(poses)
-    return np.stack(out)
+        accel = np.clip(idm.accel_max * (free - inter), -idm.decel_max, idm.accel_max)
+        v = np.maximum(0.0, v + accel * cfg.dt)
+        s = s + v * cfg.dt
+        traj[:, k + 1] = s
+    out = np.zeros((len(s), n_steps + 1, 3))
+    for p_idx, path in enumerate(paths):
+        rows = np.nonzero(path_of == p_idx)[0]
+        xy = shapely.get_coordinates(shapely.line_interpolate_point(path, traj[rows].ravel()))
+        ahead = shapely.get_coordinates(
+            shapely.line_interpolate_point(path, traj[rows].ravel() + 0.5)
+        )
+        d = ahead - xy
+        out[rows, :, :2] = xy.reshape(len(rows), -1, 2)
+        out[rows, :, 2] = np.arctan2(d[:, 1], d[:, 0]).reshape(len(rows), -1)
+    out[:, 0] = scene.ego.pose
+    return out
 
 
-def _boxes_at(obs: Observation, k: int) -> np.ndarray:
+def _boxes_at(obs: Observation, k) -> np.ndarray:
+    """Shapely polygons of the boxes at step(s) ``k`` (an int or a slice)."""
     c, h = obs.xy[k], obs.heading[k]
     hl, hw = obs.size[:, 0] / 2, obs.size[:, 1] / 2
     fwd = np.stack([np.cos(h), np.sin(h)], -1)
@@ -197,23 +234,9 @@ def _boxes_at(obs: Observation, k: int) -> np.ndarray:
             c - hl[:, None] * fwd - hw[:, None] * left,
             c + hl[:, None] * fwd - hw[:, None] * left,
         ],
-        1,
+        -2,
     )
     return shapely.polygons(corners)
-
-
-def _idm(v: float, target: float, gap: float, lead_v: float, cfg: IDMConfig) -> float:
-    free = 1.0 - (v / target) ** cfg.exponent
-    if np.isfinite(gap):
-        s_star = (
-            cfg.min_gap
-            + v * cfg.headway
-            + v * (v - lead_v) / (2 * np.sqrt(cfg.accel_max * cfg.decel_max))
-        )
-        interaction = (max(s_star, 0.0) / max(gap, 1e-3)) ** 2
-    else:
-        interaction = 0.0
-    return float(np.clip(cfg.accel_max * (free - interaction), -cfg.decel_max, cfg.accel_max))
 
 
 def plan_pdm_closed_batch(

@@ -167,8 +167,19 @@ def proposal_metrics(
     drivable: DrivableMap | None = None,
     centerline: LineString | None = None,
     map_radius: float = 100.0,
+    with_comfort: bool = True,
 ) -> dict[str, np.ndarray]:
     """Un-normalised metrics of ``[P, T, 11]`` simulated proposals of one scene.
+
+    Args:
+        scene: the scene (map, route, centerline, traffic lights).
+        states: ``[P, T, 11]`` simulated proposals.
+        observation: the other agents to test against (GT, or PDM-Closed's forecast).
+        version: ``"v1.1"`` or ``"v2"``.
+        drivable: a prebuilt drivable map (built around the first ego centre otherwise).
+        centerline: the centerline as a LineString (built from the scene otherwise).
+        map_radius: window of the drivable map.
+        with_comfort: compute v1 comfort (the batch scorer does it for all scenes at once).
 
     Returns:
         ``{"nc", "dac", "ddc", "ttc", "comfort", "raw_progress"}`` each ``[P]``; v2 adds
@@ -192,7 +203,8 @@ def proposal_metrics(
         "raw_progress": raw_progress(corners, centerline),
     }
     if not v2:
-        out["comfort"] = comfort_checks(states).all(-1).astype(np.float64)
+        if with_comfort:
+            out["comfort"] = comfort_checks(states).all(-1).astype(np.float64)
     else:
         reds = red_light_polygons(
             scene.map_api,
@@ -234,13 +246,37 @@ def _nan_row(cfg: ScorerConfig, token: str, error: str) -> dict:
 
 
 # -- the batch scorer ----------------------------------------------------------------------------
-def reference_poses(scene: Scene) -> tuple[np.ndarray, float]:
-    """The scene's EP reference as ego-frame poses and their interval (PDM-Closed by default)."""
-    if scene.reference_poses is not None:
-        return np.asarray(scene.reference_poses, dtype=np.float64), float(scene.reference_interval)
-    from navsim_adapter.pdm_closed import plan_pdm_closed
+def reference_poses(
+    scenes: Sequence[Scene], cfg: ScorerConfig, references: Mapping[str, object] | None = None
+) -> list[tuple[np.ndarray, float]]:
+    """EP references as (ego-frame poses, interval): explicit ones first, else PDM-Closed.
 
-    return plan_pdm_closed(scene), 0.1
+    Order of precedence: ``references[token]`` (``[M, 3]`` poses at 0.1 s, e.g. from a metric
+    cache), ``scene.reference_poses``, then PDM-Closed planned for all remaining scenes at once.
+    """
+    out: list[tuple[np.ndarray, float] | None] = []
+    todo: list[int] = []
+    for i, scene in enumerate(scenes):
+        if references is not None and scene.token in references:
+            out.append((np.asarray(references[scene.token], dtype=np.float64), 0.1))
+        elif scene.reference_poses is not None:
+            out.append(
+                (
+                    np.asarray(scene.reference_poses, dtype=np.float64),
+                    float(scene.reference_interval),
+                )
+            )
+        else:
+            out.append(None)
+            todo.append(i)
+    if todo:
+        from navsim_adapter.pdm_closed import plan_pdm_closed_batch
+
+        for i, poses in zip(
+            todo, plan_pdm_closed_batch([scenes[i] for i in todo], lqr=cfg.lqr), strict=True
+        ):
+            out[i] = (poses, 0.1)
+    return out  # type: ignore[return-value]
 
 
 def _simulate_rows(
@@ -270,6 +306,7 @@ def score_batch(
     scenes: Sequence[Scene],
     plans: Mapping[str, object] | Sequence[object],
     cfg: ScorerConfig | None = None,
+    references: Mapping[str, object] | None = None,
 ) -> list[dict]:
     """Score plans on scenes; one row per scene (NAVSIM's per-token result).
 
@@ -277,6 +314,8 @@ def score_batch(
         scenes: the scoring scenes.
         plans: ``{token: [8, 3] poses}`` or a sequence aligned with ``scenes``.
         cfg: scorer configuration.
+        references: optional explicit EP references ``{token: [M, 3] ego-frame poses at 0.1 s}``
+            (a metric cache); PDM-Closed is planned for the scenes without one.
 
     Returns:
         Rows ``{"token", "valid", "error", <metric keys of cfg.keys>}``; invalid rows carry NaN
@@ -297,12 +336,12 @@ def score_batch(
             if scene.token not in plans:
                 raise PlanError(f"no plan for token {scene.token!r}")
             agent_poses.append(check_plan(scene.token, plans[scene.token]))
-            ref_poses.append(reference_poses(scene))
             ok.append(i)
         except (SceneError, PlanError) as err:
             log.warning("%s", err)
             rows[i] = _nan_row(cfg, scene.token, str(err))
     good = [scenes[i] for i in ok]
+    ref_poses = reference_poses(good, cfg, references)
     v2 = cfg.version == "v2"
     # Rows: references, agents, and (v2 filter) the logged human future.
     all_scenes = good + good + (good if v2 else [])
@@ -343,12 +382,14 @@ def score_batch(
 
 def _pair_metrics(scene: Scene, pair: np.ndarray, cfg: ScorerConfig) -> dict[str, np.ndarray]:
     obs = scene.observation if cfg.version == "v1.1" else scene.observation.truncated(41)
-    return proposal_metrics(scene, pair, obs, version=cfg.version, map_radius=cfg.map_radius)
+    return proposal_metrics(
+        scene, pair, obs, version=cfg.version, map_radius=cfg.map_radius, with_comfort=False
+    )
 
 
 def _score_v1(scene, ref, agent, comfort, cfg: ScorerConfig) -> dict:
     m = _pair_metrics(scene, np.stack([ref, agent]), cfg)
-    m["comfort"] = np.array([m["comfort"][0], comfort])
+    m["comfort"] = np.array([np.nan, comfort])  # the reference's comfort never enters the score
     m["ep"] = normalize_progress_v1(
         m["raw_progress"], m["nc"] * m["dac"], cfg.progress_distance_threshold
     )

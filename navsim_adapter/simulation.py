@@ -3,10 +3,13 @@
 This is NAVSIM's ``PDMSimulator`` (``pdms.md`` 1.1, 3.1-3.3) vectorised over a batch ``B`` of
 proposals from any number of scenes: the only Python loop is the 40 sequential time steps.
 
-``navsim_exact`` (default True) reproduces two quirks of the official batched code so numbers
-match the leaderboard: the jerk-penalty difference matrix in which -I overwrites +I, and
-``np.linalg.pinv`` for the regularised least squares. With ``navsim_exact=False`` the correct
-banded matrix and ``np.linalg.solve`` are used (nuPlan's scalar tracker).
+``navsim_exact`` (default True) reproduces the quirk of the official batched code that changes
+numbers: the jerk-penalty difference matrix in which -I overwrites +I (issues #52, #136); off,
+the correct banded matrix of nuPlan's scalar tracker is used. ``solver`` picks
+``np.linalg.pinv`` (what NAVSIM calls, default) or ``np.linalg.solve``: the normal matrices are
+well conditioned, so both agree to round-off (checked in the tests), and ``solve`` is ~50x
+faster. NAVSIM's reported pinv failures (#28, #140) were BLAS bugs of old numpy builds, which
+cannot (and should not) be reproduced.
 
 Examples:
     >>> import numpy as np
@@ -87,6 +90,11 @@ class LQRConfig:
     accel_time_constant: float = 0.2
     steering_time_constant: float = 0.05
     navsim_exact: bool = True
+    solver: str = "pinv"
+
+    def __post_init__(self) -> None:
+        if self.solver not in ("pinv", "solve"):
+            raise ValueError(f"LQRConfig.solver={self.solver!r}; use 'pinv' or 'solve'")
 
 
 def initial_state_array(pose, velocity, acceleration) -> np.ndarray:
@@ -148,8 +156,10 @@ def _banded_difference(n_rows: int, navsim_exact: bool) -> np.ndarray:
     return out
 
 
-def _solve(lhs: np.ndarray, rhs: np.ndarray, navsim_exact: bool) -> np.ndarray:
-    if navsim_exact:
+def _solve(lhs: np.ndarray, rhs: np.ndarray, use_pinv: bool) -> np.ndarray:
+    # These normal matrices are far from singular (pinv's 1e-15 cutoff never bites), so pinv and
+    # solve agree to round-off; pinv is what NAVSIM calls, solve is ~50x faster.
+    if use_pinv:
         return (np.linalg.pinv(lhs) @ rhs[..., None])[..., 0]
     return np.linalg.solve(lhs, rhs[..., None])[..., 0]
 
@@ -175,7 +185,7 @@ def reference_profiles(poses: np.ndarray, cfg: LQRConfig) -> tuple[np.ndarray, n
     r_mat = np.concatenate([np.zeros((m - 2, 1)), banded], axis=1)
     at = a_mat.transpose(0, 2, 1)
     lhs = at @ a_mat + cfg.jerk_penalty * (r_mat.T @ r_mat)
-    sol = _solve(lhs, (at @ y[..., None])[..., 0], cfg.navsim_exact)
+    sol = _solve(lhs, (at @ y[..., None])[..., 0], cfg.solver == "pinv")
     velocity = np.cumsum(np.concatenate([sol[:, :1], sol[:, 1:] * dt], axis=1), axis=1)  # [B, M]
 
     # Heading displacement k = (kappa0 + dt * sum_{i<k} kr_i) * v_k * dt; x = [kappa0, kr_0..].
@@ -185,7 +195,7 @@ def reference_profiles(poses: np.ndarray, cfg: LQRConfig) -> tuple[np.ndarray, n
     q = cfg.curvature_rate_penalty * np.eye(m)
     q[0, 0] = 1e-8  # a small epsilon on the initial curvature, as in nuPlan
     ct = c_mat.transpose(0, 2, 1)
-    sol = _solve(ct @ c_mat + q, (ct @ heading_disp[..., None])[..., 0], cfg.navsim_exact)
+    sol = _solve(ct @ c_mat + q, (ct @ heading_disp[..., None])[..., 0], cfg.solver == "pinv")
     curvature = np.cumsum(np.concatenate([sol[:, :1], sol[:, 1:] * dt], axis=1), axis=1)
     return velocity, curvature
 

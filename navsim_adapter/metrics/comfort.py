@@ -13,6 +13,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,24 @@ V1_WINDOWS = ComfortWindows(accel=None, jerk_accel=8, jerk_deriv=None)
 V2_WINDOWS = ComfortWindows(accel=8, jerk_accel=8, jerk_deriv=15)
 
 
+@functools.lru_cache(maxsize=64)
+def _savgol_matrix(n: int, window: int, poly: int, deriv: int, delta: float) -> np.ndarray:
+    """``[n, n]`` matrix M with ``savgol_filter(y) == y @ M.T`` (mode ``interp`` is linear in y).
+
+    Filtering the identity once per configuration turns every later call into one matmul;
+    the result equals scipy's up to float round-off, far below the 8-decimal rounding.
+    """
+    eye = np.eye(n)
+    return savgol_filter(eye, window, poly, deriv=deriv, delta=delta, axis=0).T.copy()
+
+
+def _savgol(
+    y: np.ndarray, window: int, poly: int, deriv: int = 0, delta: float = 1.0
+) -> np.ndarray:
+    window = min(window, y.shape[-1])
+    return y @ _savgol_matrix(y.shape[-1], window, poly, deriv, float(delta))
+
+
 def _accel(states: np.ndarray, coord: str, window: int) -> np.ndarray:
     n = states.shape[1]
     if coord == "x":
@@ -66,12 +85,11 @@ def _accel(states: np.ndarray, coord: str, window: int) -> np.ndarray:
         a = states[..., StateIndex.ACCELERATION_Y]
     else:
         a = np.hypot(states[..., StateIndex.ACCELERATION_X], states[..., StateIndex.ACCELERATION_Y])
-    return np.round(savgol_filter(a, window_length=min(window, n), polyorder=2, axis=-1), 8)
+    return np.round(_savgol(a, min(window, n), 2), 8)
 
 
 def _derivative(y: np.ndarray, dt: float, window: int, poly: int, deriv: int) -> np.ndarray:
-    window = min(window, y.shape[-1])
-    return savgol_filter(y, window_length=window, polyorder=poly, deriv=deriv, delta=dt, axis=-1)
+    return _savgol(y, window, poly, deriv, dt)
 
 
 def _unwrap(headings: np.ndarray) -> np.ndarray:

@@ -1,0 +1,58 @@
+"""Scenes from built-in world logs; the human/log agent scores high, constant velocity low."""
+
+import numpy as np
+import pytest
+
+from navsim_adapter.pdms import ScorerConfig, average_row, reference_poses, score_batch
+from navsim_adapter.testing import world_episode
+from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames, scenes_from_log
+
+
+@pytest.fixture(scope="module")
+def episode():
+    return world_episode("town02", num_frames=120)
+
+
+def test_scene_contents_from_frames(episode):
+    info, frames, road_map = episode
+    scenes = scenes_from_frames(frames, info, map_api_from_roadmap(road_map), "ep")
+    assert [s.token for s in scenes][:2] == ["ep_00015", "ep_00020"]
+    s = scenes[0].validate()
+    assert s.observation.num_steps == 51 and s.observation.types == ["vehicle"]
+    # the logged future at 6 m/s: the first pose is 3 m ahead in the ego frame
+    np.testing.assert_allclose(s.human_future[0, 0], 3.0, atol=0.05)
+    assert s.agent_input.ego_poses.shape == (4, 3)
+    np.testing.assert_allclose(s.agent_input.ego_poses[-1], 0.0, atol=1e-9)
+    assert scenes[1].previous_token == "ep_00015"
+    assert s.route_lane_ids == [str(i) for i in info.route_lane_ids]
+
+
+@pytest.mark.slow
+def test_log_round_trip_and_human_beats_constant_velocity(episode, tmp_path):
+    from bevad.logs.writer import write_episode
+
+    info, frames, road_map = episode
+    path = write_episode(tmp_path / "ep.mcap", info, frames, road_map.to_dict())
+    scenes = scenes_from_log(path)
+    assert len(scenes) == len(
+        scenes_from_frames(frames, info, map_api_from_roadmap(road_map), "ep")
+    )
+    cfg = ScorerConfig()
+    keys = cfg.keys
+    # PDM-Closed once, reused for both agents as an explicit reference (a metric cache)
+    refs = {
+        s.token: poses for s, (poses, _) in zip(scenes, reference_poses(scenes, cfg), strict=True)
+    }
+    human = average_row(
+        score_batch(scenes, {s.token: s.human_future for s in scenes}, cfg, refs), keys
+    )
+
+    def cv(s):
+        v = float(np.hypot(*s.agent_input.current_velocity))
+        return np.stack([np.arange(1, 9) * 0.5 * v, np.zeros(8), np.zeros(8)], -1)
+
+    const = average_row(score_batch(scenes, {s.token: cv(s) for s in scenes}, cfg, refs), keys)
+    print(f"world scenes: human PDMS {human['score']:.3f}, constant velocity {const['score']:.3f}")
+    assert human["score"] > 0.85
+    assert const["score"] < 0.6
+    assert human["nc"] == 1.0 and human["dac"] == 1.0
