@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from shapely.geometry import Point
 
 from bevad.world.dynamics import box_corners
 from bevad.world.lane_graph import RoadMap
@@ -156,6 +155,7 @@ class Traffic:
         self._next_id = 1
         self.t = 0.0
         self.last_occ: dict | None = None
+        self._pose_cache: dict[int, tuple[tuple, np.ndarray]] = {}
 
     # --- population ----------------------------------------------------------------------------
     def new_id(self) -> int:
@@ -236,7 +236,16 @@ class Traffic:
 
     # --- geometry ------------------------------------------------------------------------------
     def vehicle_pose(self, v: Vehicle) -> np.ndarray:
-        """``[3]`` centre pose of a vehicle."""
+        """``[3]`` centre pose of a vehicle (cached until it moves)."""
+        key = (v.route[v.idx], v.s, v.lateral)
+        hit = self._pose_cache.get(v.id)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        p = self._pose(v)
+        self._pose_cache[v.id] = (key, p)
+        return p
+
+    def _pose(self, v: Vehicle) -> np.ndarray:
         p = self.map.lanes[v.route[v.idx]].interpolate(v.s)
         if v.lateral:
             p = p + np.array([-math.sin(p[2]), math.cos(p[2]), 0.0]) * v.lateral
@@ -276,9 +285,8 @@ class Traffic:
             xy, h = w.pose()
             vel = w.velocity(self.t)
             ahead = xy + vel * 1.5  # where it will be: vehicles stop before a crossing walker
-            geom = (
-                shapely.LineString([xy, ahead]).buffer(0.5) if vel.any() else Point(xy).buffer(0.5)
-            )
+            lo, hi = np.minimum(xy, ahead) - 0.5, np.maximum(xy, ahead) + 0.5
+            geom = shapely.box(lo[0], lo[1], hi[0], hi[1])
             for lane in self.map.query("LANE", geom) + self.map.query("LANE_CONNECTOR", geom):
                 s, _ = self.map.lanes[lane].project(xy)
                 occ.setdefault(lane, []).append((s - 0.6, s + 0.6, 0.0, w.id))
@@ -314,6 +322,7 @@ class Traffic:
         """Take a vehicle out of the episode (it reached the end of its route or wandered off)."""
         self.rules.release(actor_id)
         self.vehicles.pop(actor_id, None)
+        self._pose_cache.pop(actor_id, None)
 
     def _advance(self, v: Vehicle) -> None:
         lane = self.map.lanes[v.route[v.idx]]
@@ -369,7 +378,7 @@ class Traffic:
             if (
                 lane.yield_to
                 and end - length / 2 < 40.0
-                and self._merge_blocked(lane, occ, end - length / 2, v.speed)
+                and self.merge_blocked(lane, occ, end - length / 2, v.speed, v.id)
             ):
                 if end - length / 2 - 1.0 < gap:
                     gap, lead_speed = max(end - length / 2 - 1.0, 0.05), 0.0
@@ -391,17 +400,19 @@ class Traffic:
             v.stop_timer = 0.0
         return v.stop_timer > 1.0
 
-    def _merge_blocked(self, lane, occ, dist: float, speed: float) -> bool:
+    def merge_blocked(self, lane, occ, dist: float, speed: float, me=None) -> bool:
         eta = dist / max(speed, 1.0)
         for p in lane.yield_to:
             plen = self.map.lanes[p].length
-            for rear, front, sp, _ in occ.get(p, ()):
+            for rear, front, sp, key in occ.get(p, ()):
+                if key == me:
+                    continue
                 other_eta = (plen - front) / max(sp, 0.5)
                 if -1.5 < other_eta - eta < 3.5 or (plen - front < 0 < plen - rear):
                     return True
             for s_lane in self.map.lanes[p].successors:
-                for rear, _, sp, _ in occ.get(s_lane, ()):
-                    if rear < 8.0 and sp < speed + 2.0:
+                for rear, _, sp, key in occ.get(s_lane, ()):
+                    if key != me and rear < 8.0 and sp < speed + 2.0:
                         return True
         return False
 
@@ -473,6 +484,6 @@ def idm(
     """
     free = 1.0 - (v / max(v0, 0.1)) ** 4
     if math.isinf(gap):
-        return float(np.clip(a_max * free, -9.0, a_max))
+        return min(max(a_max * free, -9.0), a_max)
     s_star = s0 + max(0.0, v * headway + v * (v - v_lead) / (2 * math.sqrt(a_max * b)))
-    return float(np.clip(a_max * (free - (s_star / max(gap, 0.05)) ** 2), -9.0, a_max))
+    return min(max(a_max * (free - (s_star / max(gap, 0.05)) ** 2), -9.0), a_max)

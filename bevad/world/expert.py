@@ -84,6 +84,7 @@ class Expert:
         self.stop_timer = 0.0
         self.yielding: _Offset | None = None
         self.wait_since: float | None = None
+        self._last_t = self._last_t_prev = 0.0
 
     # --- helpers -------------------------------------------------------------------------------
     def offset(self, s: np.ndarray | float) -> np.ndarray:
@@ -102,42 +103,63 @@ class Expert:
         return p
 
     def _objects(self, s: float):
-        """Objects near the ego projected onto the path: dicts with s range, lateral range."""
+        """Objects near the ego projected onto the path: dicts with s range and lateral range.
+
+        Walkers and cyclists also occupy where they will be over the next 2 s.
+        """
         w = self.world
         ego_xy = w.ego.pose[:2]
-        rows = []
-        for o in w.objects:
-            if np.hypot(*(o.center[:2] - ego_xy)) > 90.0:
-                continue
-            hl, hw = o.size[0] / 2, o.size[1] / 2
-            c, si = math.cos(o.yaw), math.sin(o.yaw)
-            corners = o.center[:2] + np.array(
-                [[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]]
-            ) @ np.array([[c, si], [-si, c]])
-            pts = [corners]
-            if not o.is_static and o.category in ("person", "bike"):
-                pts += [corners + o.velocity * dt for dt in (0.5, 1.0, 1.5, 2.0)]
-            rows.append((o, np.vstack(pts)))
-        if not rows:
+        objs = [
+            o
+            for o in w.objects
+            if abs(o.center[0] - ego_xy[0]) < 80.0 and abs(o.center[1] - ego_xy[1]) < 80.0
+        ]
+        if not objs:
             return []
-        allpts = np.vstack([p for _, p in rows])
-        ps, pd = self.path.project_many(allpts, s - 20.0, s + 80.0)
-        out, k = [], 0
-        for o, p in rows:
-            n = len(p)
-            ss, dd = ps[k : k + n], pd[k : k + n] - self.offset(ps[k : k + n])
-            k += n
-            out.append(
-                {
-                    "obj": o,
-                    "s0": float(ss.min()),
-                    "s1": float(ss.max()),
-                    "d0": float(dd.min()),
-                    "d1": float(dd.max()),
-                    "dc": float(dd[:4].mean()),
-                }
-            )
-        return out
+        # cheap pre-filter on the centres: only objects near the path ahead get the full treatment
+        cs, cd, _ = self.path.project_many(
+            np.array([o.center[:2] for o in objs]), s - 20.0, s + 80.0
+        )
+        objs = [
+            o
+            for o, a, d in zip(objs, cs, cd, strict=True)
+            if abs(d) < 14.0 and s - 70.0 < a < s + 85.0
+        ]
+        if not objs:
+            return []
+        ctr = np.array([o.center[:2] for o in objs])
+        yaw = np.array([o.yaw for o in objs])
+        half = np.array([o.size[:2] for o in objs]) / 2
+        vel = np.array([o.velocity for o in objs])
+        moving = np.array([not o.is_static and o.category in ("person", "bike") for o in objs])
+        local = (
+            np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], float)[None] * half[:, None]
+        )  # [N,4,2]
+        c, si = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        corners = ctr[:, None] + np.stack(
+            [c * local[..., 0] - si * local[..., 1], si * local[..., 0] + c * local[..., 1]], -1
+        )
+        horizon = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+        shift = (vel * moving[:, None])[:, None, :] * horizon[None, :, None]  # [N,5,2]
+        pts = (corners[:, None] + shift[:, :, None]).reshape(-1, 2)  # [N*20, 2]
+        ps, pd, inside = self.path.project_many(pts, s - 20.0, s + 80.0)
+        n = len(objs)
+        ps, pd, inside = ps.reshape(n, 20), pd.reshape(n, 20), inside.reshape(n, 20)
+        pd = pd - self.offset(ps)
+        s0, s1, d0, d1, dc = ps.min(1), ps.max(1), pd.min(1), pd.max(1), pd[:, :4].mean(1)
+        ok = inside[:, :4].all(1)
+        return [
+            {
+                "obj": o,
+                "s0": float(s0[k]),
+                "s1": float(s1[k]),
+                "d0": float(d0[k]),
+                "d1": float(d1[k]),
+                "dc": float(dc[k]),
+            }
+            for k, o in enumerate(objs)
+            if ok[k]
+        ]
 
     def _blocking(self, rows, s: float, half: float):
         ego = self.world.params
@@ -288,14 +310,12 @@ class Expert:
                 if to_line < -0.5:
                     break
                 rules = w.rules
-                if not rules.must_stop_for_light(lane.id, w.t, to_line, v) and to_line < 60.0:
-                    rules.note_approach("ego", lane.id, max(to_line, 0.0) / max(v, 1.0))
                 commit = v * v / (2 * 2.5) + v * 0.6 + 4.0
                 if to_line < commit:
                     stopped = False
                     if rules.control(lane.id) == "stop":
                         if v < 0.3 and to_line < 5.0:
-                            self.stop_timer += w.dt
+                            self.stop_timer += w.t - self._last_t_prev
                             if self.stop_timer > 0.5:
                                 rules.note_waiting("ego", lane.id, w.t)
                         else:
@@ -312,7 +332,7 @@ class Expert:
             if lane.yield_to:
                 end = seg.s1 - front
                 if 0.0 < end < 40.0 and w.traffic.last_occ is not None:
-                    if w.traffic._merge_blocked(lane, w.traffic.last_occ, end, v):
+                    if w.traffic.merge_blocked(lane, w.traffic.last_occ, end, v, "ego"):
                         best = min(best, max(end - 1.0, 0.05))
         return best
 
@@ -338,6 +358,7 @@ class Expert:
         if self.yielding is not None and self.yielding not in self.offsets:
             self.yielding = None
         rows = self._objects(s)
+        self._last_t_prev, self._last_t = self._last_t, w.t
         half = w.params.width / 2 + cfg.corridor_margin
         self._route_change_gap(rows, s, v)
         self._maybe_yield(rows, s)

@@ -14,6 +14,8 @@ World frame: x east, y north, metres; headings counter-clockwise from +x; right-
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -134,8 +136,29 @@ class Lane:
     def line(self) -> LineString:
         return LineString(self.centerline)
 
+    @cached_property
+    def _fast(self) -> tuple[list[float], list[tuple[float, float, float, float, float]]]:
+        seg = [
+            (
+                float(a[0]),
+                float(a[1]),
+                float(b[0] - a[0]),
+                float(b[1] - a[1]),
+                math.atan2(b[1] - a[1], b[0] - a[0]),
+            )
+            for a, b in zip(self.centerline[:-1], self.centerline[1:], strict=True)
+        ]
+        return self.s.tolist(), seg
+
     def interpolate(self, s: float | np.ndarray) -> np.ndarray:
         """Poses ``[..., 3]`` (x, y, heading) at arc length(s) ``s`` (clamped to the lane)."""
+        if np.ndim(s) == 0:  # the hot path of the traffic update: plain floats
+            cum, seg = self._fast
+            q = min(max(float(s), 0.0), cum[-1])
+            i = min(max(bisect.bisect_right(cum, q) - 1, 0), len(seg) - 1)
+            x, y, dx, dy, h = seg[i]
+            u = (q - cum[i]) / max(cum[i + 1] - cum[i], 1e-12)
+            return np.array([x + u * dx, y + u * dy, h])
         s = np.clip(s, 0.0, self.length)
         x = np.interp(s, self.s, self.centerline[:, 0])
         y = np.interp(s, self.s, self.centerline[:, 1])

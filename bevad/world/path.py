@@ -169,7 +169,8 @@ class RoutePath:
         """Vectorised :meth:`project` of ``[P, 2]`` points onto the stretch ``[s_lo, s_hi]``.
 
         Returns:
-            ``(s [P], lateral [P])``.
+            ``(s [P], lateral [P], inside [P])``; ``inside`` is False for points beyond the
+            route's start or end.
         """
         lo = max(0, int(np.searchsorted(self.s, s_lo)) - 1)
         hi = min(len(self.points) - 1, int(np.searchsorted(self.s, s_hi)) + 1)
@@ -184,7 +185,10 @@ class RoutePath:
         rows = np.arange(len(xy))
         s = self.s[lo + k] + t[rows, k] * np.sqrt(denom[k])
         cross = ab[k, 0] * rel[rows, k, 1] - ab[k, 1] * rel[rows, k, 0]
-        return s, np.copysign(dist[rows, k], cross)
+        # points past either end of the whole route project onto an end point: flag them
+        t_k = t[rows, k]
+        outside = ((lo + k == 0) & (t_k <= 0.0)) | ((lo + k == len(self.points) - 2) & (t_k >= 1.0))
+        return s, np.copysign(dist[rows, k], cross), ~outside
 
     def segment_at(self, s: float) -> _Segment:
         for seg in self.segments:

@@ -104,7 +104,8 @@ class RightOfWay:
 
     def note_waiting(self, agent: Hashable, connector: int, since: float) -> None:
         """Record that ``agent`` is stopped at the stop line of ``connector`` since ``since``."""
-        self.waiting[connector].setdefault(agent, since)
+        if self.commit_of.get(agent) != connector:
+            self.waiting[connector].setdefault(agent, since)
 
     def request(
         self, agent: Hashable, connector: int, t: float, dist: float, speed: float, stopped: bool
@@ -154,6 +155,8 @@ class RightOfWay:
         c = self.commit_of.pop(agent, None)
         if c is not None:
             self.occupants[c].discard(agent)
+        for queue in self.waiting.values():
+            queue.pop(agent, None)
 
     def occupy(self, agent: Hashable, connector: int) -> None:
         """Mark an agent that is inside ``connector`` without having asked (an external ego)."""

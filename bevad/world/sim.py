@@ -155,9 +155,7 @@ class World:
             raise RuntimeError("World.step() called on a finished episode; call reset() first")
         self.external = control is not None
         n_sub = max(1, round(self.config.frame_dt / self.dt))
-        for k in range(n_sub):
-            if control is None and k > 0:
-                self._control, self._plan = self.expert.act()
+        for _ in range(n_sub):  # the expert decides at 10 Hz, the world moves at 20 Hz
             applied = control if control is not None else self._control
             self._sim_step(applied)
             if self.done:
@@ -276,6 +274,7 @@ class World:
             self.rules.release("ego")
         corners = self.ego.footprint()
         self.rules.begin_step()
+        self._note_ego_approach(front_s)
         self.scenario.update(self)
         self.traffic.step(
             self.t,
@@ -294,6 +293,20 @@ class World:
             self._finish("route_completed")
         elif self.t >= (self.config.timeout or 60.0 + self.route.length / 4.0):
             self._finish("timeout")
+
+    def _note_ego_approach(self, front_s: float) -> None:
+        """Tell the right-of-way book when the ego will reach its next connector."""
+        for seg in self.route.segments:
+            if seg.s0 < front_s - 0.5 or not self.map.lanes[seg.lane_id].is_connector:
+                continue
+            dist = seg.s0 - front_s
+            if dist < 60.0 and not self.rules.must_stop_for_light(
+                seg.lane_id, self.t, dist, self.ego.speed
+            ):
+                self.rules.note_approach(
+                    "ego", seg.lane_id, max(dist, 0.0) / max(self.ego.speed, 1.0)
+                )
+            return
 
     def _upcoming_connectors(self, front_s: float) -> list[int]:
         return [

@@ -1,0 +1,175 @@
+import json
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Point
+
+from bevad.world.lane_graph import MAP_LAYERS, MapError, RoadMap, offset_polyline
+from bevad.world.maps import BUILTIN_MAPS, make_map
+
+
+@pytest.fixture(scope="module", params=sorted(BUILTIN_MAPS))
+def road_map(request):
+    return make_map(request.param)
+
+
+def _driving(m):
+    return [ln for ln in m.lanes.values() if ln.kind == "driving"]
+
+
+def test_every_driving_lane_has_successor_and_predecessor(road_map):
+    for ln in _driving(road_map):
+        assert ln.successors, f"lane {ln.id} is a dead end"
+        assert ln.predecessors, f"lane {ln.id} cannot be entered"
+        for s in ln.successors:
+            assert ln.id in road_map.lanes[s].predecessors
+            # successors start where the lane ends
+            assert np.linalg.norm(road_map.lanes[s].centerline[0] - ln.centerline[-1]) < 0.05
+
+
+def test_driving_lane_graph_is_strongly_connected(road_map):
+    drv = {ln.id for ln in _driving(road_map)}
+    for edges in ("successors", "predecessors"):
+        start = next(iter(drv))
+        seen, todo = {start}, [start]
+        while todo:
+            for n in getattr(road_map.lanes[todo.pop()], edges):
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        assert seen == drv
+
+
+def test_polygons_are_valid_and_nonempty(road_map):
+    for layer in MAP_LAYERS:
+        ids, polys, _ = road_map.layer(layer)
+        assert len(ids) == len(polys)
+        for i, p in zip(ids, polys, strict=True):
+            assert p.is_valid and p.area > 0.5, f"{layer} {i}"
+
+
+def test_connectors_lie_inside_their_intersection(road_map):
+    for x in road_map.intersections.values():
+        area = x.polygon.buffer(0.01)
+        for c in x.connector_ids:
+            ln = road_map.lanes[c]
+            assert ln.is_connector and ln.intersection_id == x.id
+            assert area.contains(shapely.LineString(ln.centerline))
+
+
+def test_neighbours_are_symmetric_and_parallel(road_map):
+    for ln in road_map.lanes.values():
+        if ln.left_id is not None:
+            left = road_map.lanes[ln.left_id]
+            assert left.right_id == ln.id and left.roadblock_id == ln.roadblock_id
+            assert abs(ln.project(left.centerline[len(left.centerline) // 2])[1]) > 2.5
+        if ln.opposite_id is not None:
+            opp = road_map.lanes[ln.opposite_id]
+            assert opp.opposite_id == ln.id
+            # opposite lanes run the other way
+            assert (
+                np.dot(ln.centerline[-1] - ln.centerline[0], opp.centerline[-1] - opp.centerline[0])
+                < 0
+            )
+
+
+def test_roadblocks_group_their_lanes(road_map):
+    for rb in road_map.roadblocks.values():
+        assert rb.lane_ids
+        for i in rb.lane_ids:
+            assert road_map.lanes[i].roadblock_id == rb.id
+            assert road_map.lanes[i].is_connector == rb.is_connector
+
+
+def test_signals_bind_connectors_and_stop_lines(road_map):
+    for head in road_map.signals.values():
+        assert head.connector_ids
+        for c in head.connector_ids:
+            assert road_map.lanes[c].is_connector
+            assert road_map.lanes[c].intersection_id == head.intersection_id
+        assert head.stop_line.shape == (2, 2)
+    for lane_id, seg in road_map.stop_lines.items():
+        # a stop line sits across the end of its lane
+        assert np.linalg.norm(seg.mean(0) - road_map.lanes[lane_id].centerline[-1]) < 0.1
+
+
+def test_layer_queries_use_strtree():
+    m = make_map("town01")
+    lane = next(ln for ln in _driving(m) if not ln.is_connector)
+    mid = lane.centerline[len(lane.centerline) // 2]
+    assert lane.id in m.query("LANE", Point(*mid))
+    assert m.is_in_layer(mid, "ROADBLOCK")
+    assert not m.is_in_layer(np.array([1e5, 1e5]), "ROADBLOCK")
+    near = m.proximal(mid, 50.0)
+    assert set(near) == set(MAP_LAYERS) and lane.id in near["LANE"]
+    x = next(iter(m.intersections.values()))
+    assert m.is_in_layer(x.center, "INTERSECTION")
+    assert m.polygon("INTERSECTION", x.id).equals(x.polygon)
+    with pytest.raises(MapError, match="unknown map layer 'DRIVABLE'"):
+        m.layer("DRIVABLE")
+    with pytest.raises(MapError, match="has no object with id"):
+        m.polygon("LANE", -5)
+    with pytest.raises(MapError, match="has no lane"):
+        m.baseline_path(-5)
+
+
+def test_closest_lane_prefers_matching_heading():
+    m = make_map("town02")
+    lane = next(ln for ln in _driving(m) if not ln.is_connector and ln.opposite_id is not None)
+    pose = lane.interpolate(lane.length / 2)
+    assert m.closest_lane(pose) == lane.id
+    # on the centre line both lanes contain the point: the heading decides
+    edge = lane.left_boundary[len(lane.left_boundary) // 2]
+    assert m.closest_lane(np.array([*edge, pose[2]])) == lane.id
+    assert m.closest_lane(np.array([*edge, pose[2] + np.pi])) == lane.opposite_id
+
+
+def test_map_dict_round_trip_is_json_and_equal():
+    m = make_map("town01")
+    d = json.loads(json.dumps(m.to_dict()))
+    m2 = RoadMap.from_dict(d)
+    assert m2.to_dict() == m.to_dict()
+    assert set(m2.lanes) == set(m.lanes)
+    for layer in MAP_LAYERS:
+        a, b = m.layer(layer), m2.layer(layer)
+        assert a[0] == b[0]
+        assert all(
+            p.equals_exact(q, 1e-3) or p.symmetric_difference(q).area < 0.5
+            for p, q in zip(a[1], b[1], strict=True)
+        )
+
+
+def test_map_dict_errors_name_the_problem():
+    d = make_map("town02").to_dict()
+    with pytest.raises(MapError, match="schema_version 99"):
+        RoadMap.from_dict({**d, "schema_version": 99})
+    broken = dict(d)
+    del broken["lanes"]
+    with pytest.raises(MapError, match="missing or has a bad field"):
+        RoadMap.from_dict(broken)
+
+
+def test_static_scene_surfaces_and_markings():
+    scene = make_map("town01").static_scene()
+    surfaces = {s for _, s in scene.polygons}
+    styles = {s for _, s in scene.lines}
+    assert {
+        "offroad",
+        "sidewalk",
+        "road",
+        "intersection",
+        "crosswalk",
+        "parking",
+        "shoulder",
+    } <= surfaces
+    assert {"white_dashed", "white_solid", "yellow_solid", "stop_line", "kerb"} <= styles
+    assert scene.polygons[0][1] == "offroad"
+    for xy, _ in scene.polygons + scene.lines:
+        assert xy.ndim == 2 and xy.shape[1] == 2
+
+
+def test_offset_polyline_keeps_distance():
+    pts = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 10.0]])
+    off = offset_polyline(pts, -1.5)
+    assert np.allclose(off[0], [0.0, -1.5])
