@@ -25,6 +25,7 @@ import bevad
 #: subcommand name -> module with ``add_parser(subparsers)``, in the order of the flow.
 SUBCOMMANDS: dict[str, str] = {
     "contract": "bevad.contract_cli",
+    "convert": "bevad.data.convert",
     "demo": "bevad.demo",
 }
 

@@ -1,0 +1,189 @@
+"""Stream sampler vs TorchRL's stock SliceSampler, conversion speed, dataset size per frame.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_sampler.py                 # defaults below
+    python benchmarks/bench_sampler.py --frames 3000 --cameras 6 --height 128 --width 256
+
+Builds a synthetic dataset (episodes of contract rows with random images) in a temporary
+directory through the real :class:`bevad.data.dataset.BevADDataset` append path, then samples
+``[B, n]`` snippet batches from ``TensorDictReplayBuffer(TensorStorage(load_memmap(...)))`` with
+:class:`bevad.data.sampler.StreamSampler` and with the stock
+``SliceSampler(slice_len=n, traj_key="episode", cache_values=True)``, interleaved round by round
+so both see the same machine load; reports the median frames/s of each. It also times the
+conversion of hand-made frames (resize + targets + validate, one core) and the bytes per stored
+frame. The temporary dataset is deleted at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+
+from bevad.data.dataset import BevADDataset
+from bevad.data.frames import ConvertConfig, episode_to_tensordict
+from bevad.data.sampler import StreamSampler
+from bevad.data.storage import SnippetStorage
+from bevad.geometry import camera_to_ego
+from bevad.world.types import CameraSpec, EgoState, EpisodeInfo, Frame, ObjectState
+from tensordict_specs import frame_spec, random_tensordict, validate
+from tensordict_specs import keys as K
+
+
+def _info(n_cam: int, h: int, w: int, scenario: str = "synthetic", seed: int = 0) -> EpisodeInfo:
+    intr = np.array([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1.0]])
+    cams = [
+        CameraSpec(f"CAM_{i}", w, h, intr, camera_to_ego(1.0, 0, 1.5, yaw=2 * np.pi * i / n_cam))
+        for i in range(n_cam)
+    ]
+    return EpisodeInfo(scenario, [], {}, "synthetic", seed, np.zeros((2, 2)), [], cams, "bench")
+
+
+def build_dataset(
+    root: Path, frames: int, episode_len: int, n_cam: int, h: int, w: int
+) -> BevADDataset:
+    cfg = ConvertConfig(image_height=h, image_width=w)
+    spec = frame_spec(cfg.contract(n_cam))
+    ds = BevADDataset.create(root, cfg)
+    chunk = random_tensordict(spec, (episode_len,), seed=0)
+    chunk[K.FRAME] = torch.arange(episode_len)
+    chunk[K.OBS_IMAGES] = torch.randint(0, 256, chunk[K.OBS_IMAGES].shape, dtype=torch.uint8)
+    for e in range(frames // episode_len):
+        ds.append(chunk, _info(n_cam, h, w, seed=e), source=f"synthetic-{e}", sha256=f"{e:064x}")
+    return ds
+
+
+def bench_samplers(ds: BevADDataset, snippets: int, length: int, rounds: int, batches: int) -> dict:
+    frames = TensorDict.load_memmap(ds.root / "frames")
+    plain = TensorStorage(frames)
+    buffers = {
+        # what make_replay_buffer builds: StreamSampler + block-copy storage with buffer reuse
+        "stream+snippet_storage": TensorDictReplayBuffer(
+            storage=SnippetStorage(frames),
+            sampler=StreamSampler(length, seed=0),
+            batch_size=snippets * length,
+        ),
+        "stream+snippet_storage(no reuse)": TensorDictReplayBuffer(
+            storage=SnippetStorage(frames, reuse_buffers=False),
+            sampler=StreamSampler(length, seed=0),
+            batch_size=snippets * length,
+        ),
+        "stream+TensorStorage": TensorDictReplayBuffer(
+            storage=plain, sampler=StreamSampler(length, seed=0), batch_size=snippets * length
+        ),
+        "stock SliceSampler": TensorDictReplayBuffer(
+            storage=plain,
+            sampler=SliceSampler(slice_len=length, traj_key=K.EPISODE, cache_values=True),
+            batch_size=snippets * length,
+        ),
+    }
+    spec = ds.spec()
+    for name, rb in buffers.items():  # warm-up and contract check
+        batch = rb.sample()
+        if name.startswith("stream"):
+            validate(batch, spec)
+    rates: dict[str, list[float]] = {name: [] for name in buffers}
+    for _ in range(rounds):
+        for name, rb in buffers.items():
+            t0 = time.perf_counter()
+            for _ in range(batches):
+                batch = rb.sample()
+                if name.startswith("stock"):
+                    batch = batch.reshape(snippets, length)
+                del batch
+            rates[name].append(batches * snippets * length / (time.perf_counter() - t0))
+    return {name: statistics.median(v) for name, v in rates.items()}, rates
+
+
+def bench_conversion(
+    n_cam: int, h: int, w: int, scale: int = 1, frames: int = 100, objects: int = 20
+) -> float:
+    """Frames/s on one core of :func:`episode_to_tensordict` (images given, no JPEG decode)."""
+    rng = np.random.default_rng(0)
+    info = _info(n_cam, h * scale, w * scale)
+    out = []
+    for i in range(frames):
+        objs = [
+            ObjectState(
+                j,
+                "vehicle",
+                "car",
+                np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), 0.8]),
+                np.array([4.5, 1.9, 1.6]),
+                0.0,
+                np.zeros(2),
+            )
+            for j in range(objects)
+        ]
+        out.append(
+            Frame(
+                int(i * 1e8),
+                i,
+                EgoState(np.array([i * 0.5, 0, 0.0]), 5.0, np.array([5.0, 0]), np.zeros(2), 0.0),
+                3,
+                1,
+                objs,
+                [],
+                np.zeros((0, 3)),
+                {},
+                rng.integers(0, 256, (n_cam, h * scale, w * scale, 3), dtype=np.uint8),
+            )
+        )
+    cfg = ConvertConfig(image_height=h, image_width=w)
+    t0 = time.perf_counter()
+    episode_to_tensordict(info, out, cfg)
+    return frames / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--episode-len", type=int, default=150)
+    p.add_argument("--cameras", type=int, default=6)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=256)
+    p.add_argument("--snippets", type=int, default=8, help="B snippets per batch")
+    p.add_argument("--length", type=int, default=20, help="n frames per snippet")
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--batches", type=int, default=10, help="batches per round per sampler")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    tmp = Path(tempfile.mkdtemp(prefix="bevad_bench_sampler_"))
+    try:
+        t0 = time.perf_counter()
+        ds = build_dataset(
+            tmp / "ds", args.frames, args.episode_len, args.cameras, args.height, args.width
+        )
+        size = sum(f.stat().st_size for f in (tmp / "ds" / "frames").rglob("*.memmap"))
+        print(
+            f"dataset: {len(ds)} frames, {args.cameras}x3x{args.height}x{args.width} uint8, "
+            f"{size / 1e9:.2f} GB, {size / len(ds) / 1e6:.3f} MB/frame (built in {time.perf_counter() - t0:.0f} s)"
+        )
+        med, allr = bench_samplers(ds, args.snippets, args.length, args.rounds, args.batches)
+        stock = med["stock SliceSampler"]
+        print(
+            f"sampler, batches of [B={args.snippets}, n={args.length}] (median of {args.rounds} rounds):"
+        )
+        for name, rate in med.items():
+            print(
+                f"  {name:34s} {rate:7.0f} frames/s  {rate / stock:5.2f}x stock   rounds {[round(x) for x in allr[name]]}"
+            )
+        conv = bench_conversion(args.cameras, args.height, args.width)
+        print(
+            f"conversion (resize skipped at equal size + targets + validate, 1 core): {conv:.0f} frames/s"
+        )
+        conv2 = bench_conversion(args.cameras, args.height, args.width, scale=2)
+        print(f"conversion with 2x INTER_AREA down-scale: {conv2:.0f} frames/s")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,257 @@
+"""The stream sampler: batches of B snippets of n consecutive frames, for streaming training.
+
+The paper trains on short streams (n around 20 frames at 10 Hz) so the BEV memory can reuse the
+previous frame's BEV instead of recomputing it. :class:`StreamSampler` is a TorchRL
+:class:`~torchrl.data.replay_buffers.Sampler` for a static dataset:
+
+* it reads only the ``episode`` and ``frame`` columns once, precomputes every valid snippet start
+  (``n`` rows of one episode with consecutive frame indices), and draws starts uniformly with its
+  own seeded generator;
+* it returns a ``[B, n]`` index, so the buffer gathers each field once and hands back a ``[B, n]``
+  tensordict (TorchRL's stock ``SliceSampler`` first gathers every field, images included, just to
+  read the done flags, then the buffer gathers them again; see ``docs/benchmarks.md``);
+* ``is_init`` comes back True at each snippet's first frame only (through the sample info, which
+  :class:`~torchrl.data.TensorDictReplayBuffer` writes into the batch);
+* with ``world_size > 1`` each rank owns a disjoint set of whole episodes (greedy balance by
+  snippet count), so no two ranks ever draw the same frame;
+* ``state_dict()`` / ``load_state_dict()`` save and restore the generator for exact resume.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import TensorDictReplayBuffer, TensorStorage
+    >>> frames = TensorDict(
+    ...     {"episode": torch.tensor([0] * 6 + [1] * 4), "frame": torch.tensor([*range(6), *range(4)])},
+    ...     batch_size=[10],
+    ... )
+    >>> rb = TensorDictReplayBuffer(
+    ...     storage=TensorStorage(frames), sampler=StreamSampler(3, seed=0), batch_size=2 * 3
+    ... )
+    >>> batch = rb.sample()
+    >>> batch.batch_size, batch["is_init"][..., 0].tolist()
+    (torch.Size([2, 3]), [[True, False, False], [True, False, False]])
+    >>> bool((batch["frame"].diff(dim=1) == 1).all())
+    True
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.data.replay_buffers import Sampler
+from torchrl.data.replay_buffers.storages import Storage
+
+from tensordict_specs import keys as K
+
+__all__ = ["SamplerError", "StreamSampler", "valid_starts", "distributed_rank"]
+
+
+class SamplerError(ValueError):
+    """A sampler setting does not fit the data (names the setting and the fix)."""
+
+
+def distributed_rank(rank: int | None = None, world_size: int | None = None) -> tuple[int, int]:
+    """``(rank, world_size)``: the given values, else torch.distributed's, else ``(0, 1)``."""
+    dist = torch.distributed
+    initialised = dist.is_available() and dist.is_initialized()
+    if rank is None:
+        rank = dist.get_rank() if initialised else 0
+    if world_size is None:
+        world_size = dist.get_world_size() if initialised else 1
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise SamplerError(f"rank {rank} is not in [0, world_size={world_size})")
+    return int(rank), int(world_size)
+
+
+def valid_starts(episode: torch.Tensor, frame: torch.Tensor, length: int) -> torch.Tensor:
+    """Rows ``s`` where rows ``s .. s + length - 1`` are one episode's consecutive frames.
+
+    Args:
+        episode: ``[N]`` episode id per row.
+        frame: ``[N]`` frame index per row.
+        length: snippet length n.
+
+    Returns:
+        ``[S]`` int64 start rows, ascending.
+    """
+    episode, frame = episode.reshape(-1), frame.reshape(-1)
+    n = episode.numel()
+    if n < length:
+        return torch.zeros(0, dtype=torch.int64)
+    # A step is "good" when the next row continues the same episode at the next frame.
+    good = (episode[1:] == episode[:-1]) & (frame[1:] - frame[:-1] == 1)
+    if length == 1:
+        return torch.arange(n, dtype=torch.int64)
+    # Count of good steps in each window of length-1 steps, via a cumulative sum.
+    csum = torch.cat([torch.zeros(1, dtype=torch.int64), good.to(torch.int64).cumsum(0)])
+    window = csum[length - 1 :] - csum[: n - length + 1]
+    return torch.nonzero(window == length - 1).reshape(-1)
+
+
+def _partition_episodes(counts: dict[int, int], world_size: int) -> list[list[int]]:
+    """Greedy longest-first assignment of episodes to ranks, balancing snippet counts."""
+    loads = [0] * world_size
+    parts: list[list[int]] = [[] for _ in range(world_size)]
+    for ep, count in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])):
+        r = min(range(world_size), key=lambda i: (loads[i], i))
+        parts[r].append(ep)
+        loads[r] += count
+    return [sorted(p) for p in parts]
+
+
+class StreamSampler(Sampler):
+    """Uniform snippets of ``snippet_length`` consecutive frames from single episodes.
+
+    The buffer's ``batch_size`` counts frames (TorchRL's convention): ``batch_size = B * n``
+    gives ``B`` snippets and a ``[B, n]`` batch.
+
+    Args:
+        snippet_length: n, frames per snippet (paper: about 20).
+
+    Keyword Args:
+        episodes: restrict sampling to these episode ids (a split, see
+            :mod:`bevad.data.splits`); ``None`` samples every episode.
+        seed: seed of the sampler's own generator (the global RNG is not touched).
+        rank: this process's rank; defaults to torch.distributed's when initialised, else 0.
+        world_size: number of ranks; same default rule, else 1.
+        episode_key: column with the episode id.
+        frame_key: column with the frame index.
+
+    Raises:
+        SamplerError: on a bad length or rank, or (at the first sample) when there are fewer
+            episodes with a full snippet than ranks, or no valid snippet at all.
+    """
+
+    def __init__(
+        self,
+        snippet_length: int = 20,
+        *,
+        episodes: Sequence[int] | None = None,
+        seed: int = 0,
+        rank: int | None = None,
+        world_size: int | None = None,
+        episode_key: str = K.EPISODE,
+        frame_key: str = K.FRAME,
+    ):
+        if int(snippet_length) < 1:
+            raise SamplerError(f"snippet_length must be >= 1, got {snippet_length}")
+        self.snippet_length = int(snippet_length)
+        self.episodes = None if episodes is None else sorted(int(e) for e in episodes)
+        self.seed = int(seed)
+        self.rank, self.world_size = distributed_rank(rank, world_size)
+        self.episode_key, self.frame_key = episode_key, frame_key
+        self._generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.rank)
+        self._starts: torch.Tensor | None = None
+        self._built_for = -1
+        self.num_batches = 0
+
+    # --- valid starts ---------------------------------------------------------------------------
+    def _build(self, storage: Storage) -> torch.Tensor:
+        data = storage._storage if hasattr(storage, "_storage") else storage
+        n_rows = len(storage)
+        # Read just the two bookkeeping columns (never the images).
+        episode = data.get(self.episode_key)[:n_rows].reshape(-1).clone()
+        frame = data.get(self.frame_key)[:n_rows].reshape(-1).clone()
+        starts = valid_starts(episode, frame, self.snippet_length)
+        start_ep = episode[starts]
+        if self.episodes is not None:
+            keep = torch.isin(start_ep, torch.tensor(self.episodes, dtype=episode.dtype))
+            starts, start_ep = starts[keep], start_ep[keep]
+        if self.world_size > 1:
+            ids, counts = torch.unique(start_ep, return_counts=True)
+            if len(ids) < self.world_size:
+                raise SamplerError(
+                    f"{len(ids)} episode(s) have a full {self.snippet_length}-frame snippet, "
+                    f"fewer than world_size={self.world_size}: each rank needs its own episodes"
+                )
+            parts = _partition_episodes(
+                dict(zip(ids.tolist(), counts.tolist(), strict=True)), self.world_size
+            )
+            mine = torch.isin(start_ep, torch.tensor(parts[self.rank], dtype=episode.dtype))
+            starts = starts[mine]
+        if starts.numel() == 0:
+            raise SamplerError(
+                f"no episode{' in the split' if self.episodes is not None else ''} has "
+                f"{self.snippet_length} consecutive frames; lower snippet_length"
+            )
+        self._starts, self._built_for = starts, n_rows
+        return starts
+
+    def starts(self, storage: Storage) -> torch.Tensor:
+        """``[S]`` valid snippet start rows of this rank (computed once per storage size)."""
+        if self._starts is None or self._built_for != len(storage):
+            self._build(storage)
+        return self._starts
+
+    def _sampleable_count(self, storage: Storage, batch_size: int) -> int:
+        try:
+            return int(self.starts(storage).numel())
+        except SamplerError:
+            return 0
+
+    # --- sampling -------------------------------------------------------------------------------
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        """``[B, n]`` row indices and ``{"is_init": [B, n, 1]}`` for ``batch_size = B * n``."""
+        n = self.snippet_length
+        if batch_size % n:
+            raise SamplerError(
+                f"batch_size {batch_size} (frames) is not a multiple of snippet_length {n}; "
+                f"use batch_size = num_snippets * {n}"
+            )
+        starts = self.starts(storage)
+        pick = torch.randint(starts.numel(), (batch_size // n,), generator=self._generator)
+        index = starts[pick][:, None] + torch.arange(n)
+        is_init = torch.zeros(*index.shape, 1, dtype=torch.bool)
+        is_init[:, 0] = True
+        self.num_batches += 1
+        return index, {K.IS_INIT: is_init}
+
+    # --- state ----------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "snippet_length": self.snippet_length,
+            "seed": self.seed,
+            "rank": self.rank,
+            "world_size": self.world_size,
+            "episodes": self.episodes,
+            "num_batches": self.num_batches,
+            "generator": self._generator.get_state(),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        for name in ("snippet_length", "rank", "world_size", "episodes"):
+            if state_dict.get(name) != getattr(self, name):
+                raise SamplerError(
+                    f"checkpoint sampler has {name}={state_dict.get(name)!r}, this one "
+                    f"{getattr(self, name)!r}; build the sampler with the checkpoint's settings"
+                )
+        self.seed = int(state_dict["seed"])
+        self.num_batches = int(state_dict["num_batches"])
+        self._generator.set_state(state_dict["generator"])
+
+    def _empty(self) -> None:
+        self._starts, self._built_for = None, -1
+
+    def dumps(self, path: str | Path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = self.state_dict()
+        torch.save(state.pop("generator"), path / "sampler_generator.pt")
+        (path / "sampler_state.json").write_text(json.dumps(state))
+
+    def loads(self, path: str | Path) -> None:
+        path = Path(path)
+        state = json.loads((path / "sampler_state.json").read_text())
+        state["generator"] = torch.load(path / "sampler_generator.pt")
+        self.load_state_dict(state)
+
+    def __repr__(self) -> str:
+        split = "all" if self.episodes is None else f"{len(self.episodes)} episodes"
+        return (
+            f"{type(self).__name__}(snippet_length={self.snippet_length}, {split}, seed={self.seed}, "
+            f"rank={self.rank}/{self.world_size})"
+        )

@@ -1,0 +1,111 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+
+from bevad.data.dataset import BevADDataset
+from bevad.data.sampler import SamplerError, StreamSampler, distributed_rank, valid_starts
+from tensordict_specs import keys as K
+from tensordict_specs import validate
+from tests.data.conftest import LENGTHS
+
+
+def _rb(ds_dir, n=5, b=4, **kw):
+    frames = TensorDict.load_memmap(ds_dir / "frames")
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(frames), sampler=StreamSampler(n, **kw), batch_size=b * n
+    )
+
+
+def test_valid_starts_hand_case():
+    episode = torch.tensor([0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2])
+    frame = torch.tensor([0, 1, 2, 0, 1, 2, 3, 0, 1, 3, 4])  # episode 2 has a gap after frame 1
+    assert valid_starts(episode, frame, 3).tolist() == [0, 3, 4]
+    assert valid_starts(episode, frame, 2).tolist() == [0, 1, 3, 4, 5, 7, 9]
+    assert valid_starts(episode, frame, 1).tolist() == list(range(11))
+    assert valid_starts(episode, frame, 12).numel() == 0
+
+
+def test_snippets_are_contiguous_single_episode_with_is_init_at_start(small_dataset):
+    rb = _rb(small_dataset, n=6, b=5, seed=1)
+    spec = BevADDataset(small_dataset).spec()
+    for _ in range(10):
+        batch = rb.sample()
+        assert batch.batch_size == (5, 6)
+        validate(batch, spec)
+        assert (batch[K.FRAME].diff(dim=1) == 1).all()
+        assert (batch[K.EPISODE] == batch[K.EPISODE][:, :1]).all()
+        assert batch[K.IS_INIT][:, 0].all() and not batch[K.IS_INIT][:, 1:].any()
+
+
+def test_uniform_over_valid_starts(small_dataset):
+    rb = _rb(small_dataset, n=10, b=50, seed=0)
+    counts = torch.zeros(sum(LENGTHS), dtype=torch.int64)
+    for _ in range(200):
+        counts += torch.bincount(rb.sample()["index"][:, 0], minlength=counts.numel())
+    starts = rb.sampler.starts(rb.storage)
+    assert starts.numel() == sum(n - 10 + 1 for n in LENGTHS)
+    assert set(counts.nonzero().reshape(-1).tolist()) == set(starts.tolist())
+    expected = 200 * 50 / starts.numel()
+    assert counts[starts].float().std() / expected < 0.2  # binomial noise ~ 1/sqrt(95) ~ 0.10
+
+
+def test_seeded_and_resumable(small_dataset):
+    a, b = _rb(small_dataset, seed=3), _rb(small_dataset, seed=3)
+    assert torch.equal(a.sample()["index"], b.sample()["index"])
+    a.sample()
+    state = a.sampler.state_dict()
+    after = [a.sample()["index"] for _ in range(3)]
+    c = _rb(small_dataset, seed=99)
+    c.sampler.load_state_dict(state)
+    assert all(torch.equal(x, c.sample()["index"]) for x in after)
+    with pytest.raises(SamplerError, match="snippet_length=5, this one 7"):
+        StreamSampler(7).load_state_dict(state)
+
+
+def test_dumps_loads_round_trip(small_dataset, tmp_path):
+    a = _rb(small_dataset, seed=4)
+    a.sample()
+    a.sampler.dumps(tmp_path / "s")
+    nxt = a.sample()["index"]
+    b = _rb(small_dataset, seed=0)
+    b.sampler.loads(tmp_path / "s")
+    assert torch.equal(b.sample()["index"], nxt)
+
+
+def test_two_ranks_draw_disjoint_episodes(small_dataset):
+    seen = []
+    for rank in (0, 1):
+        rb = _rb(small_dataset, n=5, b=8, seed=0, rank=rank, world_size=2)
+        eps = set()
+        for _ in range(30):
+            eps |= set(rb.sample()[K.EPISODE].reshape(-1).tolist())
+        seen.append(eps)
+    assert not seen[0] & seen[1]
+    assert seen[0] | seen[1] == set(range(len(LENGTHS)))
+    # balanced by snippet count: 26+21+36+8+29+24 = 144 -> 72/72 is possible
+    loads = []
+    for rank in (0, 1):
+        rb = _rb(small_dataset, rank=rank, world_size=2)
+        loads.append(rb.sampler.starts(rb.storage).numel())
+    assert abs(loads[0] - loads[1]) <= 8
+
+
+def test_split_restriction_and_errors(small_dataset):
+    rb = _rb(small_dataset, n=5, b=4, episodes=[2])
+    assert rb.sample()[K.EPISODE].unique().tolist() == [2]
+    with pytest.raises(SamplerError, match="not a multiple of snippet_length 5"):
+        rb.sampler.sample(rb.storage, 7)
+    with pytest.raises(SamplerError, match="no episode in the split has 20 consecutive frames"):
+        _rb(small_dataset, n=20, b=1, episodes=[3]).sample()
+    with pytest.raises(SamplerError, match="fewer than world_size=8"):
+        _rb(small_dataset, n=5, b=1, rank=0, world_size=8).sample()
+    with pytest.raises(SamplerError, match="rank 2 is not in"):
+        StreamSampler(5, rank=2, world_size=2)
+    with pytest.raises(SamplerError, match="snippet_length must be >= 1"):
+        StreamSampler(0)
+
+
+def test_distributed_defaults_without_process_group():
+    assert distributed_rank() == (0, 1)
+    assert distributed_rank(1, 4) == (1, 4)
