@@ -21,6 +21,7 @@ import argparse
 import logging
 import multiprocessing as mp
 import os
+import re
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -373,34 +374,96 @@ def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectCo
 
 
 # --- the built-in world ------------------------------------------------------------------------
-class WorldSource:
-    """Episodes from the built-in world: the scenario sampler plans, the simulator runs the expert.
+_SPLIT = re.compile(r"^(train|heldout)_(\d+)$")
+_MAP_CACHE: dict[str, tuple[dict, StaticScene]] = {}
 
-    It calls the world core's documented entry points: ``bevad.world.scenarios.plan_episodes``
-    (count or split, seed, scenario filter -> scenario instances) and
-    ``bevad.world.sim.simulate_episode`` (instance, cameras, seed -> info, map, frames).
+
+def with_block_holes(scene: StaticScene, road_map) -> StaticScene:
+    """Add the city blocks inside the road network back as sidewalk and off-road ground.
+
+    ``RoadMap.static_scene`` gives ground polygons by their exterior ring only, so the blocks
+    enclosed by a ring of roads would be painted as road. Each interior ring of the drivable
+    area is drawn as sidewalk right after the road surface, and the same ring shrunk by the 3 m
+    sidewalk as off-road ground, before lane surfaces and markings.
+    """
+    area = road_map.drivable_area
+    polys = list(getattr(area, "geoms", [area]))
+    holes = []
+    for poly in polys:
+        for ring in getattr(poly, "interiors", []):
+            import shapely
+
+            inner = shapely.Polygon(ring)
+            holes.append((np.asarray(inner.exterior.coords), "sidewalk"))
+            shrunk = inner.buffer(-3.0)
+            for part in getattr(shrunk, "geoms", [shrunk]):
+                if not part.is_empty and part.geom_type == "Polygon":
+                    holes.append((np.asarray(part.exterior.coords), "offroad"))
+    if not holes:
+        return scene
+    surfaces = [surf for _, surf in scene.polygons]
+    last_road = max(
+        (i for i, surf in enumerate(surfaces) if surf == "road"), default=len(surfaces) - 1
+    )
+    polygons = scene.polygons[: last_road + 1] + holes + scene.polygons[last_road + 1 :]
+    return StaticScene(polygons, list(scene.lines))
+
+
+class WorldSource:
+    """Episodes from the built-in world: the route generator plans, :class:`World` runs the expert.
+
+    ``--episodes N`` samples ``N`` route-scenario instances (uniform over scenarios) with the run
+    seed; ``--split train_<n>`` is the data-scaling split of size ``n`` (a prefix of every larger
+    one) and ``--split heldout_<n>`` draws from the maps held out for closed-loop evaluation. The
+    episode seed is the instance's own seed, so an episode does not depend on how it was asked for.
     """
 
     def plan(self, episodes, split, seed, scenarios):
-        try:
-            from bevad.world import scenarios as world_scenarios
-        except ImportError as err:
-            raise CollectError(
-                "the built-in world's scenario sampler (bevad.world.scenarios) is not available"
-            ) from err
-        instances = world_scenarios.plan_episodes(
-            episodes=episodes, split=split, seed=seed, scenarios=scenarios
-        )
-        return [
-            EpisodeTask(i, episode_seed(seed, i), getattr(inst, "scenario", ""), inst)
-            for i, inst in enumerate(instances)
-        ]
+        from bevad.world import routes
+
+        if split is not None:
+            m = _SPLIT.match(split)
+            if m is None:
+                raise CollectError(
+                    f"unknown split {split!r}: use train_<n> (data-scaling splits) or heldout_<n>"
+                )
+            n = int(m.group(2))
+            if m.group(1) == "train":
+                instances = routes.data_scaling_splits(sizes=(n,), seed=seed)[split]
+            else:
+                instances = routes.heldout_split(n, seed=10_000 + seed)
+            if scenarios:
+                instances_i = [(i, x) for i, x in enumerate(instances) if x.scenario in scenarios]
+            else:
+                instances_i = list(enumerate(instances))
+        else:
+            instances = routes.sample_instances(
+                episodes, seed=seed, scenarios=list(scenarios) if scenarios else None
+            )
+            instances_i = list(enumerate(instances))
+        return [EpisodeTask(i, int(x.seed), x.scenario, x) for i, x in instances_i]
 
     def run(self, task, cameras):
-        from bevad.world import sim
+        from bevad.world.sim import World
 
-        result = sim.simulate_episode(task.spec, cameras=cameras, seed=task.seed)
-        return Episode(result.info, result.map_dict, result.scene, result.frames)
+        world = World(task.spec, seed=task.seed)
+        first = world.reset()
+        if world.map.map_id not in _MAP_CACHE:
+            _MAP_CACHE[world.map.map_id] = (
+                world.map.to_dict(),
+                with_block_holes(world.static_scene, world.map),
+            )
+        map_dict, scene = _MAP_CACHE[world.map.map_id]
+        info = world.info
+        info.cameras = list(cameras)
+
+        def frames():
+            yield first
+            while not world.done:
+                yield world.step()
+            info.outcome = world.outcome()
+
+        return Episode(info, map_dict, scene, frames())
 
 
 # --- CLI ---------------------------------------------------------------------------------------

@@ -137,3 +137,30 @@ def test_cli_parser_and_run(tmp_path, monkeypatch, capsys):
     assert LogReader(episode_path(tmp_path, 1)).info.seed == C.episode_seed(3, 1)
     with pytest.raises(SystemExit):
         parser.parse_args(["collect", "--out", str(tmp_path)])  # neither --episodes nor --split
+
+
+@pytest.mark.slow
+def test_world_source_plans_instances_and_splits():
+    routes = pytest.importorskip("bevad.world.routes")
+    src = C.WorldSource()
+    tasks = src.plan(3, None, 0, None)
+    insts = routes.sample_instances(3, seed=0)
+    assert [t.scenario for t in tasks] == [i.scenario for i in insts]
+    assert [t.seed for t in tasks] == [int(i.seed) for i in insts]
+    split = src.plan(None, "train_4", 0, None)
+    assert [t.spec.key() for t in split[:3]] == [t.spec.key() for t in tasks]  # prefix property
+    with pytest.raises(CollectError, match="unknown split 'big'.*train_<n>"):
+        src.plan(None, "big", 0, None)
+
+
+def test_block_holes_are_drawn_as_sidewalk_and_ground():
+    maps = pytest.importorskip("bevad.world.maps")
+    m = maps.make_map("town01")
+    scene = m.static_scene()
+    patched = C.with_block_holes(scene, m)
+    added = len(patched.polygons) - len(scene.polygons)
+    assert added >= 2 * len(m.drivable_area.interiors) > 0
+    surfaces = [s for _, s in patched.polygons]
+    first_hole = surfaces.index("road") + 1
+    assert surfaces[first_hole] == "sidewalk" and "offroad" in surfaces[first_hole:]
+    assert patched.lines == scene.lines
