@@ -2,8 +2,9 @@
 
 Written here rather than taken from diffusers (not a dependency): the planner needs one schedule
 (scaled-linear betas with a zero-terminal-SNR rescale), trailing timestep spacing, x0 prediction,
-clipping and eta = 0, which is about a hundred lines. ``tests/modules/test_ddim.py`` checks the
-numbers that diffusers' ``DDIMScheduler`` gives for the same settings (timesteps, alpha_bar ends).
+clipping and eta = 0, which is about a hundred lines. ``tests/modules/test_ddim.py`` checks it
+against hand-computed values: the reference's timesteps (999, 499 for S = 2), the schedule's ends
+(alpha_bar[T-1] = 0 exactly) and one DDIM update worked out from eq. (12).
 """
 
 from __future__ import annotations
