@@ -392,22 +392,24 @@ class StreamingBEV(TensorDictModuleBase):
         for t in range(td.batch_size[1]):
             frame = td[:, t]
             if self.mode == "recurrent":
-                self._recurrent_history(td, t)
-                self._encode(frame, self._history_memory)
+                self._encode(frame, self._recurrent_history(td, t))
             else:
                 self._encode(frame, self.memory)
             steps.append(frame.select(*self.out_keys, strict=False))
         td.update(torch.stack(steps, dim=1))
         return td
 
-    def _recurrent_history(self, td: TensorDictBase, t: int) -> None:
-        """Recompute the BEVs of the ``history`` frames before ``t`` without gradient (UniAD)."""
-        start = max(0, t - self.memory.cfg.history)
-        self._history_memory = BEVMemory(self.memory.cfg, self.memory.grid, self.memory.channels)
-        # the chain starts without history, like a UniAD sample; is_init inside it resets as usual
+    def _recurrent_history(self, td: TensorDictBase, t: int) -> BEVMemory:
+        """A fresh memory holding frame ``t - 1``'s BEV, recomputed without gradient (UniAD).
+
+        The chain starts ``history`` frames back (or at the snippet start) with no history, like
+        a UniAD sample; an ``is_init`` inside the chain resets it as usual.
+        """
+        memory = BEVMemory(self.memory.cfg, self.memory.grid, self.memory.channels)
         with torch.no_grad():
-            for s in range(start, t):
-                self._encode(td[:, s], self._history_memory)
+            for s in range(max(0, t - self.memory.cfg.history), t):
+                self._encode(td[:, s], memory)
+        return memory
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Dispatch on ``td.batch_size``: ``[]`` / ``[B]`` one step, ``[B, T]`` a snippet."""
