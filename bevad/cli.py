@@ -27,6 +27,8 @@ SUBCOMMANDS: dict[str, str] = {
     "contract": "bevad.contract_cli",
     "convert": "bevad.data.convert",
     "demo": "bevad.demo",
+    "score": "navsim_adapter.cli",
+    "leaderboard": "navsim_adapter.cli",
 }
 
 

@@ -1,0 +1,216 @@
+"""``bevad score`` and ``bevad leaderboard``.
+
+    bevad score --scenes logs/ --planner constant_velocity --out runs/cv.csv
+    bevad score --scenes logs/ --planner human --version v2 --workers 2
+    bevad score --scenes navsim_logs/test --maps-root $NUPLAN_MAPS_ROOT --submission submission.pkl
+    bevad score --scenes data/val.scenes.pkl --planner runs/bevad_s/checkpoint  # via a loader hook
+    bevad leaderboard add --db lb.sqlite --name cv --results runs/cv.csv --split world-val
+    bevad leaderboard show --db lb.sqlite --format md
+    bevad leaderboard show --db lb.sqlite --format html --out leaderboard.html
+
+``bevad score`` writes NAVSIM's per-token CSV (with an ``average`` row; errors in
+``<out>.errors.csv``) and prints a summary. A scene whose plan is bad (wrong number of poses, NaN,
+missing token) or whose data is unusable is reported invalid; the rest are scored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from navsim_adapter.pdms import ScorerConfig
+from navsim_adapter.simulation import LQRConfig
+
+__all__ = ["add_parser", "run_leaderboard", "run_score"]
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers) -> None:
+    """Register ``score`` and ``leaderboard`` (idempotent: bevad.cli calls it once per name)."""
+    if "score" not in subparsers.choices:
+        _add_score(subparsers)
+    if "leaderboard" not in subparsers.choices:
+        _add_leaderboard(subparsers)
+
+
+def _add_score(subparsers) -> None:
+    p = subparsers.add_parser(
+        "score",
+        help="open-loop PDMS v1.1 / EPDMS of a planner or a submission",
+        description="Score a planner or a submission on NAVSIM-style scenes (PDMS v1.1 or EPDMS v2).",
+    )
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        required=True,
+        help="world .mcap logs, OpenScene .pkl logs, *.scenes.pkl files or directories",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument(
+        "--planner",
+        help="constant_velocity | human | pdm_closed | ego_mlp:WEIGHTS | a checkpoint path",
+    )
+    src.add_argument("--submission", help="a NAVSIM submission .pkl, or .json / .csv / .parquet")
+    p.add_argument(
+        "--version",
+        choices=("v1.1", "v2"),
+        default="v1.1",
+        help="metric set (default v1.1, the navtest leaderboard)",
+    )
+    p.add_argument("--out", default="results.csv", help="per-scene CSV (default results.csv)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all CPUs)")
+    p.add_argument("--backend", choices=("process", "ray"), default="process")
+    p.add_argument("--chunk-size", type=int, default=64, help="scenes per task")
+    p.add_argument(
+        "--stride", type=int, default=5, help="world logs: frames between scenes (5 = 0.5 s)"
+    )
+    p.add_argument("--maps-root", help="OpenScene logs: NUPLAN_MAPS_ROOT with the nuPlan GPKG maps")
+    p.add_argument(
+        "--no-navsim-exact",
+        action="store_true",
+        help="use the corrected LQR banded matrix instead of NAVSIM's",
+    )
+    p.add_argument(
+        "--solver",
+        choices=("pinv", "solve"),
+        default="pinv",
+        help="LQR least squares (pinv as NAVSIM; solve is faster, same numbers)",
+    )
+    p.add_argument(
+        "--no-human-filter", action="store_true", help="v2: disable the human false-positive filter"
+    )
+    p.add_argument("--leaderboard", help="also add the result to this leaderboard SQLite file")
+    p.add_argument("--name", help="leaderboard entry name (default: planner or submission name)")
+    p.add_argument("--split", default="custom", help="leaderboard split label")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_score)
+
+
+def _add_leaderboard(subparsers) -> None:
+    p = subparsers.add_parser(
+        "leaderboard", help="keep and render a local PDMS leaderboard (SQLite)"
+    )
+    sub = p.add_subparsers(dest="lb_command", metavar="ACTION", required=True)
+    add = sub.add_parser("add", help="add a results CSV as an entry")
+    add.add_argument("--db", required=True, help="leaderboard SQLite file (created if missing)")
+    add.add_argument("--name", required=True)
+    add.add_argument("--results", required=True, help="CSV written by bevad score (or NAVSIM)")
+    add.add_argument("--split", default="custom")
+    add.add_argument("--config", default="{}", help="JSON object describing the run")
+    show = sub.add_parser("show", help="render the leaderboard")
+    show.add_argument("--db", required=True)
+    show.add_argument("--version", choices=("v1.1", "v2"), default="v1.1")
+    show.add_argument("--split", default=None)
+    show.add_argument("--format", choices=("md", "html"), default="md")
+    show.add_argument("--out", help="write to this file instead of stdout")
+    p.set_defaults(func=run_leaderboard)
+
+
+def _config(args) -> ScorerConfig:
+    return ScorerConfig(
+        version=args.version,
+        navsim_exact=not args.no_navsim_exact,
+        human_penalty_filter=not args.no_human_filter,
+        lqr=LQRConfig(navsim_exact=not args.no_navsim_exact, solver=args.solver),
+    )
+
+
+def run_score(args: argparse.Namespace) -> int:
+    from navsim_adapter.baselines import load_planner
+    from navsim_adapter.runner import format_summary, score_scenes, write_results_csv
+    from navsim_adapter.scene_io import load_scenes
+    from navsim_adapter.submission import read_submission
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.chunk_size < 1 or args.stride < 1:
+        raise ValueError("--chunk-size and --stride must be >= 1")
+    cfg = _config(args)
+    provider = None
+    if args.maps_root:
+        from navsim_adapter.openscene import nuplan_map_provider
+
+        provider = nuplan_map_provider(args.maps_root)
+    scenes = load_scenes(args.scenes, stride=args.stride, map_provider=provider)
+    if not scenes:
+        raise ValueError(
+            f"no scenes in {args.scenes}: logs too short (a scene needs 1.5 s history + 5 s future)?"
+        )
+    planner = plans = None
+    if args.planner:
+        planner = load_planner(args.planner)
+    else:
+        plans = read_submission(args.submission)
+        unknown = sorted(set(plans) - {s.token for s in scenes})
+        if unknown:
+            log.warning(
+                "%d submission tokens are not in the scenes (e.g. %s); ignored",
+                len(unknown),
+                unknown[:3],
+            )
+    rows = score_scenes(
+        scenes,
+        planner=planner,
+        plans=plans,
+        cfg=cfg,
+        workers=args.workers,
+        backend=args.backend,
+        chunk_size=args.chunk_size,
+        progress=not args.no_progress,
+    )
+    out = write_results_csv(rows, args.out, cfg)
+    print(format_summary(rows, cfg))
+    print(f"per-scene results: {out}")
+    bad = [r for r in rows if not r["valid"]]
+    for r in bad[:10]:
+        print(f"  invalid {r['token']}: {r['error']}", file=sys.stderr)
+    if len(bad) > 10:
+        print(f"  ... and {len(bad) - 10} more in {out}.errors.csv", file=sys.stderr)
+    if args.leaderboard:
+        from navsim_adapter.leaderboard import Leaderboard, read_average_row
+
+        metrics, n, version = read_average_row(out)
+        name = args.name or args.planner or Path(args.submission).stem
+        config = {
+            "planner": args.planner,
+            "submission": args.submission,
+            "navsim_exact": cfg.navsim_exact,
+            "solver": args.solver,
+        }
+        Leaderboard(args.leaderboard).add(
+            name, version, args.split, metrics, num_scenes=n, config=config
+        )
+        print(f"added {name!r} to {args.leaderboard}")
+    return 0
+
+
+def run_leaderboard(args: argparse.Namespace) -> int:
+    from navsim_adapter.leaderboard import Leaderboard, read_average_row
+
+    db = Leaderboard(args.db)
+    if args.lb_command == "add":
+        try:
+            config = json.loads(args.config)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--config is not valid JSON: {err}") from None
+        metrics, n, version = read_average_row(args.results)
+        entry = db.add(args.name, version, args.split, metrics, num_scenes=n, config=config)
+        print(
+            f"entry {entry}: {args.name} ({version}, {args.split}) PDMS {100 * metrics['score']:.2f}"
+        )
+        return 0
+    text = (
+        db.to_markdown(args.version, args.split)
+        if args.format == "md"
+        else db.to_html(args.version, args.split)
+    )
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
+    return 0

@@ -1,0 +1,131 @@
+"""Save and load scenes (``*.scenes.pkl``), and load scenes from any supported source.
+
+A scene file is a pickle of plain types (numpy arrays, lists, dicts, WKB bytes for the map),
+read back with the restricted unpickler, so a scene file from elsewhere cannot run code. Maps are
+stored once per file however many scenes share them.
+
+Examples:
+    >>> import tempfile, pathlib
+    >>> from navsim_adapter.testing import straight_scene, agent
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "x.scenes.pkl"
+    >>> _ = save_scenes([straight_scene(agents=[agent("car", x=9.0)])], path)
+    >>> [s.token for s in load_scenes([path])]
+    ['scene_0']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from navsim_adapter import safe_pickle
+from navsim_adapter.map_api import MapAPI
+from navsim_adapter.scene import AgentInput, EgoInit, Observation, Scene, SceneError
+
+__all__ = ["SCENE_FILE_SUFFIX", "load_scenes", "save_scenes", "scene_from_dict", "scene_to_dict"]
+
+log = logging.getLogger(__name__)
+
+SCENE_FILE_SUFFIX = ".scenes.pkl"
+SCENE_FILE_VERSION = 1
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """Plain-type form of a scene; the map is referenced by name."""
+    out = {f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)}
+    out["map_api"] = scene.map_api.name
+    out["ego"] = dataclasses.asdict(scene.ego)
+    out["observation"] = dataclasses.asdict(scene.observation)
+    ai = scene.agent_input
+    out["agent_input"] = None if ai is None else {**dataclasses.asdict(ai), "cameras": None}
+    return out
+
+
+def scene_from_dict(data: dict, maps: dict[str, MapAPI]) -> Scene:
+    data = dict(data)
+    name = data["map_api"]
+    if name not in maps:
+        raise SceneError(
+            f"scene {data.get('token')!r} refers to map {name!r}, which the file lacks"
+        )
+    data["map_api"] = maps[name]
+    data["ego"] = EgoInit(**data["ego"])
+    data["observation"] = Observation(**data["observation"])
+    if data.get("agent_input") is not None:
+        data["agent_input"] = AgentInput(**data["agent_input"])
+    return Scene(**data)
+
+
+def save_scenes(scenes: Sequence[Scene], path: str | Path) -> Path:
+    """Write scenes (without camera images) to ``path``."""
+    maps = {s.map_api.name: s.map_api for s in scenes}
+    body = {
+        "version": SCENE_FILE_VERSION,
+        "maps": {k: m.to_dict() for k, m in maps.items()},
+        "scenes": [scene_to_dict(s) for s in scenes],
+    }
+    return safe_pickle.dump(body, path)
+
+
+def _load_scene_file(path: Path) -> list[Scene]:
+    body = safe_pickle.load(path)
+    if not isinstance(body, dict) or body.get("version") != SCENE_FILE_VERSION:
+        raise SceneError(f"{path}: not a bevad scene file (version {SCENE_FILE_VERSION} expected)")
+    maps = {k: MapAPI.from_dict(v) for k, v in body["maps"].items()}
+    return [scene_from_dict(d, maps) for d in body["scenes"]]
+
+
+def _expand(paths: Iterable[str | Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.suffix in (".mcap", ".pkl") and q.is_file())
+            if not found:
+                raise FileNotFoundError(
+                    f"{p}: no .mcap logs, OpenScene .pkl logs or scene files in it"
+                )
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f"scene source not found: {p}")
+    return out
+
+
+def load_scenes(
+    paths: Iterable[str | Path],
+    *,
+    stride: int = 5,
+    map_provider=None,
+) -> list[Scene]:
+    """Scenes from world logs (``.mcap``), scene files (``.scenes.pkl``) or OpenScene logs (``.pkl``).
+
+    Args:
+        paths: files or directories (searched recursively).
+        stride: world logs: frames between scene starts (5 = 0.5 s).
+        map_provider: OpenScene logs: ``map_location -> MapAPI`` (see
+            :func:`navsim_adapter.openscene.nuplan_map_provider`).
+
+    Returns:
+        Every scene, in file order.
+    """
+    scenes: list[Scene] = []
+    for path in _expand(paths):
+        if path.suffix == ".mcap":
+            from navsim_adapter.world_scenes import scenes_from_log
+
+            scenes.extend(scenes_from_log(path, stride=stride))
+        elif path.name.endswith(SCENE_FILE_SUFFIX):
+            scenes.extend(_load_scene_file(path))
+        else:
+            from navsim_adapter.openscene import scenes_from_openscene_log
+
+            scenes.extend(scenes_from_openscene_log(path, map_provider=map_provider))
+    tokens = [s.token for s in scenes]
+    if len(set(tokens)) != len(tokens):
+        dup = sorted({t for t in tokens if tokens.count(t) > 1})[:5]
+        raise SceneError(f"duplicate scene tokens {dup}: a source was given twice?")
+    log.info("loaded %d scenes", len(scenes))
+    return scenes

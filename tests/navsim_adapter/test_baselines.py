@@ -1,0 +1,69 @@
+import numpy as np
+import pytest
+import torch
+
+from navsim_adapter.baselines import (
+    EgoStatusMLP,
+    EgoStatusMLPPlanner,
+    PlannerError,
+    ego_status_features,
+    load_planner,
+    register_checkpoint_loader,
+)
+from navsim_adapter.testing import straight_scene
+
+
+def test_constant_velocity_and_human():
+    s = straight_scene(6.0)
+    np.testing.assert_allclose(
+        load_planner("constant_velocity").plan(s)[:, 0], np.arange(1, 9) * 3.0
+    )
+    np.testing.assert_allclose(load_planner("human").plan(s), s.human_future)
+    assert load_planner("human").requires_scene
+
+
+def test_pdm_closed_planner_gives_eight_poses():
+    plan = load_planner("pdm_closed").plan(straight_scene(8.0))
+    assert plan.shape == (8, 3) and plan[-1, 0] > plan[0, 0] > 0
+
+
+def test_ego_mlp_learns_constant_velocity(tmp_path):
+    torch.manual_seed(0)
+    scenes = [straight_scene(float(v)) for v in np.linspace(2.0, 12.0, 24)]
+    x = np.stack([ego_status_features(s.agent_input) for s in scenes])
+    y = np.stack([s.human_future for s in scenes])
+    model = EgoStatusMLP(hidden=64)
+    losses = model.fit(x, y, epochs=40, batch_size=12, lr=3e-3)
+    assert losses[-1] < 0.25 * losses[0]
+    path = model.save(tmp_path / "mlp.safetensors")
+    assert tuple(x.shape) == (24, 8)
+    with pytest.raises(ValueError, match=r"expected \[N, 8\]"):
+        model.fit(x[:, :4], y)
+    big = EgoStatusMLP()
+    assert (
+        sum(p.numel() for p in big.parameters())
+        == 8 * 512 + 512 + 2 * (512 * 512 + 512) + 512 * 24 + 24
+    )
+    small_loaded = EgoStatusMLP(hidden=64)
+    small_loaded.load_state_dict(
+        torch.load if False else __import__("safetensors.torch").torch.load_file(str(path))
+    )
+    planner = EgoStatusMLPPlanner(small_loaded)
+    plan = planner.plan_batch([straight_scene(7.0)])[0]
+    assert plan.shape == (8, 3) and abs(plan[-1, 0] - 28.0) < 6.0
+
+
+def test_checkpoint_loader_hook(tmp_path):
+    ckpt = tmp_path / "policy"
+    ckpt.mkdir()
+
+    class Fake:
+        name = "fake"
+
+    def loader(path):
+        return Fake() if path == ckpt else None
+
+    register_checkpoint_loader(loader)
+    assert isinstance(load_planner(str(ckpt)), Fake)
+    with pytest.raises(PlannerError, match="ego_mlp' needs weights"):
+        load_planner("ego_mlp")
