@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 
 _SHIFT = 4  # sub-pixel bits for cv2 polygon filling
 _SCALE = float(1 << _SHIFT)
+_TILE = 40.0  # m: big ground polygons are cut into tiles so per-frame culling drops most of them
 _MAXV = 8  # vertices per actor face (quads are padded by repeating the last vertex)
 
 SURFACE_COLOURS: dict[str, tuple[int, int, int]] = {
@@ -395,14 +396,65 @@ def _dashes(xy: np.ndarray, dash: float, gap: float) -> list[np.ndarray]:
     return out
 
 
-def _ground_quad(a: np.ndarray, b: np.ndarray, width: float) -> np.ndarray | None:
-    d = b - a
-    n = np.linalg.norm(d)
-    if n < 1e-6:
-        return None
-    off = np.array([-d[1], d[0]]) / n * (width / 2.0)
-    q = np.stack([a - off, b - off, b + off, a + off])
-    return np.concatenate([q, np.zeros((4, 1))], axis=1)
+def _tiles(xy: np.ndarray, tile: float) -> list[np.ndarray]:
+    """Cut a polygon ``[K, 2]`` larger than ``tile`` into pieces on a ``tile`` m grid."""
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    if (hi - lo).max() <= tile:
+        return [xy]
+    import shapely
+
+    poly = shapely.make_valid(shapely.Polygon(xy))
+    out = []
+    for x0 in np.arange(np.floor(lo[0] / tile) * tile, hi[0], tile):
+        for y0 in np.arange(np.floor(lo[1] / tile) * tile, hi[1], tile):
+            piece = poly.intersection(shapely.box(x0, y0, x0 + tile, y0 + tile))
+            for part in getattr(piece, "geoms", [piece]):
+                if part.geom_type != "Polygon" or part.area < 1e-6:
+                    continue
+                if part.interiors:  # a hole inside one tile: split it once more
+                    for sub in _tiles(np.asarray(part.exterior.coords)[:-1], tile / 2):
+                        out.append(sub)
+                    continue
+                out.append(np.asarray(part.exterior.coords)[:-1])
+    return out
+
+
+def _chunks(xy: np.ndarray, max_points: int = 12) -> list[np.ndarray]:
+    """Split a polyline (duplicate points dropped) into pieces sharing their end points."""
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
+    xy = xy[keep]
+    if len(xy) < 2:
+        return []
+    step = max_points - 1
+    return [xy[i : i + max_points] for i in range(0, len(xy) - 1, step)]
+
+
+def _strips(xy: np.ndarray, width: float) -> list[np.ndarray]:
+    """A painted line of ``width`` along a polyline as ground polygons ``[2K, 3]`` (~20 m each).
+
+    One polygon per piece instead of one quad per segment: far fewer draw calls per frame.
+    """
+    out = []
+    for piece in _chunks(xy):
+        d = np.diff(piece, axis=0)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        tangent = np.concatenate([d[:1], d[:-1] + d[1:], d[-1:]])
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1) * (width / 2.0)
+        ring = np.concatenate([piece + normal, (piece - normal)[::-1]])
+        out.append(np.concatenate([ring, np.zeros((len(ring), 1))], axis=1))
+    return out
+
+
+def _ribbons(xy: np.ndarray, height: float) -> list[np.ndarray]:
+    """A vertical strip (kerb face) of ``height`` along a polyline, as polygons ``[2K, 3]``."""
+    out = []
+    for piece in _chunks(xy):
+        k = len(piece)
+        bottom = np.concatenate([piece, np.zeros((k, 1))], axis=1)
+        top = np.concatenate([piece[::-1], np.full((k, 1), height)], axis=1)
+        out.append(np.concatenate([bottom, top]))
+    return out
 
 
 def _zebra(poly: np.ndarray) -> list[np.ndarray]:
@@ -453,6 +505,8 @@ class Renderer:
         self.cam2ego = np.stack([np.asarray(c.cam2ego, float) for c in cameras])  # [C, 4, 4]
         self.ego2cam = invert_se3(self.cam2ego)
         self._planes = self._frustum_planes()  # [C, 5, 4]
+        norms = np.linalg.norm(self._planes[..., :3], axis=-1, keepdims=True)
+        self._unit_planes = self._planes / norms  # signed distances, for bounding-sphere culling
         self._prepare_scene(scene)
         self.lighting = _default_lighting()
         self._rng = np.random.default_rng(self.config.seed)
@@ -494,8 +548,9 @@ class Renderer:
                     f"StaticScene.polygons[{i}]: unknown surface {surface!r}; "
                     f"use one of {sorted(SURFACE_COLOURS)}"
                 )
-            polys.append(np.concatenate([xy, np.zeros((len(xy), 1))], axis=1))
-            surfaces.append(surface)
+            for tile in _tiles(xy, _TILE):
+                polys.append(np.concatenate([tile, np.zeros((len(tile), 1))], axis=1))
+                surfaces.append(surface)
         marks, mark_styles, kerbs = [], [], []
         for i, item in enumerate(scene.lines):
             xy, style = item
@@ -508,20 +563,13 @@ class Renderer:
                 )
             _, width, dash, gap = LINE_STYLES[style]
             if style == "kerb":
-                for a, b in zip(xy[:-1], xy[1:], strict=False):
-                    if np.linalg.norm(b - a) > 1e-6:
-                        z0, z1 = np.zeros(1), np.full(1, KERB_HEIGHT)
-                        kerbs.append(
-                            np.stack([np.r_[a, z0], np.r_[b, z0], np.r_[b, z1], np.r_[a, z1]])
-                        )
+                kerbs.extend(_ribbons(xy, KERB_HEIGHT))
                 continue
             segments = _dashes(xy, dash, gap) if dash else [xy]
             for seg in segments:
-                for a, b in zip(seg[:-1], seg[1:], strict=False):
-                    q = _ground_quad(a, b, width)
-                    if q is not None:
-                        marks.append(q)
-                        mark_styles.append(style)
+                for strip in _strips(seg, width):
+                    marks.append(strip)
+                    mark_styles.append(style)
         for xy3, surface in zip(polys, surfaces, strict=False):
             if surface == "crosswalk":
                 for bar in _zebra(xy3[:, :2]):
@@ -667,30 +715,34 @@ class Renderer:
         e = self.config.ground_extent
         quad = np.array([[-e, -e, 0], [e, -e, 0], [e, e, 0], [-e, e, 0]], float)
         quad[:, :2] += pose[:2]
-        # distance cull against the ego (bounding circles), then one transform for all cameras
+        # distance cull against the ego (bounding circles)
         dist = np.linalg.norm(self._centres - pose[:2], axis=1) - self._radii
         keep = np.flatnonzero(dist <= self.config.max_distance)
-        if len(keep):
-            counts = np.diff(self._offsets)[keep]
-            starts = self._offsets[keep]
-            sub_off = np.concatenate([[0], np.cumsum(counts)])
-            idx = np.repeat(starts - sub_off[:-1], counts) + np.arange(sub_off[-1])
-            verts = self._verts[idx]
-            convex = keep >= self._n_poly  # marking quads and kerb strips are convex
+        centres = np.concatenate([self._centres[keep], np.zeros((len(keep), 1))], axis=1)
+        counts_all = np.diff(self._offsets)
         for c in range(len(self.cameras)):
             img = images[c]
             R, t = world2cam[c, :3, :3], world2cam[c, :3, 3]
             self._fill(img, clip_polygon_near(quad @ R.T + t, near), c, self._offroad, True)
             if not len(keep):
                 continue
-            pts = verts @ R.T + t  # [V, 3]
+            # frustum cull with bounding spheres, then per-vertex work for the survivors only
+            sd = (centres @ R.T + t) @ self._unit_planes[c, :, :3].T + self._unit_planes[c, :, 3]
+            sel = keep[(sd >= -self._radii[keep, None]).all(axis=1)]
+            if not len(sel):
+                continue
+            counts = counts_all[sel]
+            sub_off = np.concatenate([[0], np.cumsum(counts)])
+            idx = np.repeat(self._offsets[sel] - sub_off[:-1], counts) + np.arange(sub_off[-1])
+            pts = self._verts[idx] @ R.T + t  # [V, 3]
             tests = pts @ self._planes[c, :, :3].T + self._planes[c, :, 3]  # [V, 5]
             vis = (np.maximum.reduceat(tests, sub_off[:-1], axis=0) >= 0).all(axis=1)
             behind = np.minimum.reduceat(tests[:, 0], sub_off[:-1]) < 0
             pix = self._project(pts, c)  # garbage for vertices behind; those polygons are clipped
+            bounds = sub_off.tolist()
+            colours = self._colours
             for j in np.flatnonzero(vis).tolist():
-                k = int(keep[j])
-                a, b = int(sub_off[j]), int(sub_off[j + 1])
+                a, b = bounds[j], bounds[j + 1]
                 if behind[j]:
                     p = clip_polygon_near(pts[a:b], near)
                     if len(p) < 3:
@@ -698,10 +750,7 @@ class Renderer:
                     q = self._project(p, c)
                 else:
                     q = pix[a:b]
-                if convex[j]:
-                    cv2.fillConvexPoly(img, q, self._colours[k], cv2.LINE_8, _SHIFT)
-                else:
-                    cv2.fillPoly(img, [q], self._colours[k], cv2.LINE_8, _SHIFT)
+                cv2.fillPoly(img, [q], colours[sel[j]], cv2.LINE_8, _SHIFT)
 
     def _actor_faces(self, pose, objects, traffic_lights):
         fb = _FaceBuilder()
