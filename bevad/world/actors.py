@@ -373,8 +373,10 @@ class Traffic:
                 if to_line < commit_dist:
                     stopped = self._stopped_at_line(v, nxt.id, to_line, dt, t)
                     if not self.rules.request(v.id, nxt.id, t, to_line, v.speed, stopped):
-                        if to_line - 1.0 < gap:
-                            gap, lead_speed = max(to_line - 1.0, 0.05), 0.0
+                        # a line is not a car: come to rest about 1 m before it, not s0 before
+                        line_gap = to_line - 1.0 + v.min_gap
+                        if line_gap < gap:
+                            gap, lead_speed = max(line_gap, 0.05), 0.0
             if (
                 lane.yield_to
                 and end - length / 2 < 40.0

@@ -42,7 +42,7 @@ class ExpertConfig:
     b_comf: float = 3.0
     headway: float = 1.0
     min_gap: float = 3.0
-    static_gap: float = 7.0  # stop further back from a blocker, to leave room to swerve round it
+    static_gap: float = 9.0  # stop further back from a blocker, to leave room to swerve round it
     lat_accel: float = 2.2  # curve speed: v = sqrt(lat_accel / curvature)
     corridor_margin: float = 0.35
     plan_steps: int = 20
@@ -180,15 +180,28 @@ class Expert:
     def _lane_clear(
         self, rows, s_lo: float, s_hi: float, d_lo: float, d_hi: float, oncoming_time: float = 0.0
     ) -> bool:
+        """Whether no moving vehicle is in the strip ``[s_lo, s_hi] x [d_lo, d_hi]`` (path frame).
+
+        Oncoming vehicles count if they are ahead and would reach ``s_hi`` within
+        ``oncoming_time``; vehicles going our way count if they are alongside or would close up
+        from behind within 3 s.
+        """
+        v_ego = self.world.ego.speed
         for r in rows:
             o = r["obj"]
             if o.is_static or o.category == "person":
                 continue
             if r["d1"] < d_lo or r["d0"] > d_hi:
                 continue
-            speed = float(np.hypot(*o.velocity))
-            reach = speed * oncoming_time
-            if r["s1"] > s_lo - (reach if r["s0"] < s_lo else 0.0) and r["s0"] < s_hi + reach:
+            h = self.path.sample(r["s0"])[2]
+            along = float(o.velocity[0] * math.cos(h) + o.velocity[1] * math.sin(h))
+            if along < -0.5:
+                if r["s1"] > s_lo and r["s0"] < s_hi - along * oncoming_time:
+                    return False
+            elif along <= 0.5:  # standing: only if beside or ahead of us
+                if r["s1"] > self.s - self.world.params.rear_overhang - 1.0 and r["s0"] < s_hi:
+                    return False
+            elif r["s1"] > s_lo - max(0.0, along - v_ego) * 3.0 and r["s0"] < s_hi:
                 return False
         return True
 

@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-GRID = 5.0  # m between distinct start / end points
+GRID = 5.0  # m between distinct start / end points (2 m on ramps)
 
 
 class RouteError(ValueError):
@@ -60,9 +60,9 @@ def _passable(m: RoadMap, lane_id: int) -> bool:
 
 
 def _walk(
-    m: RoadMap, lane_id: int, s: float, lo: float, hi: float, forward: bool
+    m: RoadMap, lane_id: int, s: float, lo: float, hi: float, forward: bool, grid_step: float = GRID
 ) -> list[tuple[list[int], float]]:
-    """Every point ``lo..hi`` metres from ``(lane_id, s)`` on a 5 m grid, without junctions.
+    """Every point ``lo..hi`` metres from ``(lane_id, s)`` on a grid, without junctions.
 
     Returns:
         ``[(lanes, s_end)]``: lanes from the trigger lane outward (reversed for backward walks,
@@ -70,7 +70,7 @@ def _walk(
         (first) lane.
     """
     out = []
-    grid = np.arange(lo, hi + 1e-6, GRID)
+    grid = np.arange(lo, hi + 1e-6, grid_step)
     stack = [([lane_id], s, 0.0)]
     while stack:
         lanes, pos, done = stack.pop()
@@ -117,8 +117,10 @@ def route_options(name: str, m: RoadMap, trigger: tuple[int, float]) -> tuple[li
             )
         ]
         return starts, ends
-    starts = _walk(m, lane_id, s, *sc.before, False)
-    ends = _walk(m, lane_id, s, *sc.after, True)
+    # the few ramps get a finer grid so ramp scenarios have enough distinct routes
+    step = GRID / 2.5 if sc.location == "ramp" else GRID
+    starts = _walk(m, lane_id, s, *sc.before, False, step)
+    ends = _walk(m, lane_id, s, *sc.after, True, step)
     if name == "HighwayExit":
         # start one lane further left, so the route includes the lane change to the exit lane
         starts = [
@@ -216,7 +218,7 @@ def sample_instances(
         for name in rng.permutation(names):
             if len(out) >= n:
                 break
-            for _ in range(50):
+            for tries in range(50):
                 mid = where[name][int(rng.integers(len(where[name])))]
                 m = make_map(mid)
                 trigs = _triggers(name, mid)
@@ -228,7 +230,9 @@ def sample_instances(
                 end = ends[int(rng.integers(len(ends)))]
                 params = get_scenario(name).sample_parameters(rng)
                 inst = _instance(str(name), m, trig, start, end, params, rng.integers(2**31))
-                if inst.key() not in seen:
+                # a fresh route first; after many tries a known route with new parameters
+                if inst.route_key() not in seen or (tries >= 40 and inst.key() not in seen):
+                    seen.add(inst.route_key())
                     seen.add(inst.key())
                     out.append(inst)
                     break

@@ -70,7 +70,7 @@ class ScenarioInstance:
         d["change_at"] = {int(k): float(v) for k, v in d.get("change_at", {}).items()}
         return cls(**d)
 
-    def key(self) -> tuple:
+    def route_key(self) -> tuple:
         """What makes a route-scenario combination unique (parameters aside)."""
         return (
             self.scenario,
@@ -81,6 +81,10 @@ class ScenarioInstance:
             self.trigger_lane,
             round(self.trigger_s),
         )
+
+    def key(self) -> tuple:
+        """The route-scenario combination plus its parameters."""
+        return (*self.route_key(), tuple(sorted(self.parameters.items())))
 
 
 def register(cls: type[Scenario]) -> type[Scenario]:
