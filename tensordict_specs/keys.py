@@ -23,6 +23,7 @@ OBS_EGO_YAW_RATE = (OBS, "ego", "yaw_rate")  # float32 [1], rad/s
 OBS_COMMAND = (OBS, "command")  # bool one-hot [6], CARLA road options
 OBS_NAVSIM_COMMAND = (OBS, "navsim_command")  # bool one-hot [4], NAVSIM driving command
 OBS_EGO2WORLD = (OBS, "ego2world")  # float32 [4, 4]
+OBS_ROUTE = (OBS, "route")  # float32 [N_r, 2], the route ahead in the ego frame (closed loop)
 IS_INIT = "is_init"  # bool [1], True at the first frame of a stream
 
 # --- bookkeeping -------------------------------------------------------------------------------
