@@ -16,6 +16,7 @@ frame. The temporary dataset is deleted at the end.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import tempfile
@@ -60,7 +61,17 @@ def build_dataset(
     return ds
 
 
+def warm_page_cache(root: Path) -> None:
+    """Flush the freshly written dataset and read it once, so every sampler sees a warm cache."""
+    os.sync()
+    for f in root.rglob("*.memmap"):
+        with open(f, "rb") as fh:
+            while fh.read(1 << 24):
+                pass
+
+
 def bench_samplers(ds: BevADDataset, snippets: int, length: int, rounds: int, batches: int) -> dict:
+    warm_page_cache(ds.root / "frames")
     frames = TensorDict.load_memmap(ds.root / "frames")
     plain = TensorStorage(frames)
     buffers = {
@@ -142,6 +153,26 @@ def bench_conversion(
     return frames / (time.perf_counter() - t0)
 
 
+def bench_mcap_conversion(tmp: Path, logs: int, frames: int, h: int, w: int) -> dict:
+    """Frames/s of ``convert_logs`` on real MCAP logs (JPEG decode + targets + append)."""
+    from bevad.data.convert import convert_logs
+    from bevad.logs.testing import synthetic_episode
+    from bevad.logs.writer import write_episode
+
+    paths = []
+    for seed in range(logs):
+        info, fr = synthetic_episode(num_frames=frames, width=w, height=h, seed=seed)
+        paths.append(write_episode(tmp / f"ep{seed}.mcap", info, fr, {}))
+    mb = sum(p.stat().st_size for p in paths) / 1e6
+    out = {"log_mb": mb}
+    for workers in (1, 2):
+        cfg = ConvertConfig(image_height=h, image_width=w)
+        t0 = time.perf_counter()
+        report = convert_logs(paths, tmp / f"ds{workers}", cfg, workers=workers, progress=False)
+        out[workers] = report.frames / (time.perf_counter() - t0)
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=3000)
@@ -153,8 +184,11 @@ def main() -> None:
     p.add_argument("--length", type=int, default=20, help="n frames per snippet")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--batches", type=int, default=10, help="batches per round per sampler")
+    p.add_argument("--mcap-logs", type=int, default=4, help="MCAP logs for the conversion timing")
+    p.add_argument("--mcap-frames", type=int, default=100, help="frames per MCAP log")
     args = p.parse_args()
     torch.manual_seed(0)
+    print(f"load average at the start: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores)")
     tmp = Path(tempfile.mkdtemp(prefix="bevad_bench_sampler_"))
     try:
         t0 = time.perf_counter()
@@ -181,6 +215,13 @@ def main() -> None:
         )
         conv2 = bench_conversion(args.cameras, args.height, args.width, scale=2)
         print(f"conversion with 2x INTER_AREA down-scale: {conv2:.0f} frames/s")
+        shutil.rmtree(tmp / "ds")
+        m = bench_mcap_conversion(tmp, args.mcap_logs, args.mcap_frames, args.height, args.width)
+        print(
+            f"bevad convert of {args.mcap_logs} MCAP logs x {args.mcap_frames} frames ({m['log_mb']:.1f} MB, "
+            f"JPEG decode + targets + append): workers=1 {m[1]:.0f} frames/s, workers=2 {m[2]:.0f} frames/s"
+        )
+        print(f"load average at the end: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

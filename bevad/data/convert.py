@@ -13,6 +13,8 @@ every source log with its sha256, the conversion config and the software version
   the other logs still convert.
 * A log that cannot be read (corrupt, truncated, not MCAP) is reported and skipped; the rest
   convert. The command exits with status 1 when any log was skipped, 0 otherwise.
+* ``--images mcap`` stores every column but the images and decodes the JPEGs from the source
+  logs at sampling time (for data too large to decode up front); the logs must stay in place.
 * ``--workers N`` decodes N logs at a time in a process pool; each worker stages its rows as a
   small memmap and the parent appends them (one writer, no pickled images).
 """
@@ -29,6 +31,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -56,11 +59,11 @@ def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
     return digest.hexdigest()
 
 
-def read_mcap_episode(path: str) -> tuple:
-    """``(EpisodeInfo, list[Frame])`` of one MCAP log, images decoded (RGB uint8)."""
+def read_mcap_episode(path: str, decode_images: bool = True) -> tuple:
+    """``(EpisodeInfo, list[Frame])`` of one MCAP log, images decoded (RGB uint8) if asked."""
     from bevad.logs.reader import LogReader
 
-    reader = LogReader(path)
+    reader = LogReader(path, decode_images=decode_images)
     return reader.info, list(reader.frames())
 
 
@@ -132,7 +135,7 @@ def convert_logs(
     cfg: ConvertConfig | None = None,
     *,
     workers: int = 1,
-    read: ReadFn = read_mcap_episode,
+    read: ReadFn | None = None,
     progress: bool = True,
 ) -> ConvertReport:
     """Convert logs into the dataset at ``out`` (created, or appended to).
@@ -146,6 +149,7 @@ def convert_logs(
     Keyword Args:
         workers: logs decoded at a time (a process pool when > 1).
         read: ``read(path) -> (EpisodeInfo, list[Frame])``; must be importable for workers > 1.
+            Default: :func:`read_mcap_episode` (without image decoding for ``images="mcap"``).
         progress: show a tqdm bar.
 
     Returns:
@@ -158,7 +162,10 @@ def convert_logs(
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     cfg = cfg or ConvertConfig()
-    paths = expand_inputs(inputs)
+    if read is None:
+        read = partial(read_mcap_episode, decode_images=cfg.images == "decoded")
+    # Absolute sources: an images="mcap" dataset reopens them at sampling time.
+    paths = [p.resolve() for p in expand_inputs(inputs)]
     ds = BevADDataset.create(out, cfg, exist_ok=True)
     report = ConvertReport()
     t0 = time.perf_counter()
@@ -236,7 +243,9 @@ def convert_logs(
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = ConvertConfig(image_height=args.height, image_width=args.width, targets=TargetConfig())
+    cfg = ConvertConfig(
+        image_height=args.height, image_width=args.width, images=args.images, targets=TargetConfig()
+    )
     report = convert_logs(args.logs, args.out, cfg, workers=args.workers, progress=not args.quiet)
     print(report.summary(), file=sys.stdout if report.ok else sys.stderr)
     print(f"dataset: {args.out} ({len(BevADDataset(args.out))} frames)")
@@ -254,5 +263,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--height", type=int, default=128, help="stored image height (default 128)")
     p.add_argument("--width", type=int, default=256, help="stored image width (default 256)")
     p.add_argument("--workers", type=int, default=1, help="logs converted in parallel (default 1)")
+    p.add_argument(
+        "--images",
+        choices=("decoded", "mcap"),
+        default="decoded",
+        help="store decoded images (default) or decode them from the logs at sampling time",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -44,9 +44,9 @@ from tensordict import TensorDict, TensorDictBase
 
 import bevad
 from bevad.config import config_to_dict
-from bevad.data.frames import ConvertConfig
+from bevad.data.frames import ConvertConfig, validate_rows
 from bevad.data.targets import TargetConfig
-from tensordict_specs import ContractConfig, frame_spec, validate
+from tensordict_specs import ContractConfig, frame_spec
 from tensordict_specs import keys as K
 
 log = logging.getLogger(__name__)
@@ -343,13 +343,18 @@ class BevADDataset:
                     f"(from {prior.source}, sha256 {sha256[:12]}...); skipped. Remove it from the "
                     "input list, or convert into a new --out"
                 )
-            n_cam = int(rows.get(K.OBS_IMAGES).shape[1])
+            n_cam = int(rows.get(K.OBS_INTRINSICS).shape[1])
             contract = self.manifest.get("contract")
             if contract is not None and int(contract["num_cameras"]) != n_cam:
                 raise DatasetError(
                     f"{source}: {n_cam} cameras, but {self.root} holds {contract['num_cameras']}"
                 )
-            validate(rows, frame_spec(self.config.contract(n_cam)), where=source)
+            validate_rows(
+                rows,
+                self.config.contract(n_cam),
+                where=source,
+                images=self.config.images == "decoded",
+            )
             episode = len(self.manifest["episodes"])
             start = int(self.manifest["num_frames"])
             rows = rows.clone(False)

@@ -40,7 +40,12 @@ __all__ = [
     "episode_to_tensordict",
     "resize_images",
     "scale_intrinsics",
+    "validate_rows",
 ]
+
+
+#: where the images of a dataset live: in the memmap, or in the source MCAP logs
+IMAGE_MODES = ("decoded", "mcap")
 
 
 class ConversionError(ValueError):
@@ -54,14 +59,23 @@ class ConvertConfig:
     Args:
         image_height: H of the stored images (pixels).
         image_width: W of the stored images (pixels).
+        images: ``"decoded"`` stores the resized images in the memmap (fast to sample);
+            ``"mcap"`` stores every other column and decodes the JPEGs from the source logs on
+            each sample (:class:`bevad.data.lazy_images.McapImageStorage`), for data too large
+            to decode up front.
         targets: horizons and box settings of the training targets.
     """
 
     image_height: int = 128
     image_width: int = 256
+    images: str = "decoded"
     targets: TargetConfig = field(default_factory=TargetConfig)
 
     def __post_init__(self) -> None:
+        if self.images not in IMAGE_MODES:
+            raise ValueError(
+                f"ConvertConfig.images (--images) must be one of {IMAGE_MODES}, got {self.images!r}"
+            )
         for name in ("image_height", "image_width"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
@@ -97,19 +111,68 @@ def scale_intrinsics(intrinsics: np.ndarray, sx: float, sy: float) -> np.ndarray
     return out
 
 
-def resize_images(images: np.ndarray, height: int, width: int) -> np.ndarray:
-    """RGB ``uint8 [N_cam, H_in, W_in, 3]`` -> ``uint8 [N_cam, 3, height, width]`` (INTER_AREA)."""
+def resize_images(
+    images: np.ndarray, height: int, width: int, out: np.ndarray | None = None
+) -> np.ndarray:
+    """RGB ``uint8 [N_cam, H_in, W_in, 3]`` -> ``uint8 [N_cam, 3, height, width]`` (INTER_AREA).
+
+    Args:
+        images: the decoded camera images.
+        height: output height.
+        width: output width.
+        out: optional ``[N_cam, 3, height, width]`` array to write into.
+
+    Returns:
+        The resized images (``out`` when given).
+    """
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ConversionError(
             f"images must be uint8 [N_cam, H, W, 3], got {images.dtype} {list(images.shape)}"
         )
+    if out is None:
+        out = np.empty((images.shape[0], 3, height, width), np.uint8)
     if images.shape[1:3] == (height, width):
-        return np.ascontiguousarray(images.transpose(0, 3, 1, 2))
-    out = np.empty((images.shape[0], 3, height, width), np.uint8)
+        out[...] = images.transpose(0, 3, 1, 2)
+        return out
     for i, img in enumerate(images):
         out[i] = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
     return out
+
+
+def validate_rows(
+    rows: TensorDict, contract: ContractConfig, where: str | None = None, *, images: bool = True
+) -> TensorDict:
+    """``validate`` against ``frame_spec(contract)``, checking images by dtype and shape only.
+
+    A uint8 image cannot leave [0, 255], so its range check (a full pass over the largest leaf)
+    is skipped; every other leaf gets the full check.
+
+    Args:
+        rows: dataset rows, any batch dims.
+        contract: the contract they follow.
+        where: named at the start of an error.
+
+    Keyword Args:
+        images: whether rows must hold ``obs.images`` (False for ``images="mcap"`` datasets).
+
+    Returns:
+        ``rows``.
+    """
+    spec = frame_spec(contract)
+    image_spec = spec[K.OBS_IMAGES]
+    del spec[K.OBS_IMAGES]
+    validate(rows, spec, where=where)
+    if not images:
+        return rows
+    images = rows.get(K.OBS_IMAGES, None)
+    want = tuple(image_spec.shape)
+    if images is None or images.dtype != torch.uint8 or tuple(images.shape[-len(want) :]) != want:
+        got = "missing" if images is None else f"{images.dtype} {list(images.shape)}"
+        raise ConversionError(
+            f"{where or 'rows'}: obs.images is {got}, expected uint8 [..., {want}]"
+        )
+    return rows
 
 
 def _one_hot(index: int, n: int, what: str, frame_index: int) -> np.ndarray:
@@ -127,7 +190,8 @@ def episode_to_tensordict(
 
     Args:
         info: the episode's :class:`~bevad.world.types.EpisodeInfo` (cameras in rig order).
-        frames: its :class:`~bevad.world.types.Frame` records in time order, with images.
+        frames: its :class:`~bevad.world.types.Frame` records in time order, with images
+            (not needed when ``cfg.images == "mcap"``).
         cfg: image size and target settings (default :class:`ConvertConfig`).
 
     Keyword Args:
@@ -135,7 +199,8 @@ def episode_to_tensordict(
 
     Returns:
         A ``TensorDict`` with batch size ``[T]`` that passes
-        ``validate(td, frame_spec(cfg.contract(N_cam)))``; ``is_init`` is True at the first frame.
+        ``validate(td, frame_spec(cfg.contract(N_cam)))`` (without ``obs.images`` when
+        ``cfg.images == "mcap"``); ``is_init`` is True at the first frame.
 
     Raises:
         ConversionError: no frames, a frame without images, a camera count or command index
@@ -151,16 +216,20 @@ def episode_to_tensordict(
         raise ConversionError("episode info lists no cameras")
     h, w = cfg.image_height, cfg.image_width
     n = len(frames)
-    images = np.empty((n, n_cam, 3, h, w), np.uint8)
-    for i, fr in enumerate(frames):
+    decoded = cfg.images == "decoded"
+    images = np.empty((n, n_cam, 3, h, w), np.uint8) if decoded else None
+    for i, fr in enumerate(frames if decoded else ()):
         if fr.images is None:
             raise ConversionError(f"frame {fr.index} has no images (log without camera data?)")
         if len(fr.images) != n_cam:
             raise ConversionError(
                 f"frame {fr.index} has {len(fr.images)} images but the episode lists {n_cam} cameras"
             )
-        images[i] = resize_images(fr.images, h, w)
-    src_h, src_w = np.asarray(frames[0].images).shape[1:3]
+        resize_images(fr.images, h, w, out=images[i])
+    if decoded:
+        src_h, src_w = np.asarray(frames[0].images).shape[1:3]
+    else:  # images stay in the log: scale from the calibrated size
+        src_h, src_w = cameras[0].height, cameras[0].width
     intr = np.stack([np.asarray(c.intrinsics, dtype=np.float64) for c in cameras])
     intr = scale_intrinsics(intr, w / src_w, h / src_h)
     cam2ego = np.stack([np.asarray(c.cam2ego, dtype=np.float64) for c in cameras])
@@ -180,7 +249,6 @@ def episode_to_tensordict(
     contract = cfg.contract(n_cam)
     n_cmd, n_nav = len(contract.commands), len(contract.navsim_commands)
     data = {
-        K.OBS_IMAGES: torch.from_numpy(images),
         K.OBS_INTRINSICS: torch.from_numpy(intr.astype(np.float32)).expand(n, n_cam, 3, 3).clone(),
         K.OBS_CAM2EGO: torch.from_numpy(cam2ego.astype(np.float32)).expand(n, n_cam, 4, 4).clone(),
         K.OBS_EGO_SPEED: torch.tensor(speeds, dtype=torch.float32)[:, None],
@@ -206,9 +274,13 @@ def episode_to_tensordict(
         K.TIMESTAMP: torch.from_numpy(stamps),
     }
     data[K.IS_INIT][0] = True
+    if decoded:
+        data[K.OBS_IMAGES] = torch.from_numpy(images)
     for key, value in targets.items():
         data[key] = torch.from_numpy(value)
     td = TensorDict({}, batch_size=[n])
     for key, value in data.items():
         td[key] = value
-    return validate(td, frame_spec(contract), where=f"episode {info.scenario!r} (seed {info.seed})")
+    return validate_rows(
+        td, contract, where=f"episode {info.scenario!r} (seed {info.seed})", images=decoded
+    )

@@ -2,8 +2,9 @@
 
 :class:`BevADExperienceReplay` is a :class:`torchrl.data.datasets.BaseDatasetExperienceReplay`
 (so a :class:`~torchrl.data.TensorDictReplayBuffer`) over a dataset made by ``bevad convert``:
-``SnippetStorage(TensorDict.load_memmap(DATASET / "frames"))`` + :class:`StreamSampler` +
-optional :class:`BEVAugmentation`. Each ``sample()`` returns ``[B, n]`` snippets that pass
+``SnippetStorage(TensorDict.load_memmap(DATASET / "frames"))`` (``McapImageStorage`` for a
+dataset converted with ``--images mcap``) + :class:`StreamSampler` + optional
+:class:`BEVAugmentation`. Each ``sample()`` returns ``[B, n]`` snippets that pass
 ``tensordict_specs.validate`` against the dataset's frame spec.
 
 Importing :mod:`bevad.data` registers the ``bevad`` prefix with TorchRL's dataset registry, so
@@ -37,6 +38,7 @@ from torchrl.envs.transforms import Compose, Transform
 
 from bevad.data.augmentation import AugmentationConfig, BEVAugmentation
 from bevad.data.dataset import FRAMES, BevADDataset, DatasetError
+from bevad.data.lazy_images import McapImageStorage
 from bevad.data.sampler import StreamSampler
 from bevad.data.splits import resolve_split
 from bevad.data.storage import SnippetStorage
@@ -125,8 +127,20 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         n = len(self.dataset)
         if frames.batch_size[0] != n:  # ignore rows of an interrupted append
             frames = frames[:n]
+        if self.dataset.config.images == "mcap":
+            contract = self.dataset.contract_config()
+            storage = McapImageStorage(
+                frames,
+                episodes=self.dataset.episodes,
+                num_cameras=contract.num_cameras,
+                height=contract.image_height,
+                width=contract.image_width,
+                reuse_buffers=reuse_buffers,
+            )
+        else:
+            storage = SnippetStorage(frames, reuse_buffers=reuse_buffers)
         super().__init__(
-            storage=SnippetStorage(frames, reuse_buffers=reuse_buffers),
+            storage=storage,
             sampler=sampler,
             writer=ImmutableDatasetWriter(),
             batch_size=self.num_snippets * self.snippet_length,

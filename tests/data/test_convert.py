@@ -82,3 +82,32 @@ def test_cli_config_mismatch_is_a_clear_error(mcap_logs, tmp_path, capsys):
     assert main(["convert", str(a), "--out", str(out), "--quiet"]) == 2
     assert "image_height: dataset 16 vs requested 128" in capsys.readouterr().err
     assert main(["convert", str(tmp_path / "nope.mcap"), "--out", str(out)]) == 2
+
+
+def test_mcap_image_mode_samples_equal_decoded_mode(mcap_logs, tmp_path):
+    from bevad.data import make_replay_buffer
+
+    _, (a, b) = mcap_logs
+    for mode in ("decoded", "mcap"):
+        args = [
+            "convert",
+            str(a),
+            str(b),
+            "--out",
+            str(tmp_path / mode),
+            "--height",
+            "16",
+            "--width",
+            "32",
+        ]
+        assert main([*args, "--images", mode, "--quiet"]) == 0
+    lazy_ds = BevADDataset(tmp_path / "mcap")
+    assert lazy_ds.frames.get(K.OBS_IMAGES, None) is None  # only a few KB per frame on disk
+    dense = make_replay_buffer(tmp_path / "decoded", batch_size=3, snippet_length=4, seed=5)
+    lazy = make_replay_buffer(tmp_path / "mcap", batch_size=3, snippet_length=4, seed=5)
+    for _ in range(2):
+        x, y = dense.sample(), lazy.sample()
+        validate(y, lazy.spec())
+        assert torch.equal(x[K.FRAME], y[K.FRAME]) and torch.equal(x[K.EPISODE], y[K.EPISODE])
+        assert torch.equal(x[K.OBS_IMAGES], y[K.OBS_IMAGES])
+        assert torch.equal(x[K.TARGET_PATH], y[K.TARGET_PATH])

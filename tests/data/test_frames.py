@@ -73,3 +73,19 @@ def test_bad_inputs_name_the_problem():
         episode_to_tensordict(info, [])
     with pytest.raises(ValueError, match="image_height"):
         ConvertConfig(image_height=0)
+    with pytest.raises(ValueError, match=r"ConvertConfig.images \(--images\) must be one of"):
+        ConvertConfig(images="jpeg")
+
+
+def test_mcap_image_mode_rows_have_no_images_but_scaled_intrinsics():
+    cams = factory.cameras(2, height=40, width=80)
+    info, frames = factory.episode(4, cams=cams)
+    for fr in frames:
+        fr.images = None  # read without decoding
+    td = episode_to_tensordict(
+        info, frames, ConvertConfig(image_height=10, image_width=20, images="mcap")
+    )
+    assert td.get(K.OBS_IMAGES, None) is None
+    np.testing.assert_allclose(
+        td[K.OBS_INTRINSICS][0, 0].numpy(), scale_intrinsics(cams[0].intrinsics, 0.25, 0.25)
+    )
