@@ -107,9 +107,23 @@ class MapAPI:
         self.parents = {str(k): str(v) for k, v in (parents or {}).items()}
         self.successors = {str(k): [str(s) for s in v] for k, v in (successors or {}).items()}
         self.speed_limits = {str(k): float(v) for k, v in (speed_limits or {}).items()}
+        self._drivable: _DrivableIndex | None = None
         self._children: dict[str, list[str]] = {}
         for child, parent in self.parents.items():
             self._children.setdefault(parent, []).append(child)
+
+    def _drivable_index(self) -> _DrivableIndex:
+        if getattr(self, "_drivable", None) is None:
+            self._drivable = _DrivableIndex(self)
+        return self._drivable
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_drivable"] = None  # trees are rebuilt on demand in the receiving process
+        state["_layers"] = {
+            k: _Layer(v.ids, v.geoms, None, v.index) for k, v in self._layers.items()
+        }
+        return state
 
     def __repr__(self) -> str:
         counts = ", ".join(f"{k.value}={len(v.ids)}" for k, v in self._layers.items())
@@ -200,65 +214,106 @@ DRIVABLE_TYPES = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_AR
 LANE_TYPES = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
 
 
+class _DrivableIndex:
+    """Per-map arrays and trees behind :class:`DrivableMap` (built once per map, then cached).
+
+    Every candidate row (roadblock, lane, lane connector, intersection, carpark) has a
+    *selector*: the polygon whose proximity decides whether the row is in a scene's map (the
+    parent roadblock / roadblock connector for lanes and connectors, itself otherwise).
+    """
+
+    def __init__(self, map_api: MapAPI) -> None:
+        ids: list[str] = []
+        types: list[str] = []
+        geoms: list[Polygon] = []
+        selector: list[int] = []
+        sel_geoms: list[Polygon] = []
+        sel_index: dict[tuple[str, str], int] = {}
+
+        def sel(object_id: str, layer: MapLayer) -> int | None:
+            key = (layer.value, object_id)
+            if key not in sel_index:
+                poly = map_api.get_polygon(object_id, layer)
+                if poly is None:
+                    return None
+                sel_index[key] = len(sel_geoms)
+                sel_geoms.append(poly)
+            return sel_index[key]
+
+        def add(object_id: str, layer: MapLayer, selector_idx: int | None) -> None:
+            poly = map_api.get_polygon(object_id, layer)
+            if poly is not None and selector_idx is not None:
+                ids.append(object_id)
+                types.append(layer.value)
+                geoms.append(poly)
+                selector.append(selector_idx)
+
+        for rb in map_api.ids(MapLayer.ROADBLOCK):
+            k = sel(rb, MapLayer.ROADBLOCK)
+            add(rb, MapLayer.ROADBLOCK, k)
+            for lane in map_api.children(rb):
+                add(lane, MapLayer.LANE, k)
+        for rbc in map_api.ids(MapLayer.ROADBLOCK_CONNECTOR):
+            k = sel(rbc, MapLayer.ROADBLOCK_CONNECTOR)
+            for lc in map_api.children(rbc):
+                add(lc, MapLayer.LANE_CONNECTOR, k)
+        for layer in (MapLayer.INTERSECTION, MapLayer.CARPARK_AREA):
+            for obj in map_api.ids(layer):
+                add(obj, layer, sel(obj, layer))
+        self.ids = np.array(ids, dtype=object)
+        self.types = np.array(types, dtype=object)
+        self.geoms = np.array(geoms, dtype=object)
+        self.selector = np.array(selector, dtype=np.int64)
+        self.sel_tree = STRtree(np.array(sel_geoms, dtype=object)) if sel_geoms else None
+        self.row_tree = STRtree(self.geoms) if geoms else None
+
+
 class DrivableMap:
     """NAVSIM's ``PDMDrivableMap`` around one ego position (``pdms.md`` 3.7).
 
     Rows are: roadblocks, the lanes of those roadblocks, the lane connectors of the proximal
     roadblock connectors (the connector polygons themselves are not stored), intersections and
-    carparks, all within the square window ``radius`` around ``(x, y)``.
+    carparks, all within the square window ``radius`` around ``(x, y)``. The map's trees are
+    built once per map; a scene only selects rows.
 
     Attributes:
         ids: ``[R]`` str ids. types: ``[R]`` MapLayer values. geoms: ``[R]`` polygons.
     """
 
     def __init__(self, map_api: MapAPI, x: float, y: float, radius: float = 100.0) -> None:
-        ids: list[str] = []
-        types: list[MapLayer] = []
-        geoms: list[Polygon] = []
-
-        def add(object_id: str, layer: MapLayer) -> None:
-            poly = map_api.get_polygon(object_id, layer)
-            if poly is not None:
-                ids.append(object_id)
-                types.append(layer)
-                geoms.append(poly)
-
-        for rb in map_api.proximal_ids(x, y, radius, MapLayer.ROADBLOCK):
-            add(rb, MapLayer.ROADBLOCK)
-            for lane in map_api.children(rb):
-                add(lane, MapLayer.LANE)
-        for rbc in map_api.proximal_ids(x, y, radius, MapLayer.ROADBLOCK_CONNECTOR):
-            for lc in map_api.children(rbc):
-                add(lc, MapLayer.LANE_CONNECTOR)
-        for layer in (MapLayer.INTERSECTION, MapLayer.CARPARK_AREA):
-            for obj in map_api.proximal_ids(x, y, radius, layer):
-                add(obj, layer)
-        self.ids = np.array(ids, dtype=object)
-        self.types = np.array([t.value for t in types], dtype=object)
-        self.geoms = np.array(geoms, dtype=object)
-        self.bounds = shapely.bounds(self.geoms).reshape(-1, 4)
+        index = map_api._drivable_index()
+        self._index = index
+        if index.sel_tree is None:
+            rows = np.zeros(0, dtype=np.int64)
+        else:
+            window = shapely.box(x - radius, y - radius, x + radius, y + radius)
+            hits = index.sel_tree.query(window, predicate="intersects")
+            rows = np.nonzero(np.isin(index.selector, hits))[0]
+        self.rows = rows
+        self.ids = index.ids[rows]
+        self.types = index.types[rows]
+        self.geoms = index.geoms[rows]
+        self._local = np.full(len(index.ids), -1, dtype=np.int64)
+        self._local[rows] = np.arange(len(rows))
 
     def __len__(self) -> int:
-        return len(self.ids)
+        return len(self.rows)
 
     def points_in_polygons(self, xy: np.ndarray) -> np.ndarray:
         """Strict containment of ``[P, 2]`` points: bool ``[R, P]`` (NAVSIM's orientation)."""
         out = np.zeros((len(self), len(xy)), dtype=bool)
-        if len(self) == 0 or len(xy) == 0:
+        tree = self._index.row_tree
+        if len(self) == 0 or len(xy) == 0 or tree is None:
             return out
-        x, y = xy[:, 0], xy[:, 1]
-        b = self.bounds
-        # Bounding-box prefilter in numpy, then the exact test on the prepared polygons only
-        # for candidate points (contains_xy is strict, like NAVSIM's vectorized.contains).
-        cand = (
-            (x[None] > b[:, :1])
-            & (x[None] < b[:, 2:3])
-            & (y[None] > b[:, 1:2])
-            & (y[None] < b[:, 3:4])
-        )
-        for r in np.nonzero(cand.any(axis=1))[0]:
-            idx = np.nonzero(cand[r])[0]
-            out[r, idx] = shapely.contains_xy(self.geoms[r], x[idx], y[idx])
+        # Bounding-box candidates from the map's tree, kept if the row is in this window, then
+        # one elementwise exact test on the prepared polygons (contains_xy is strict, like
+        # NAVSIM's shapely.vectorized.contains).
+        pt, row = tree.query(shapely.points(xy))
+        local = self._local[row]
+        keep = local >= 0
+        pt, row, local = pt[keep], row[keep], local[keep]
+        inside = shapely.contains_xy(self._index.geoms[row], xy[pt, 0], xy[pt, 1])
+        out[local[inside], pt[inside]] = True
         return out
 
     def mask(self, layers: Iterable[MapLayer]) -> np.ndarray:
