@@ -25,7 +25,9 @@ import bevad
 #: subcommand name -> module with ``add_parser(subparsers)``, in the order of the flow.
 SUBCOMMANDS: dict[str, str] = {
     "contract": "bevad.contract_cli",
+    "collect": "bevad.world.collect",
     "convert": "bevad.data.convert",
+    "train": "recipes.cli",
     "demo": "bevad.demo",
     "score": "navsim_adapter.cli",
     "leaderboard": "navsim_adapter.cli",

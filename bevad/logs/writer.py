@@ -5,9 +5,11 @@ so a complete ``.mcap`` is never half-written; an exception inside ``with LogWri
 the partial file. The content is deterministic: timestamps come from the frames, JSON is written
 with sorted keys and no wall-clock time enters the file, so the same episode gives the same bytes.
 
-Compression: one file with LZ4 chunks (default). JPEG images do not compress further (0 % with
-zstd, see the MCAP notes 5.3), and LZ4 still shrinks the JSON telemetry at a few percent of the
-CPU zstd needs; one file keeps the episode atomic (one rename) and opens in Foxglove as-is.
+Compression: one file per episode with zstd chunks (default). At the rig's small images the
+measured write cost of zstd equals LZ4's and of no compression (the JPEG encode dominates), and it
+gives the smallest files (telemetry JSON and the flat-shaded images' JPEG streams compress); see
+``docs/benchmarks.md``. One file keeps the episode atomic (one rename) and opens in Foxglove as-is.
+``compression="lz4"`` or ``"none"`` follow the MCAP notes' advice for large camera images.
 
 Examples:
     >>> import numpy as np, tempfile, pathlib
@@ -107,7 +109,7 @@ class LogWriter:
         info: the episode's facts (scenario, seed, cameras, route, ...).
         map_dict: the map as a JSON-able dict, stored once as the ``map.json`` attachment.
         jpeg_quality: JPEG quality of the camera images (1-100).
-        compression: chunk compression, ``lz4`` (default), ``zstd`` or ``none``.
+        compression: chunk compression, ``zstd`` (default), ``lz4`` or ``none``.
         chunk_size: target chunk size in bytes.
     """
 
@@ -118,7 +120,7 @@ class LogWriter:
         map_dict: dict | None = None,
         *,
         jpeg_quality: int = 90,
-        compression: str = "lz4",
+        compression: str = "zstd",
         chunk_size: int = 4 << 20,
     ) -> None:
         self.path = Path(path)

@@ -1,7 +1,7 @@
 """``bevad collect``: run scenario episodes with the privileged expert and log each as one MCAP file.
 
     bevad collect --out logs/ --episodes 8 --seed 0
-    bevad collect --out logs/ --split train_1k --workers 2
+    bevad collect --out logs/ --split train_250 --workers 2
     bevad collect --out logs/ --episodes 4 --scenario RedLight --scenario StopSign --height 256 --width 512
 
 Each episode ``i`` gets its own seed (from ``--seed`` and ``i``) and the fixed name
@@ -22,7 +22,7 @@ import logging
 import multiprocessing as mp
 import os
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,13 +74,15 @@ class EpisodeTask:
 class Episode:
     """What a source hands the logger: facts, the map and the frames (images not yet drawn).
 
-    ``info.outcome`` may be filled by the source while ``frames`` is consumed.
+    The logged outcome is ``outcome()`` when given (called after the last logged frame, also when
+    ``max_frames`` cuts the episode short), else ``info.outcome``.
     """
 
     info: EpisodeInfo
     map_dict: dict | None
     scene: StaticScene
     frames: Iterable[Frame]
+    outcome: Callable[[], dict] | None = None  # the outcome once the frames are consumed (or cut)
 
 
 class EpisodeSource(Protocol):
@@ -112,8 +114,9 @@ class CollectConfig:
         workers: worker processes (1 runs in this process).
         backend: ``process`` (concurrent.futures) or ``ray``.
         jpeg_quality: JPEG quality of the logged images.
-        compression: MCAP chunk compression (``lz4``, ``zstd``, ``none``).
+        compression: MCAP chunk compression (``zstd``, ``lz4``, ``none``).
         randomize_lighting: draw lighting and colours per episode (seeded by the episode).
+        max_frames: cut each episode after this many frames (None: run to its end).
         progress: show a tqdm bar.
     """
 
@@ -127,8 +130,9 @@ class CollectConfig:
     workers: int = 1
     backend: str = "process"
     jpeg_quality: int = 90
-    compression: str = "lz4"
+    compression: str = "zstd"
     randomize_lighting: bool = False
+    max_frames: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -141,6 +145,8 @@ class CollectConfig:
             raise CollectError(f"--workers must be >= 1, got {self.workers!r}")
         if self.backend not in BACKENDS:
             raise CollectError(f"--backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise CollectError(f"--max-frames must be >= 1, got {self.max_frames}")
         if self.seed < 0:
             raise CollectError(f"--seed must be >= 0, got {self.seed}")
         RigConfig(width=self.width, height=self.height)  # validates the resolution
@@ -253,8 +259,11 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
             frame.images = renderer.render_frame(frame)
             writer.write_frame(frame)
             frame.images = None  # keep memory flat on long episodes
-        writer.close(episode.info.outcome)
-    success = episode.info.outcome.get("success")
+            if cfg.max_frames is not None and writer.num_frames >= cfg.max_frames:
+                break
+        outcome = episode.outcome() if episode.outcome is not None else episode.info.outcome
+        writer.close(outcome)
+    success = outcome.get("success")
     return EpisodeResult(task.index, path, episode.info.scenario, writer.num_frames, success)
 
 
@@ -461,9 +470,8 @@ class WorldSource:
             yield first
             while not world.done:
                 yield world.step()
-            info.outcome = world.outcome()
 
-        return Episode(info, map_dict, scene, frames())
+        return Episode(info, map_dict, scene, frames(), outcome=world.outcome)
 
 
 # --- CLI ---------------------------------------------------------------------------------------
@@ -471,14 +479,17 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "collect",
         help="run scenarios with the expert and write one MCAP log per episode",
-        description=__doc__.split("\n\n")[0],
+        description="Run scenario episodes with the privileged expert; write one MCAP log each.\n\n"
+        + __doc__.split("\n\n")[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--episodes", type=int, help="number of episodes")
-    what.add_argument("--split", help="a named split of the scenario sampler")
-    p.add_argument("--seed", type=int, default=0, help="run seed (episode seeds derive from it)")
+    what.add_argument(
+        "--split", help="train_<n> (data-scaling split, n episodes) or heldout_<n> (held-out maps)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampler seed; episode seeds derive from it")
     p.add_argument(
         "--scenario", action="append", dest="scenarios", help="only this scenario type (repeatable)"
     )
@@ -487,8 +498,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--backend", choices=BACKENDS, default="process", help="process pool or Ray")
     p.add_argument("--jpeg-quality", type=int, default=90)
-    p.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4")
+    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--randomize-lighting", action="store_true", help="per-episode lighting/colours")
+    p.add_argument("--max-frames", type=int, default=None, help="cut each episode after N frames")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -507,6 +519,7 @@ def run(args: argparse.Namespace) -> int:
         jpeg_quality=args.jpeg_quality,
         compression=args.compression,
         randomize_lighting=args.randomize_lighting,
+        max_frames=args.max_frames,
         progress=not args.no_progress,
     )
     result = collect(cfg)

@@ -164,3 +164,45 @@ def test_block_holes_are_drawn_as_sidewalk_and_ground():
     first_hole = surfaces.index("road") + 1
     assert surfaces[first_hole] == "sidewalk" and "offroad" in surfaces[first_hole:]
     assert patched.lines == scene.lines
+
+
+@pytest.mark.slow
+def test_bevad_collect_on_the_world_resumes_to_the_same_files(tmp_path, capsys):
+    pytest.importorskip("bevad.world.sim")
+    from bevad.cli import main
+
+    common = [
+        "--max-frames",
+        "12",
+        "--width",
+        "64",
+        "--height",
+        "32",
+        "--seed",
+        "5",
+        "--no-progress",
+    ]
+    assert main(["collect", "--out", str(tmp_path / "a"), "--episodes", "2", *common]) == 0
+    assert "total" in capsys.readouterr().out
+    assert main(["collect", "--out", str(tmp_path / "b"), "--episodes", "1", *common]) == 0
+    assert main(["collect", "--out", str(tmp_path / "b"), "--episodes", "2", *common]) == 0
+    assert _files(tmp_path / "b") == _files(tmp_path / "a")
+    reader = LogReader(episode_path(tmp_path / "a", 1))
+    assert reader.num_frames == 12 and reader.map_dict and "route_completion" in reader.info.outcome
+    assert len(reader.info.route) > 1 and reader.info.abilities is not None
+    assert (
+        main(
+            [
+                "collect",
+                "--out",
+                str(tmp_path / "c"),
+                "--episodes",
+                "1",
+                "--scenario",
+                "NoSuchScenario",
+                *common,
+            ]
+        )
+        == 2
+    )
+    assert "NoSuchScenario" in capsys.readouterr().err
