@@ -27,7 +27,6 @@ SUBCOMMANDS: dict[str, str] = {
     "contract": "bevad.contract_cli",
     "collect": "bevad.world.collect",
     "convert": "bevad.data.convert",
-    "train": "recipes.cli",
     "demo": "bevad.demo",
     "score": "navsim_adapter.cli",
     "leaderboard": "navsim_adapter.cli",
