@@ -51,6 +51,34 @@ def _valid_tracks(obs: Observation, exclude_tokens: frozenset[str]) -> np.ndarra
     return keep
 
 
+def _near_tracks(corners: np.ndarray, obs: Observation, steps: int, margin: float) -> np.ndarray:
+    """Indices of tracks whose boxes can reach the ego's swept bounding box (+ ``margin``).
+
+    A cheap conservative prefilter: a track whose every present position over ``steps`` lies
+    outside the axis-aligned box around all ego corners, grown by the track's half diagonal
+    and ``margin``, cannot intersect any ego (or projected ego) box, so dropping it changes no
+    result.
+    """
+    pts = corners[..., :4, :].reshape(-1, 2)
+    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    xy = obs.xy[:steps]
+    r = 0.5 * np.hypot(obs.size[:, 0], obs.size[:, 1])  # [N]
+    inside = np.all((xy >= lo - r[None, :, None]) & (xy <= hi + r[None, :, None]), axis=-1)
+    return np.nonzero((inside & obs.present[:steps]).any(0))[0]
+
+
+def _subset(obs: Observation, idx: np.ndarray) -> Observation:
+    return Observation(
+        [obs.tokens[i] for i in idx],
+        [obs.types[i] for i in idx],
+        obs.size[idx],
+        obs.xy[:, idx],
+        obs.heading[:, idx],
+        obs.velocity[:, idx],
+        obs.present[:, idx],
+    )
+
+
 def no_at_fault_collision(
     states: np.ndarray,
     corners: np.ndarray,
@@ -76,8 +104,13 @@ def no_at_fault_collision(
         ``[P]`` float scores.
     """
     p, t = states.shape[:2]
-    n = len(obs)
-    if n == 0:
+    if len(obs) == 0:
+        return np.ones(p)
+    # First-seen speed is a property of the whole track: take it before subsetting the tracks.
+    first_speed_all = obs.first_speed()
+    near = _near_tracks(corners, obs, t, 0.0)
+    obs, first_speed_all = _subset(obs, near), first_speed_all[near]
+    if len(obs) == 0:
         return np.ones(p)
     hl, hw = vehicle.length / 2, vehicle.width / 2
     center = corners[:, :, 4]  # [P, T, 2]
@@ -101,7 +134,7 @@ def no_at_fault_collision(
     agent_class = np.isin(
         np.asarray(obs.types, dtype=object)[ni], ["vehicle", "pedestrian", "bicycle"]
     )
-    track_stopped = ~agent_class | (obs.first_speed()[ni] <= cfg.stopped_track_speed)
+    track_stopped = ~agent_class | (first_speed_all[ni] <= cfg.stopped_track_speed)
     track_xy = oxy[ti, ni]
     behind = _angle_to(state[:, :3], track_xy) > np.deg2rad(cfg.behind_deg)
     # Front bumper: the FL-FR segment, a zero-length box at the front-centre.
@@ -150,8 +183,16 @@ def time_to_collision(
     p, t_all = states.shape[:2]
     offsets = np.asarray(cfg.ttc_offsets)
     t = min(t_all, obs.num_steps - int(offsets.max())) if num_states is None else num_states
+    if len(obs) == 0 or t <= 0:
+        return np.ones(p)
+    # Projected boxes reach at most speed * 0.9 s beyond the swept ego boxes.
+    max_speed = float(
+        np.hypot(states[:, :t, StateIndex.VELOCITY_X], states[:, :t, StateIndex.VELOCITY_Y]).max()
+    )
+    reach = max_speed * float(offsets.max()) * 0.1
+    obs = _subset(obs, _near_tracks(corners[:, :t], obs, t + int(offsets.max()), reach))
     n = len(obs)
-    if n == 0 or t <= 0:
+    if n == 0:
         return np.ones(p)
     hl, hw = vehicle.length / 2, vehicle.width / 2
     st = states[:, :t]

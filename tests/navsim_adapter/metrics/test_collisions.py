@@ -120,3 +120,29 @@ def test_ttc_respects_the_evaluated_state_count(num_states, expected):
     areas = ego_areas(corners, states[..., :2], drivable, ["lane_0"])
     ttc = time_to_collision(states, corners, areas, obs, num_states=num_states)
     assert ttc.tolist() == [expected]
+
+
+def test_track_prefilter_changes_nothing(monkeypatch):
+    import navsim_adapter.metrics.collisions as C
+
+    rng = np.random.default_rng(0)
+    tracks = [
+        agent("car", x=float(x), y=float(y), heading=float(h), vx=float(vx), vy=float(vy))
+        for x, y, h, vx, vy in zip(
+            rng.uniform(-20, 80, 40),
+            rng.uniform(-8, 8, 40),
+            rng.uniform(-3, 3, 40),
+            rng.uniform(-8, 8, 40),
+            rng.uniform(-2, 2, 40),
+            strict=True,
+        )
+    ]
+    states = np.concatenate(
+        [kinematic_states(10.0), kinematic_states(6.0, y=1.0), kinematic_states(3.0, accel=-1.0)]
+    )
+    fast = metrics(states, tracks)
+    monkeypatch.setattr(C, "_near_tracks", lambda corners, obs, steps, margin: np.arange(len(obs)))
+    slow = metrics(states, tracks)
+    assert fast["nc"].tolist() == slow["nc"].tolist()
+    assert fast["ttc"].tolist() == slow["ttc"].tolist()
+    assert (slow["nc"] < 1).any() or (slow["ttc"] < 1).any()  # the case has contacts to judge
