@@ -131,10 +131,17 @@ def main() -> None:
             f"frames/s per core | wall {n_frames / wall:6.1f} frames/s | {size / n_frames / 1e3:.1f} kB/frame"
         )
 
-    # the collector with 1 and 2 workers, same episodes, side by side
+    # the collector with 1 and 2 workers, same episodes, side by side (wall clock, and the CPU
+    # time the workers used)
+    import resource
+
     source = ReplaySource(episodes)
     rates = {}
     for workers in (1, 2):
+        cpu0 = (
+            resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+            + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
+        )
         with tempfile.TemporaryDirectory() as d:
             cfg = CollectConfig(
                 out=Path(d),
@@ -147,7 +154,10 @@ def main() -> None:
             t = time.perf_counter()
             collect(cfg, source)
             rates[workers] = n_frames / (time.perf_counter() - t)
-        print(f"[collect, {workers} worker(s)] logged {rates[workers]:6.1f} frames/s")
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        child_cpu = ru.ru_utime + ru.ru_stime - cpu0
+        extra = f" | workers' CPU {child_cpu:.1f} s (incl. start-up)" if workers > 1 else ""
+        print(f"[collect, {workers} worker(s)] logged {rates[workers]:6.1f} frames/s (wall){extra}")
     print(f"speed-up with 2 workers (wall clock): {rates[2] / rates[1]:.2f}x")
     print(f"load average after: {os.getloadavg()[0]:.1f}")
 

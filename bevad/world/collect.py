@@ -300,6 +300,16 @@ def _worker_init() -> None:
         pass
 
 
+def _mp_context():
+    """A clean start method: fork would copy the parent's OpenCV/torch thread pools and locks
+    (workers can hang), so workers come from a forkserver that imported the collector once."""
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["bevad.world.collect", "bevad.logs.writer"])
+        return ctx
+    return mp.get_context("spawn")
+
+
 def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectResult:
     """Collect the run's episodes into ``cfg.out`` (resumable; see the module docstring).
 
@@ -353,7 +363,7 @@ def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig
         for task in tasks:
             yield run_episode(task, source, cfg)
         return
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    ctx = _mp_context()
     with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init) as pool:
         futures = [pool.submit(run_episode, task, source, cfg) for task in tasks]
         try:

@@ -62,6 +62,7 @@ def test_resumed_collection_equals_uninterrupted(reference, tmp_path):
     assert result.table() == collect(_cfg(tmp_path), SyntheticSource(num_frames=3)).table()
 
 
+@pytest.mark.slow
 def test_process_pool_gives_the_same_files(reference, tmp_path):
     ref_dir, _ = reference
     result = collect(_cfg(tmp_path, workers=2), SyntheticSource(num_frames=3))
