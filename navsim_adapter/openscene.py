@@ -405,7 +405,7 @@ def read_nuplan_gpkg(path: str | Path, name: str) -> MapAPI:
     return MapAPI(
         name,
         {
-            "LANE": dict(zip(lane_ids, lane_geoms, strict=True)),
+            "LANE": {i: g for i, g in zip(lane_ids, lane_geoms, strict=True) if g is not None},
             "LANE_CONNECTOR": lc_polys,
             "ROADBLOCK": polys("lane_groups_polygons"),
             "ROADBLOCK_CONNECTOR": polys("lane_group_connectors"),
@@ -417,4 +417,20 @@ def read_nuplan_gpkg(path: str | Path, name: str) -> MapAPI:
         parents=parents,
         successors=successors,
         speed_limits=speed,
+    )
+
+
+def _reproject(geoms: np.ndarray, source: str, target: str, where: str) -> np.ndarray:
+    try:
+        from pyproj import Transformer
+    except ImportError:
+        raise OpenSceneError(
+            f"{where} is stored in {source}, not the map's projectedCoordSystem {target}; "
+            "reprojecting needs pyproj (pip install pyproj)"
+        ) from None
+    import shapely
+
+    transformer = Transformer.from_crs(source, target, always_xy=True)
+    return shapely.transform(
+        geoms, lambda xy: np.stack(transformer.transform(xy[:, 0], xy[:, 1]), -1)
     )

@@ -167,3 +167,186 @@ def test_quaternion_and_errors(log_path, tmp_path):
     no_anns.write_bytes(pickle.dumps(frames))
     with pytest.raises(OpenSceneError, match="no 'anns'"):
         scenes_from_openscene_log(no_anns, map_provider=lambda loc: fixture_map())
+
+
+# -- nuPlan GPKG maps (navsim-data-schema.md §4, §5) -------------------------------------------
+LOCATIONS = {
+    "sg-one-north": "9.17.1964",
+    "us-ma-boston": "9.12.1817",
+    "us-nv-las-vegas-strip": "9.15.1915",
+    "us-pa-pittsburgh-hazelwood": "9.17.1937",
+}
+
+
+def _write_layer(pyogrio, path, layer, geoms, fields, geometry_type, append=True):
+    import shapely
+
+    names = list(fields)
+    pyogrio.raw.write(
+        path,
+        shapely.to_wkb(np.array(geoms, dtype=object)) if geoms else None,
+        [np.asarray(fields[k]) for k in names],
+        names,
+        layer=layer,
+        driver="GPKG",
+        geometry_type=geometry_type,
+        crs="EPSG:32611",
+        append=append,
+    )
+
+
+def write_fixture_maps(root):
+    pyogrio = pytest.importorskip("pyogrio")
+    import json
+
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "nuplan-maps-v1.0.json").write_text(
+        json.dumps({k: {"version": v, "layers": {}} for k, v in LOCATIONS.items()})
+    )
+    for loc, ver in LOCATIONS.items():
+        d = root / loc / ver
+        d.mkdir(parents=True)
+        path = d / "map.gpkg"
+        pyogrio.raw.write(
+            path,
+            None,
+            [np.array(["projectedCoordSystem"]), np.array(["epsg:32611"])],
+            ["key", "value"],
+            layer="meta",
+            driver="GPKG",
+        )
+        if loc != "us-nv-las-vegas-strip":
+            _write_layer(
+                pyogrio, path, "lane_connectors", [], {"fid": np.zeros(0, np.int64)}, "LineString"
+            )
+            continue
+        i64 = lambda *v: np.array(v, dtype=np.int64)  # noqa: E731
+        _write_layer(
+            pyogrio,
+            path,
+            "lanes_polygons",
+            [box(0, -1.75, 50, 1.75), box(0, 1.75, 50, 5.25), box(60, -1.75, 150, 1.75)],
+            {
+                "fid": i64(1, 2, 3),
+                "lane_fid": i64(1, 2, 3),
+                "lane_group_fid": i64(100, 100, 102),
+                "lane_index": i64(1, 0, 0),
+                "speed_limit_mps": np.array([10.0, 10.0, np.nan]),
+                "left_boundary_fid": i64(900, 901, 902),
+                "right_boundary_fid": i64(903, 904, 905),
+            },
+            "Polygon",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "lane_connectors",
+            [LineString([(50, 0), (60, 0)])],
+            {
+                "fid": i64(10),
+                "exit_lane_fid": i64(1),
+                "entry_lane_fid": i64(3),
+                "lane_group_connector_fid": i64(101),
+                "speed_limit_mps": np.array([8.0]),
+                "traffic_light_stop_line_fids": np.array(["400"], dtype=object),
+                "intersection_fid": i64(300),
+            },
+            "LineString",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "gen_lane_connectors_scaled_width_polygons",
+            [box(50, -1.75, 60, 1.75)],
+            {
+                "fid": i64(20),
+                "lane_connector_fid": i64(10),
+                "left_boundary_fid": i64(906),
+                "right_boundary_fid": i64(907),
+            },
+            "Polygon",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "baseline_paths",
+            [
+                LineString([(0, 0), (50, 0)]),
+                LineString([(0, 3.5), (50, 3.5)]),
+                LineString([(60, 0), (150, 0)]),
+                LineString([(50, 0), (60, 0)]),
+            ],
+            {
+                "fid": i64(30, 31, 32, 33),
+                "lane_fid": np.array([1.0, 2.0, 3.0, np.nan]),
+                "lane_connector_fid": np.array([np.nan, np.nan, np.nan, 10.0]),
+            },
+            "LineString",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "boundaries",
+            [LineString([(0, -1.75), (50, -1.75)])],
+            {"fid": i64(900)},
+            "LineString",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "lane_groups_polygons",
+            [box(0, -1.75, 50, 5.25), box(60, -1.75, 150, 1.75)],
+            {"fid": i64(100, 102)},
+            "Polygon",
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "lane_group_connectors",
+            [box(50, -1.75, 60, 1.75)],
+            {
+                "fid": i64(101),
+                "from_lane_group_fid": i64(100),
+                "to_lane_group_fid": i64(102),
+                "intersection_fid": i64(300),
+            },
+            "Polygon",
+        )
+        _write_layer(
+            pyogrio, path, "intersections", [box(50, -1.75, 60, 5.25)], {"fid": i64(300)}, "Polygon"
+        )
+        _write_layer(
+            pyogrio,
+            path,
+            "stop_polygons",
+            [box(49, -1.75, 50, 1.75)],
+            {"fid": i64(400), "stop_polygon_type_fid": i64(2)},
+            "Polygon",
+        )
+        for name, fid, poly in (
+            ("crosswalks", 500, box(62, -1.75, 64, 1.75)),
+            ("walkways", 501, box(0, -4, 50, -2)),
+            ("carpark_areas", 502, box(0, -12, 20, -5)),
+            ("road_segments", 503, box(0, -1.75, 50, 5.25)),
+            ("generic_drivable_areas", 504, box(150, -5, 160, 5)),
+        ):
+            _write_layer(pyogrio, path, name, [poly], {"fid": i64(fid)}, "Polygon")
+    return root
+
+
+def test_nuplan_gpkg_map_and_scoring(tmp_path, log_path):
+    from navsim_adapter.openscene import nuplan_map_provider
+
+    provider = nuplan_map_provider(write_fixture_maps(tmp_path / "maps"))
+    m = provider("las_vegas")  # NAVSIM's rename to us-nv-las-vegas-strip
+    assert sorted(m.ids("LANE")) == ["1", "2", "3"] and m.ids("LANE_CONNECTOR") == ["10"]
+    assert m.successors["1"] == ["10"] and m.successors["10"] == ["3"]  # lane 1 -> 10 -> 3
+    assert m.children("101") == ["10"] and m.parents["3"] == "102"
+    assert m.speed_limits["10"] == 8.0 and "3" not in m.speed_limits  # NULL speed limit
+    assert m.ids("CARPARK_AREA") == ["502"] and m.ids("INTERSECTION") == ["300"]
+    scenes = scenes_from_openscene_log(log_path, map_provider=provider)
+    s = scenes[0].validate()
+    assert s.route_lane_ids == ["1", "2", "10", "3"]
+    assert "10" in s.route_lane_ids and s.traffic_light_red[0, s.traffic_light_ids.index("10")]
+    row = score_batch([s], {s.token: s.human_future})[0]
+    assert row["valid"] and row["dac"] == 1.0 and row["nc"] == 1.0
