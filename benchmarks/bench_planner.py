@@ -9,7 +9,9 @@ Run::
 Latency: the planner stage alone (``policy.planner_only()``) on fixed random scene tokens (the
 tokenizer's mask, so 345 of 625 tokens are live for ``paper``) and BEV, in eval mode under
 ``DETERMINISTIC`` interaction; the variants run interleaved, round-robin, and each reports the
-median over ``--repeats`` rounds, so load on a shared machine hits them alike. Memory: each
+median over ``--repeats`` rounds, so load on a shared machine hits them alike. The diffusion
+sampler projects the scene (cross-attention keys / values, BEV values) once per call; the
+"no scene cache" row recomputes them at every step. Memory: each
 training step (forward, loss, backward) runs in a fresh subprocess; on CPU it reports the peak
 resident set size (``VmHWM``) minus the resident size just before the step, on CUDA
 ``torch.cuda.max_memory_allocated`` minus the allocation before the step.
@@ -78,9 +80,10 @@ def latency(preset: str, batch: int, repeats: int, steps: list[int], device: str
         variants[kind] = policy.planner_only().to(device).eval()
     cfg = variants["diffusion"].config
     td = _scene_batch(cfg, batch, device)
-    runs = [(f"diffusion S={s}", "diffusion", s) for s in steps] + [
-        ("point estimator", "point", None)
-    ]
+    runs = [(f"diffusion S={s}", "diffusion", s) for s in steps]
+    runs += [(f"diffusion S={max(steps)}, no scene cache", "nocache", max(steps))]
+    runs += [("point estimator", "point", None)]
+    variants["nocache"] = variants["diffusion"]
     times: dict[str, list[float]] = {name: [] for name, _, _ in runs}
     with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
         for rnd in range(repeats + 1):  # round 0 warms up
@@ -88,6 +91,7 @@ def latency(preset: str, batch: int, repeats: int, steps: list[int], device: str
                 module = variants[kind]
                 if s is not None:
                     module.planner.num_inference_steps = s
+                    module.planner.planner.cache_scene = kind != "nocache"
                 _sync(device)
                 t0 = time.perf_counter()
                 module(td.clone())
@@ -169,6 +173,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=[2, 5, 10])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--skip-full", action="store_true", help="skip the full-policy step")
+    parser.add_argument("--skip-memory", action="store_true", help="latency only")
     parser.add_argument(
         "--_memory", nargs=3, metavar=("KIND", "SCOPE", "BATCH"), help=argparse.SUPPRESS
     )
@@ -183,6 +188,8 @@ def main(argv: list[str] | None = None) -> None:
     print("| planner | median ms | x point estimator |\n|---|---|---|")
     for row in latency(args.preset, args.batch, args.repeats, args.steps, args.device):
         print(f"| {row['planner']} | {row['median_ms']} | {row['vs_point']} |")
+    if args.skip_memory:
+        return
     print(f"\n## one training step (forward + loss + backward), batch {args.train_batch}\n")
     print("| scope | planner | params (M) | step s | peak memory MiB |\n|---|---|---|---|---|")
     scopes = ["planner"] + ([] if args.skip_full else ["full"])

@@ -154,16 +154,13 @@ class _PlannerBase(nn.Module):
             start += n * c
         return out
 
-    def _run_head(self, queries, ctx: SceneContext, timestep=None):
-        c = self.cond(
-            ctx.command,
-            ctx.speed,
-            timestep,
-            keep_ego=self._keep_ego(queries.shape[0], queries.device),
-        )
+    def _run_head(self, queries, ctx: SceneContext, timestep=None, cache=None):
+        keep = self._keep_ego(queries.shape[0], queries.device)
+        c = self.cond(ctx.command, ctx.speed, timestep, keep_ego=keep)
         hidden, aux = self.head(
-            queries + self.query_pos, c, ctx.tokens, ctx.mask, ctx.positions, ctx.bev, self.num_path
-        )
+            queries + self.query_pos, c, ctx.tokens, ctx.mask, ctx.positions, ctx.bev,
+            self.num_path, cache=cache,
+        )  # fmt: skip
         return self._decode(hidden), aux
 
 
@@ -224,11 +221,16 @@ class DiffusionPlanner(_PlannerBase):
         )  # fmt: skip
         self.num_inference_steps = planner.num_inference_steps
         self.solver = planner.solver
+        #: reuse the scene projections over the S sampling steps (off only to measure the gain)
+        self.cache_scene = True
 
-    def denoise(self, x_t: dict[str, torch.Tensor], t: torch.Tensor, ctx: SceneContext):
-        """x0 prediction ``f_theta(x_t, t, z)``: groups in, groups out (plus the aux path)."""
+    def denoise(self, x_t: dict[str, torch.Tensor], t: torch.Tensor, ctx: SceneContext, cache=None):
+        """x0 prediction ``f_theta(x_t, t, z)``: groups in, groups out (plus the aux path).
+
+        ``cache`` (:meth:`PlanningHead.encode_scene`) skips re-projecting the scene.
+        """
         queries = torch.cat([self.embed[g](x_t[g]) for g in self.groups], 1)  # [B, N_q, D]
-        return self._run_head(queries, ctx, t)
+        return self._run_head(queries, ctx, t, cache)
 
     def forward(self, ctx: SceneContext, x0: dict[str, torch.Tensor]):
         """Training pass: noise ``x0`` at a uniform t per sample and predict it back.
@@ -271,9 +273,13 @@ class DiffusionPlanner(_PlannerBase):
         if noise is None:
             noise = torch.randn(b, size, generator=generator).to(ctx.tokens.device)
         aux: list[torch.Tensor | None] = [None]
+        # the scene's keys, values and BEV projection do not change between steps: compute once.
+        cache = None
+        if self.cache_scene:
+            cache = self.head.encode_scene(ctx.tokens, ctx.mask, ctx.positions, ctx.bev)
 
         def denoiser(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            groups, aux[0] = self.denoise(self.unflatten(x_t), t, ctx)
+            groups, aux[0] = self.denoise(self.unflatten(x_t), t, ctx, cache)
             return self.flatten(groups)
 
         x0 = self.scheduler.sample(

@@ -22,15 +22,18 @@ Notation: B batch, N_q planning queries, N_tok scene tokens, D model width, C BE
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from bevad.modules.deformable import DeformableAttention
+from bevad.modules.deformable import DeformableAttention, deformable_sample
 
 __all__ = [
     "PATH_DECODER_POINTS",
     "BEVPathAttention",
+    "SceneCache",
     "ConditionEmbedder",
     "PlanningBlock",
     "PlanningHead",
@@ -200,14 +203,18 @@ class BEVPathAttention(nn.Module):
         self.attn = DeformableAttention(bev_channels, num_heads, 1, num_points)
         self.out_proj = nn.Linear(bev_channels, d_model)
 
+    def project_bev(self, bev: torch.Tensor) -> torch.Tensor:
+        """``[B, C, H, W]`` -> projected, head-split values ``[B, M, C / M, H, W]`` (cacheable)."""
+        return self.attn.split_heads(bev)
+
     def forward(
-        self, queries: torch.Tensor, bev: torch.Tensor
+        self, queries: torch.Tensor, bev_values: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Residual update and the intermediate metric path.
 
         Args:
             queries: path queries ``[B, N_p, D]``.
-            bev: ``[B, C, H, W]``.
+            bev_values: :meth:`project_bev` of the BEV.
 
         Returns:
             ``(update [B, N_p, D], path [B, N_p, 2] metres, ego frame)``.
@@ -215,7 +222,26 @@ class BEVPathAttention(nn.Module):
         q = self.in_proj(queries)
         path = self.path_decoder(q.detach())  # metric deltas -> path (reference: detached query)
         ref = ego_to_bev_reference(path.detach(), self.bev_range).unsqueeze(2)  # [B, N_p, 1, 2]
-        return self.out_proj(self.attn(q, ref, [bev])), path
+        loc, weights = self.attn.sampling(q, ref, [tuple(bev_values.shape[-2:])])
+        out = self.attn.output_proj(deformable_sample([bev_values], loc, weights))
+        return self.out_proj(out), path
+
+
+@dataclass
+class SceneCache:
+    """What the head derives from the scene once per sample call (reused over S denoising steps).
+
+    Args:
+        keys: per block, cross-attention keys ``[B, M, N_tok, D / M]``.
+        values: per block, cross-attention values, same shape.
+        attn_mask: ``[B, 1, 1, N_tok]`` bool, True = attend.
+        bev_values: projected BEV values of the last block's deformable attention, or None.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    attn_mask: torch.Tensor
+    bev_values: torch.Tensor | None = None
 
 
 class PlanningBlock(nn.Module):
@@ -251,30 +277,72 @@ class PlanningBlock(nn.Module):
             nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
         )
         self.dropout = nn.Dropout(dropout)
+        self.num_heads = num_heads
         self.bev_attention = bev_attention
         # shift/scale/gate for each of the three modulated sub-blocks (DiT has six for two).
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(d_model, 9 * d_model))
+
+    def _split(self, t: torch.Tensor) -> torch.Tensor:
+        b, n, d = t.shape
+        return t.view(b, n, self.num_heads, d // self.num_heads).transpose(1, 2)
+
+    def cross_kv(
+        self, memory: torch.Tensor, memory_pos: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys (tokens + positions) and values (tokens), head-split.
+
+        The projections use ``cross_attn``'s own weights, so the attention equals
+        ``nn.MultiheadAttention`` and the keys and values can be computed once per scene and reused
+        over all denoising steps.
+
+        Args:
+            memory: scene tokens ``[B, N_tok, D]``.
+            memory_pos: their positions ``[B, N_tok, D]``.
+
+        Returns:
+            ``(keys, values)``, each ``[B, M, N_tok, D / M]``.
+        """
+        d = memory.shape[-1]
+        w, bias = self.cross_attn.in_proj_weight, self.cross_attn.in_proj_bias
+        k = F.linear(memory + memory_pos, w[d : 2 * d], bias[d : 2 * d])
+        v = F.linear(memory, w[2 * d :], bias[2 * d :])
+        return self._split(k), self._split(v)
+
+    def _cross_attend(self, h, keys, values, attend):
+        d = h.shape[-1]
+        w, bias = self.cross_attn.in_proj_weight, self.cross_attn.in_proj_bias
+        q = self._split(F.linear(h, w[:d], bias[:d]))  # [B, M, N_q, D/M]
+        drop = self.cross_attn.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=attend, dropout_p=drop)
+        return self.cross_attn.out_proj(out.transpose(1, 2).reshape(h.shape))
 
     def forward(
         self,
         x: torch.Tensor,
         c: torch.Tensor,
-        memory: torch.Tensor,
-        memory_pos: torch.Tensor,
+        memory: torch.Tensor | None,
+        memory_pos: torch.Tensor | None,
         memory_mask: torch.Tensor,
         bev: torch.Tensor | None = None,
         num_path: int = 0,
+        *,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+        bev_values: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Update the planning queries.
 
         Args:
             x: queries ``[B, N_q, D]``.
             c: conditioning ``[B, D]``.
-            memory: scene tokens ``[B, N_tok, D]``.
+            memory: scene tokens ``[B, N_tok, D]`` (unused when ``kv`` is given).
             memory_pos: their position embedding ``[B, N_tok, D]`` (added to the keys).
             memory_mask: ``[B, N_tok]``, True = padded.
             bev: ``[B, C, H, W]`` for the deformable sub-block (ignored without one).
             num_path: the first ``num_path`` queries are path queries.
+
+        Keyword Args:
+            kv: precomputed :meth:`cross_kv` of the scene.
+            bev_values: precomputed ``bev_attention.project_bev(bev)``.
 
         Returns:
             ``(x [B, N_q, D], intermediate path [B, num_path, 2] or None)``.
@@ -294,13 +362,16 @@ class PlanningBlock(nn.Module):
         h = self.self_attn(h, h, h, need_weights=False)[0]
         x = x + gate_sa.unsqueeze(1) * self.dropout(h)  # [B, N_q, D]
         h = modulate(self.norm2(x), shift_ca, scale_ca)
-        h = self.cross_attn(
-            h, memory + memory_pos, memory, key_padding_mask=memory_mask, need_weights=False
-        )[0]
-        x = x + gate_ca.unsqueeze(1) * self.dropout(h)
+        if kv is None:
+            kv = self.cross_kv(memory, memory_pos)
+        attend = ~memory_mask.view(memory_mask.shape[0], 1, 1, -1)  # [B, 1, 1, N_tok]
+        x = x + gate_ca.unsqueeze(1) * self.dropout(self._cross_attend(h, *kv, attend))
         path = None
-        if self.bev_attention is not None and bev is not None and num_path > 0:
-            update, path = self.bev_attention(x[:, :num_path], bev)
+        has_bev = bev is not None or bev_values is not None
+        if self.bev_attention is not None and num_path > 0 and has_bev:
+            if bev_values is None:
+                bev_values = self.bev_attention.project_bev(bev)
+            update, path = self.bev_attention(x[:, :num_path], bev_values)
             x = torch.cat([x[:, :num_path] + self.dropout(update), x[:, num_path:]], 1)
         h = modulate(self.norm3(x), shift_mlp, scale_mlp)
         x = x + gate_mlp.unsqueeze(1) * self.dropout(self.mlp(h))
@@ -387,37 +458,77 @@ class PlanningHead(nn.Module):
         nn.init.zeros_(self.final_adaLN_modulation[-1].weight)
         nn.init.zeros_(self.final_adaLN_modulation[-1].bias)
 
-    def forward(
+    def encode_scene(
         self,
-        x: torch.Tensor,
-        c: torch.Tensor,
         tokens: torch.Tensor,
         mask: torch.Tensor,
         positions: torch.Tensor | None = None,
         bev: torch.Tensor | None = None,
+    ) -> SceneCache:
+        """Everything the blocks derive from the scene alone (cross-attention K/V, BEV values).
+
+        A diffusion sampler computes this once and reuses it for all S denoiser calls.
+
+        Args:
+            tokens: ``[B, N_tok, D]``.
+            mask: ``[B, N_tok]``, True = padded.
+            positions: ``[B, N_tok, D]`` or None.
+            bev: ``[B, C, H, W]`` or None.
+
+        Returns:
+            A :class:`SceneCache`.
+        """
+        if positions is None:
+            positions = torch.zeros_like(tokens)
+        # a sample whose tokens are all masked would give NaN attention: let it see them all.
+        mask = mask & ~mask.all(-1, keepdim=True)
+        kvs = [block.cross_kv(tokens, positions) for block in self.blocks]
+        last = self.blocks[-1].bev_attention
+        bev_values = last.project_bev(bev) if last is not None and bev is not None else None
+        return SceneCache(
+            keys=[k for k, _ in kvs],
+            values=[v for _, v in kvs],
+            attn_mask=~mask.view(mask.shape[0], 1, 1, -1),
+            bev_values=bev_values,
+        )
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        c: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        positions: torch.Tensor | None = None,
+        bev: torch.Tensor | None = None,
         num_path: int = 0,
+        *,
+        cache: SceneCache | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Decode the planning queries.
 
         Args:
             x: queries ``[B, N_q, D]``.
             c: conditioning ``[B, D]``.
-            tokens: ``[B, N_tok, D]``.
+            tokens: ``[B, N_tok, D]`` (unused when ``cache`` is given).
             mask: ``[B, N_tok]``, True = padded.
             positions: ``[B, N_tok, D]`` or None (zeros).
             bev: ``[B, C, H, W]`` for the last block's deformable attention.
             num_path: path queries at the front of ``x``.
 
+        Keyword Args:
+            cache: :meth:`encode_scene` output, to skip recomputing it.
+
         Returns:
             ``(hidden [B, N_q, D], intermediate path [B, num_path, 2] or None)``.
         """
-        if positions is None:
-            positions = torch.zeros_like(tokens)
-        # a sample whose tokens are all masked would give NaN attention: let it see them all.
-        mask = mask & ~mask.all(-1, keepdim=True)
+        if cache is None:
+            cache = self.encode_scene(tokens, mask, positions, bev)
+        padded = ~cache.attn_mask.view(cache.attn_mask.shape[0], -1)
         aux_path = None
-        for block in self.blocks:
-            x, path = block(x, c, tokens, positions, mask, bev, num_path)  # [B, N_q, D]
+        for block, k, v in zip(self.blocks, cache.keys, cache.values, strict=True):
+            x, path = block(
+                x, c, None, None, padded, None, num_path, kv=(k, v), bev_values=cache.bev_values
+            )  # [B, N_q, D]
             aux_path = path if path is not None else aux_path
         shift, scale = self.final_adaLN_modulation(c).chunk(2, dim=1)
         return modulate(self.final_norm(x), shift, scale), aux_path

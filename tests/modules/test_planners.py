@@ -169,3 +169,15 @@ def test_point_and_diffusion_classes():
     assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), DiffusionPlanner)
     cfg = policy_config("tiny", ["planner.kind=point"])
     assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), PointPlanner)
+
+
+def test_scene_cache_gives_the_same_samples():
+    cfg, module = _module()
+    _wake(module).eval()
+    td = planner_batch(cfg, (2,))
+    module.num_inference_steps = 3
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        cached = module(td.clone())[K.PLAN_TRAJECTORY]
+        module.planner.cache_scene = False
+        fresh = module(td.clone())[K.PLAN_TRAJECTORY]
+    assert torch.allclose(cached, fresh, atol=1e-5)

@@ -120,3 +120,24 @@ def test_ego_to_bev_reference_matches_bev_grid():
     grid = bev_encoder.BEVGrid(100, 100, (-40.0, 40.0), (-40.0, 40.0))
     xy = torch.tensor([[12.0, -3.0], [-30.0, 25.0]])
     assert torch.allclose(ego_to_bev_reference(xy, 40.0), grid.ego_to_normalized(xy))
+
+
+def test_cross_attention_equals_multihead_attention_and_cache_equals_recompute():
+    torch.manual_seed(0)
+    block = PlanningBlock(32, 4, 64, dropout=0.0).eval()
+    x, _, tok, mask, pos = _inputs()
+    h = torch.randn(2, 6, 32)
+    ours = block._cross_attend(h, *block.cross_kv(tok, pos), ~mask.view(2, 1, 1, -1))
+    ref = block.cross_attn(h, tok + pos, tok, key_padding_mask=mask, need_weights=False)[0]
+    assert torch.allclose(ours, ref, atol=1e-5)
+    head = PlanningHead(
+        num_layers=2, d_model=32, num_heads=4, ffn_dim=64, bev_channels=16, bev_attention=True,
+        bev_heads=4, bev_points=4,
+    ).eval()  # fmt: skip
+    for p in head.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    c, bev = torch.randn(2, 32), torch.randn(2, 16, 8, 8)
+    cache = head.encode_scene(tok, mask, pos, bev)
+    a, pa = head(x, c, tok, mask, pos, bev, num_path=4)
+    b, pb = head(x, c, cache=cache, num_path=4)
+    assert torch.allclose(a, b) and torch.allclose(pa, pb)
