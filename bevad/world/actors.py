@@ -55,6 +55,8 @@ CATEGORY = {
     "stop_sign": "traffic_sign.stop",
 }
 DT_DEFAULT = 0.05
+#: m before a merging lane's end where it starts to overlap the main lane (its give-way line)
+MERGE_SETBACK = 14.0
 
 
 @dataclass
@@ -156,6 +158,7 @@ class Traffic:
         self.t = 0.0
         self.last_occ: dict | None = None
         self._pose_cache: dict[int, tuple[tuple, np.ndarray]] = {}
+        self.merging: set = set()  # agents that have started to merge
 
     # --- population ----------------------------------------------------------------------------
     def new_id(self) -> int:
@@ -377,13 +380,13 @@ class Traffic:
                         line_gap = to_line - 1.0 + v.min_gap
                         if line_gap < gap:
                             gap, lead_speed = max(line_gap, 0.05), 0.0
-            if (
-                lane.yield_to
-                and end - length / 2 < 40.0
-                and self.merge_blocked(lane, occ, end - length / 2, v.speed, v.id)
-            ):
-                if end - length / 2 - 1.0 < gap:
-                    gap, lead_speed = max(end - length / 2 - 1.0, 0.05), 0.0
+            to_merge = end - length / 2 - MERGE_SETBACK
+            if lane.yield_to and -0.5 < to_merge < 40.0 and v.id not in self.merging:
+                if self.merge_blocked(lane, occ, to_merge, v.speed, v.id):
+                    if to_merge - 1.0 + v.min_gap < gap:
+                        gap, lead_speed = max(to_merge - 1.0 + v.min_gap, 0.05), 0.0
+                elif to_merge < 3.0:
+                    self.merging.add(v.id)  # committed: do not stop inside the merge zone
             base = end
             if base > horizon:
                 break
@@ -403,18 +406,25 @@ class Traffic:
         return v.stop_timer > 1.0
 
     def merge_blocked(self, lane, occ, dist: float, speed: float, me=None) -> bool:
-        eta = dist / max(speed, 1.0)
+        """Whether an agent ``dist`` m before the merge line of ``lane`` must wait.
+
+        The line sits :data:`MERGE_SETBACK` m before the lane end, where the ramp starts to
+        overlap the main lane. Wait while a main-lane vehicle is alongside, or would reach the
+        merge before we are through it plus 3 s, or the merged lane just ahead is slow.
+        """
+        eta = (max(dist, 0.0) + MERGE_SETBACK) / max(speed, 2.0)
         for p in lane.yield_to:
             plen = self.map.lanes[p].length
             for rear, front, sp, key in occ.get(p, ()):
                 if key == me:
                     continue
+                alongside = plen - front < MERGE_SETBACK + 5.0 and plen - rear > -3.0
                 other_eta = (plen - front) / max(sp, 0.5)
-                if -1.5 < other_eta - eta < 3.5 or (plen - front < 0 < plen - rear):
+                if alongside or 0.0 <= other_eta < eta + 3.0:
                     return True
             for s_lane in self.map.lanes[p].successors:
                 for rear, _, sp, key in occ.get(s_lane, ()):
-                    if key != me and rear < 8.0 and sp < speed + 2.0:
+                    if key != me and rear < 10.0 and sp < speed + 2.0:
                         return True
         return False
 

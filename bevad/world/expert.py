@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bevad.geometry import world_to_local_poses
-from bevad.world.actors import idm
+from bevad.world.actors import MERGE_SETBACK, idm
 from bevad.world.dynamics import controls_from_targets
 from bevad.world.path import CHANGE_LENGTH, RoutePath
 
@@ -85,6 +85,7 @@ class Expert:
         self.yielding: _Offset | None = None
         self.wait_since: float | None = None
         self._last_t = self._last_t_prev = 0.0
+        self.merging = False
 
     # --- helpers -------------------------------------------------------------------------------
     def offset(self, s: np.ndarray | float) -> np.ndarray:
@@ -147,7 +148,7 @@ class Expert:
         ps, pd, inside = ps.reshape(n, 20), pd.reshape(n, 20), inside.reshape(n, 20)
         pd = pd - self.offset(ps)
         s0, s1, d0, d1, dc = ps.min(1), ps.max(1), pd.min(1), pd.max(1), pd[:, :4].mean(1)
-        ok = inside[:, :4].all(1)
+        ok = np.ones(len(objs), bool)
         return [
             {
                 "obj": o,
@@ -166,7 +167,7 @@ class Expert:
         lo, hi = s - ego.rear_overhang, s + ego.front_overhang
         hits = []
         for r in rows:
-            if r["s1"] < lo or r["s0"] > s + 80.0 or r["s0"] >= self.path.length + 5.0:
+            if r["s1"] < lo or r["s0"] > s + 80.0:
                 continue
             if r["d1"] < -half or r["d0"] > half:
                 continue
@@ -251,11 +252,48 @@ class Expert:
                 onc,
             ):
                 return
+            if onc and not self._oncoming_lane_clear(lane, s, s_end + 25.0, onc):
+                return
         ramp = float(np.clip(v * 2.0, 8.0, 16.0))
         b = first["s0"] - w.params.front_overhang - 1.0
         a = min(b - 4.0, max(s, b - ramp))
         c = s_end + w.params.rear_overhang + 2.0
         self.offsets.append(_Offset(a, b, c, c + ramp, shift, "bypass"))
+
+    def _oncoming_lane_clear(self, lane, s_lo: float, s_hi: float, horizon: float) -> bool:
+        """Lane-graph check of the oncoming lane and the lanes feeding it (round the corner).
+
+        A vehicle there blocks if it is inside the stretch we pass through or would reach it
+        within ``horizon`` seconds.
+        """
+        w = self.world
+        occ = w.traffic.last_occ or {}
+        opp = w.map.lanes[lane.opposite_id]
+        lane_lo = lane.project(self.path.sample(s_lo)[:2])[0]
+        lane_hi = lane.project(self.path.sample(s_hi)[:2])[0] + max(0.0, s_hi - self.path.length)
+        start, stop = opp.length - lane_hi, opp.length - lane_lo  # the stretch, in opposite-lane s
+        frontier = [(opp.id, 0.0)]  # (lane, distance from its end to the start of opp)
+        for depth in range(3):
+            nxt = []
+            for lid, extra in frontier:
+                ln = w.map.lanes[lid]
+                for rear, front, speed, key in occ.get(lid, ()):
+                    if key == "ego" or isinstance(key, int) and key in w.traffic.statics:
+                        continue
+                    if lid == opp.id:
+                        if rear < stop and front > start:
+                            return False
+                        dist = start - front
+                    else:
+                        dist = ln.length - front + extra + start
+                    if 0.0 <= dist < max(speed, 1.0) * horizon + 10.0:
+                        return False
+                if depth < 2:
+                    # lanes between a predecessor's end and the start of opp add their length
+                    step = 0.0 if lid == opp.id else extra + ln.length
+                    nxt += [(p, step) for p in ln.predecessors]
+            frontier = nxt
+        return True
 
     def _maybe_yield(self, rows, s: float) -> None:
         w = self.world
@@ -342,11 +380,13 @@ class Expert:
                 ):
                     best = min(best, max(to_line - 0.5, 0.05))
                 break
-            if lane.yield_to:
-                end = seg.s1 - front
-                if 0.0 < end < 40.0 and w.traffic.last_occ is not None:
-                    if w.traffic.merge_blocked(lane, w.traffic.last_occ, end, v, "ego"):
-                        best = min(best, max(end - 1.0, 0.05))
+            if lane.yield_to and not self.merging:
+                to_merge = seg.s1 - front - MERGE_SETBACK
+                if -0.5 < to_merge < 40.0 and w.traffic.last_occ is not None:
+                    if w.traffic.merge_blocked(lane, w.traffic.last_occ, to_merge, v, "ego"):
+                        best = min(best, max(to_merge - 0.5, 0.05))
+                    elif to_merge < 3.0:
+                        self.merging = True
         return best
 
     def _target_speed(self, s: float) -> float:
@@ -393,9 +433,6 @@ class Expert:
         line = self._stop_constraints(s, v)
         if line < gap:
             gap, lead_v, min_gap = line, 0.0, 0.5
-        end_gap = self.path.length - s + 2.0
-        if end_gap < gap:
-            gap, lead_v, min_gap = end_gap, 0.0, 0.5
         v_des = self._target_speed(s)
         accel = idm(v, v_des, gap, lead_v, cfg.a_max, cfg.b_comf, cfg.headway, min_gap)
         if v < 0.5 and gap < min_gap + 0.5:

@@ -249,10 +249,11 @@ class _Builder:
         r1, r2 = self.trim_at(t1), self.trim_at(t2)
         p_off = np.array([self.nodes[s1][0], y_lane])
         q_off = self.nodes[t1] + np.array([0.0, r1])
-        off = _bezier(p_off, 0.0, q_off, -math.pi / 2, n=30, scale=0.5)
+        # ramps leave and join the highway at an angle, so they overlap it only briefly
+        off = _bezier(p_off, -0.22, q_off, -math.pi / 2, n=30, scale=0.45)
         q_on = np.array([self.nodes[s2][0], y_lane])
         p_on = self.nodes[t2] + np.array([0.0, r2])
-        on = _bezier(p_on, math.pi / 2, q_on, 0.0, n=30, scale=0.5)
+        on = _bezier(p_on, math.pi / 2, q_on, 0.22, n=30, scale=0.45)
         # ramp refs run between split point and the junction's trimmed arm end
         self._add_road(s1, t1, off, 1, 0, None, None, 16.67, ramp="off")
         self._add_road(t2, s2, on, 1, 0, None, None, 16.67, ramp="on")

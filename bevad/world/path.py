@@ -132,13 +132,18 @@ class RoutePath:
         return float(self.s[-1])
 
     def sample(self, s: float | np.ndarray) -> np.ndarray:
-        """Poses ``[..., 3]`` at route arc length(s) ``s`` (clamped)."""
-        s = np.clip(s, 0.0, self.length)
-        x = np.interp(s, self.s, self.points[:, 0])
-        y = np.interp(s, self.s, self.points[:, 1])
+        """Poses ``[..., 3]`` at route arc length(s) ``s``.
+
+        Beyond either end the route continues straight along its end heading, so look-ahead
+        and projections near the ends stay meaningful.
+        """
+        s = np.asarray(s, dtype=np.float64)
         i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
-        d = self.points[i + 1] - self.points[i]
-        return np.stack([x, y, np.arctan2(d[..., 1], d[..., 0])], -1)
+        a = self.points[i]
+        d = self.points[i + 1] - a
+        u = (s - self.s[i]) / np.maximum(self.s[i + 1] - self.s[i], 1e-12)
+        xy = a + u[..., None] * d
+        return np.concatenate([xy, np.arctan2(d[..., 1], d[..., 0])[..., None]], -1)
 
     def project(
         self, xy: np.ndarray, hint: float | None = None, window: tuple[float, float] = (-15.0, 40.0)
@@ -156,6 +161,7 @@ class RoutePath:
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
         t = np.clip(((xy - a) * ab).sum(1) / denom, 0.0, 1.0)
+        t = self._extend_ends(t, ((xy - a) * ab).sum(1) / denom, lo, hi)
         proj = a + t[:, None] * ab
         dist = np.hypot(*(xy - proj).T)
         k = int(np.argmin(dist))
@@ -169,8 +175,8 @@ class RoutePath:
         """Vectorised :meth:`project` of ``[P, 2]`` points onto the stretch ``[s_lo, s_hi]``.
 
         Returns:
-            ``(s [P], lateral [P], inside [P])``; ``inside`` is False for points beyond the
-            route's start or end.
+            ``(s [P], lateral [P], inside [P])``; points beyond the route's ends are projected
+            onto its straight continuation (``s < 0`` or ``s > length``, ``inside`` False).
         """
         lo = max(0, int(np.searchsorted(self.s, s_lo)) - 1)
         hi = min(len(self.points) - 1, int(np.searchsorted(self.s, s_hi)) + 1)
@@ -178,17 +184,24 @@ class RoutePath:
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
         rel = xy[:, None, :] - a[None]
-        t = np.clip((rel * ab[None]).sum(-1) / denom[None], 0.0, 1.0)
+        raw = (rel * ab[None]).sum(-1) / denom[None]
+        t = self._extend_ends(np.clip(raw, 0.0, 1.0), raw, lo, hi)
         proj = a[None] + t[..., None] * ab[None]
         dist = np.linalg.norm(xy[:, None, :] - proj, axis=-1)
         k = np.argmin(dist, axis=1)
         rows = np.arange(len(xy))
         s = self.s[lo + k] + t[rows, k] * np.sqrt(denom[k])
         cross = ab[k, 0] * rel[rows, k, 1] - ab[k, 1] * rel[rows, k, 0]
-        # points past either end of the whole route project onto an end point: flag them
-        t_k = t[rows, k]
-        outside = ((lo + k == 0) & (t_k <= 0.0)) | ((lo + k == len(self.points) - 2) & (t_k >= 1.0))
-        return s, np.copysign(dist[rows, k], cross), ~outside
+        return s, np.copysign(dist[rows, k], cross), (s >= 0.0) & (s <= self.length)
+
+    def _extend_ends(self, t: np.ndarray, raw: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        """Let the first and last route segments continue past their ends (``t`` < 0 or > 1)."""
+        t = np.array(t, copy=True)
+        if lo == 0:
+            t[..., 0] = np.minimum(raw[..., 0], 1.0)
+        if hi == len(self.points) - 1:
+            t[..., -1] = np.maximum(raw[..., -1], 0.0)
+        return t
 
     def segment_at(self, s: float) -> _Segment:
         for seg in self.segments:

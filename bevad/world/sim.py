@@ -137,6 +137,7 @@ class World:
         self._populate()
         self.expert = Expert(self, self.expert_config)
         self.objects = self.traffic.objects()
+        self.traffic.last_occ = self.traffic.occupancy(self._ego_box(self.ego.footprint()))
         self._frame_index = 0
         self._control, self._plan = self.expert.act()
         self.external = False
@@ -276,16 +277,7 @@ class World:
         self.rules.begin_step()
         self._note_ego_approach(front_s)
         self.scenario.update(self)
-        self.traffic.step(
-            self.t,
-            self.dt,
-            {
-                "corners": corners,
-                "center": self.ego.center,
-                "length": self.params.length,
-                "speed": self.ego.speed,
-            },
-        )
+        self.traffic.step(self.t, self.dt, self._ego_box(corners))
         self._respawn()
         self.objects = self.traffic.objects()
         self._check_collisions(corners)
@@ -293,6 +285,14 @@ class World:
             self._finish("route_completed")
         elif self.t >= (self.config.timeout or 60.0 + self.route.length / 4.0):
             self._finish("timeout")
+
+    def _ego_box(self, corners: np.ndarray) -> dict[str, Any]:
+        return {
+            "corners": corners,
+            "center": self.ego.center,
+            "length": self.params.length,
+            "speed": self.ego.speed,
+        }
 
     def _note_ego_approach(self, front_s: float) -> None:
         """Tell the right-of-way book when the ego will reach its next connector."""

@@ -1,0 +1,48 @@
+"""The privileged expert completes its routes without collision or red-light infraction."""
+
+from collections import defaultdict
+
+import pytest
+
+from bevad.world.routes import sample_instances
+from bevad.world.scenarios import scenario_names
+from bevad.world.sim import World
+
+
+def _batch(per_scenario: int, seed: int) -> dict[str, list[dict]]:
+    table = defaultdict(list)
+    for inst in sample_instances(per_scenario * len(scenario_names()), seed=seed):
+        world = World(inst)
+        world.reset()
+        while not world.done:
+            world.step()
+        table[inst.scenario].append(world.info.outcome)
+    return table
+
+
+def _report(table) -> float:
+    print(f"\n{'scenario':30s} {'n':>3s} {'success':>8s} {'collision':>9s} {'red':>4s} {'RC':>6s}")
+    total = ok = 0
+    for name in sorted(table):
+        rows = table[name]
+        n_ok = sum(r["success"] for r in rows)
+        col = sum(bool(r["collisions"]) for r in rows)
+        red = sum(r["red_light_infractions"] > 0 for r in rows)
+        rc = sum(r["route_completion"] for r in rows) / len(rows)
+        print(f"{name:30s} {len(rows):3d} {n_ok / len(rows):8.0%} {col:9d} {red:4d} {rc:6.2f}")
+        total += len(rows)
+        ok += n_ok
+    print(f"{'all':30s} {total:3d} {ok / total:8.0%}")
+    return ok / total
+
+
+def test_expert_succeeds_on_one_instance_per_scenario():
+    table = _batch(1, seed=123)
+    assert _report(table) >= 0.95
+    for rows in table.values():
+        assert not any(r["red_light_infractions"] for r in rows)
+
+
+@pytest.mark.slow
+def test_expert_succeeds_on_95_percent_of_a_bigger_batch():
+    assert _report(_batch(6, seed=2026)) >= 0.95
