@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, str] = {
     "collect": "bevad.world.collect",
     "convert": "bevad.data.convert",
     "demo": "bevad.demo",
+    "drive": "bevad.closed_loop.cli",
     "score": "navsim_adapter.cli",
     "leaderboard": "navsim_adapter.cli",
 }

@@ -101,9 +101,9 @@ class LaneFollowerAgent:
         """Path ``[30, 2]`` at 1 m and a constant speed profile ``[15]`` from a route ``[N, 2]``."""
         path, _ = trajectory_to_path(route, num_points=30, spacing=1.0)
         heading = np.unwrap(np.arctan2(np.diff(path[:, 1]), np.diff(path[:, 0])))
-        curvature = (
-            float(np.max(np.abs(np.diff(heading)))) if len(heading) > 1 else 0.0
-        )  # per metre
+        # curvature (1/m) over 5 m windows: smooth enough to ignore the interpolant's ripple
+        w = min(5, len(heading) - 1)
+        curvature = float(np.max(np.abs(heading[w:] - heading[:-w])) / w) if w > 0 else 0.0
         speed = min(self.cruise_speed, math.sqrt(self.lat_accel / max(curvature, 1e-6)))
         return path, np.full(15, speed)
 
@@ -174,7 +174,7 @@ class PlanningAgent:
                 continue
             xy = value[..., :2].double()
             pts = torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
-            moved = transform_points(rel[:, None], pts)[..., :2]
+            moved = transform_points(rel, pts)[..., :2]  # rel [B, 4, 4], pts [B, N, 3]
             if key == K.PLAN_TRAJECTORY:
                 dyaw = torch.atan2(rel[:, 1, 0], rel[:, 0, 0])[:, None, None]
                 moved = torch.cat([moved, value[..., 2:3].double() + dyaw], -1)

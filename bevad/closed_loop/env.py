@@ -467,11 +467,8 @@ class ClosedLoopEnv(EnvBase):
                 mon.update(ego.pose, ego.speed)
             slot.expert_action = self._expert_action(slot)
             recording = slot.writer is not None and slot.ticks % self.cfg.record_interval == 0
-            if (
-                self.cfg.render
-                and not mon.done
-                and (self.step_count % self.cfg.render_interval == 0 or recording)
-            ):
+            due = self.step_count % self.cfg.render_interval == 0 and not mon.done
+            if self.cfg.render and (due or recording):  # the last logged frame is rendered too
                 slot.images = self._render(slot)
             if recording and slot.images is not None:
                 self._record(slot)

@@ -1,0 +1,227 @@
+"""``bevad drive``: closed-loop routes in the built-in world, or scoring of CARLA results.
+
+    bevad drive --agent expert --routes 50                      # the privileged expert
+    bevad drive --agent lane_follower --routes 50 --workers 2
+    bevad drive --policy runs/bevad_s/checkpoint --routes 220 --out runs/drive
+    bevad drive --agent expert --routes 4 --record-mcap --out runs/drive   # MCAP log per route
+    bevad drive --score-results results/*.json --num-routes 220 # real CARLA / Bench2Drive JSONs
+
+Routes come from the world's held-out split (maps never used for training):
+``heldout_split(--routes, seed=--route-seed)``. The results table shows DS, SR, RC, the penalty,
+IR_s, IR_d and the Bench2Drive abilities; ``--out`` also gets ``results.json`` in the CARLA
+Leaderboard 2.0 format.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+from bevad.closed_loop.metrics import ClosedLoopSummary
+
+log = logging.getLogger(__name__)
+
+
+def _summary_dict(s: ClosedLoopSummary) -> dict:
+    return {
+        "num_routes": s.num_routes,
+        "num_records": s.num_records,
+        "driving_score": s.driving_score,
+        "driving_score_std": s.driving_score_std,
+        "success_rate": s.success_rate,
+        "route_completion": s.route_completion,
+        "infraction_penalty": s.penalty,
+        "ir_s": s.ir_s,
+        "ir_d": s.ir_d,
+        "abilities": s.abilities,
+        "infractions_per_km": s.infractions_per_km,
+        "efficiency": s.efficiency,
+        "missing": s.missing,
+        "failed": [list(f) for f in s.failed],
+    }
+
+
+def _score(args: argparse.Namespace) -> int:
+    from bevad.closed_loop.results import score_results
+
+    thresholds = None
+    if args.junction_thresholds:
+        path = Path(args.junction_thresholds)
+        if not path.is_file():
+            raise FileNotFoundError(f"--junction-thresholds file {str(path)!r} does not exist")
+        thresholds = {str(k): float(v) for k, v in json.loads(path.read_text()).items()}
+    summary = score_results(
+        args.score_results,
+        num_routes=args.num_routes,
+        routes_xml=args.routes_xml,
+        junction_thresholds=thresholds,
+        ability_version=args.ability_version,
+    )
+    print(summary.table())
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(_summary_dict(summary), indent=2))
+        print(f"wrote {out / 'summary.json'}")
+    return 0
+
+
+def _drive(args: argparse.Namespace) -> int:
+    from bevad.closed_loop.criteria import CriteriaConfig
+    from bevad.closed_loop.driver import AgentSpec, drive_parallel
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.closed_loop.metrics import summarize
+    from bevad.closed_loop.results import write_results_json
+    from bevad.world.routes import heldout_split
+
+    if args.routes < 1:
+        raise ValueError(f"--routes must be >= 1, got {args.routes}")
+    if args.workers < 1 or args.batch < 1:
+        raise ValueError(f"--workers and --batch must be >= 1, got {args.workers} and {args.batch}")
+    if args.record_mcap and not args.out:
+        raise ValueError("--record-mcap needs --out DIR for the logs")
+    kind = "policy" if args.policy else args.agent
+    spec = AgentSpec(
+        kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device
+    )
+    criteria = CriteriaConfig.leaderboard() if args.leaderboard_criteria else CriteriaConfig()
+    if args.max_ticks is not None:
+        if args.max_ticks < 1:
+            raise ValueError(f"--max-ticks must be >= 1, got {args.max_ticks}")
+        criteria.max_ticks = args.max_ticks
+    out = Path(args.out) if args.out else None
+    config = EnvConfig(
+        image_height=args.height,
+        image_width=args.width,
+        criteria=criteria,
+        record_dir=str(out / "logs") if (out and args.record_mcap) else None,
+        wrong_lane_angle=None if args.no_wrong_lane else 120.0,
+    )
+    routes = heldout_split(args.routes, seed=args.route_seed)
+    start = time.perf_counter()
+    records = drive_parallel(
+        routes, spec, config, workers=args.workers, num_envs=args.batch, seed=args.seed
+    )
+    elapsed = time.perf_counter() - start
+    summary = summarize(records, num_routes=len(routes))
+    print(f"{kind}: {len(records)} routes in {elapsed:.1f} s")
+    print(summary.table())
+    if out:
+        path = write_results_json(
+            out / "results.json",
+            records,
+            len(routes),
+            sensors=[
+                "CAM_FRONT",
+                "CAM_FRONT_LEFT",
+                "CAM_FRONT_RIGHT",
+                "CAM_BACK",
+                "CAM_BACK_LEFT",
+                "CAM_BACK_RIGHT",
+            ],
+        )
+        (out / "summary.json").write_text(json.dumps(_summary_dict(summary), indent=2))
+        print(f"wrote {path} and {out / 'summary.json'}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.score_results:
+        return _score(args)
+    return _drive(args)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "drive",
+        help="closed-loop driving in the world (DS, SR, IR_s, IR_d, abilities), or score CARLA results",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    who = p.add_argument_group("agent")
+    who.add_argument(
+        "--agent",
+        choices=["expert", "lane_follower"],
+        default="expert",
+        help="baseline to drive (default: expert)",
+    )
+    who.add_argument(
+        "--policy",
+        metavar="DIR",
+        help="a saved policy (BevADPolicy.save_pretrained directory); overrides --agent",
+    )
+    who.add_argument(
+        "--model-interval",
+        type=int,
+        default=4,
+        help="control ticks per planner call (4: 5 Hz plan at 20 Hz control)",
+    )
+    who.add_argument("--device", default="cpu", help="torch device of the policy")
+    where = p.add_argument_group("routes")
+    where.add_argument(
+        "--routes", type=int, default=20, help="held-out routes to drive (default 20)"
+    )
+    where.add_argument(
+        "--route-seed", type=int, default=10_000, help="seed of the held-out route split"
+    )
+    where.add_argument("--seed", type=int, default=0, help="world seed offset (traffic, walkers)")
+    where.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    where.add_argument(
+        "--batch", type=int, default=4, help="routes run side by side in one batched env per worker"
+    )
+    where.add_argument(
+        "--height", type=int, default=128, help="camera image height (a policy's own size wins)"
+    )
+    where.add_argument(
+        "--width", type=int, default=256, help="camera image width (a policy's own size wins)"
+    )
+    where.add_argument(
+        "--leaderboard-criteria",
+        action="store_true",
+        help="LB 2.0 thresholds (blocked after 180 s, no 4000-tick cap) instead of Bench2Drive's",
+    )
+    where.add_argument(
+        "--max-ticks",
+        type=int,
+        help="end each route after this many 20 Hz ticks (Bench2Drive: 4000)",
+    )
+    where.add_argument(
+        "--no-wrong-lane",
+        action="store_true",
+        help="count only off-road driving as 'outside route lanes', not wrong-way lanes",
+    )
+    outp = p.add_argument_group("output")
+    outp.add_argument(
+        "--out", metavar="DIR", help="write results.json (leaderboard format) and summary.json here"
+    )
+    outp.add_argument(
+        "--record-mcap", action="store_true", help="write one MCAP log per route to OUT/logs"
+    )
+    score = p.add_argument_group("score CARLA results instead of driving")
+    score.add_argument(
+        "--score-results",
+        nargs="+",
+        metavar="FILE",
+        help="CARLA Leaderboard 2.0 / Bench2Drive results JSONs (merged)",
+    )
+    score.add_argument(
+        "--num-routes", type=int, help="planned routes N (Bench2Drive: 220); missing routes count 0"
+    )
+    score.add_argument(
+        "--routes-xml", metavar="XML", help="the routes XML: N and the scenario type of each route"
+    )
+    score.add_argument(
+        "--junction-thresholds",
+        metavar="JSON",
+        help="{route id: (c+8)/#waypoints} for the Traffic_Signs junction check",
+    )
+    score.add_argument(
+        "--ability-version",
+        choices=["0.0.3", "0.0.4"],
+        default="0.0.3",
+        help="Bench2Drive multi-ability rule (default 0.0.3, as published)",
+    )
+    p.set_defaults(func=run)

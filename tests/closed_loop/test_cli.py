@@ -1,0 +1,95 @@
+import json
+
+import pytest
+
+from bevad.closed_loop import cli as drive_cli
+from bevad.closed_loop.metrics import RouteRecord
+from bevad.closed_loop.results import ResultsFileError, write_results_json
+
+
+def main(argv):
+    """Parse with the ``drive`` subcommand alone (the full ``bevad`` parser imports every job)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="bevad")
+    drive_cli.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_drive_is_registered_in_bevad_cli():
+    from bevad.cli import SUBCOMMANDS
+
+    assert SUBCOMMANDS["drive"] == "bevad.closed_loop.cli"
+
+
+def test_score_results_prints_the_table(tmp_path, capsys):
+    recs = [
+        RouteRecord("RouteScenario_1_rep0", 100.0, scenario_name="Accident", route_length=300.0),
+        RouteRecord(
+            "RouteScenario_2_rep0",
+            50.0,
+            infractions={"collisions_vehicle": ["c"]},
+            route_length=300.0,
+        ),
+    ]
+    a = write_results_json(tmp_path / "a.json", recs[:1], 1)
+    b = write_results_json(tmp_path / "b.json", recs[1:], 1)
+    assert (
+        main(
+            [
+                "drive",
+                "--score-results",
+                str(a),
+                str(b),
+                "--num-routes",
+                "4",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "Driving Score (DS)" in out and "32.50" in out  # (100 + 50 * 0.6) / 4
+    assert "Success Rate (SR)           25.00 %" in out
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["ir_d"] == 0.25 and summary["num_routes"] == 4
+
+
+def test_score_results_bad_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ResultsFileError, match="does not exist"):
+        main(["drive", "--score-results", str(tmp_path / "missing.json")])
+
+
+def test_drive_argument_errors():
+    with pytest.raises(ValueError, match="--routes must be >= 1"):
+        main(["drive", "--routes", "0"])
+    with pytest.raises(ValueError, match="--record-mcap needs --out"):
+        main(["drive", "--record-mcap"])
+
+
+def test_drive_lane_follower_writes_leaderboard_results(tmp_path, capsys):
+    pytest.importorskip("bevad.world.sim")
+    args = [
+        "drive",
+        "--agent",
+        "lane_follower",
+        "--routes",
+        "2",
+        "--batch",
+        "2",
+        "--max-ticks",
+        "60",
+        "--out",
+        str(tmp_path),
+    ]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "lane_follower: 2 routes" in out and "IR_s" in out
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["_checkpoint"]["progress"] == [2, 2] and len(doc["labels"]) == 15
+    assert [r["route_id"] for r in doc["_checkpoint"]["records"]] == [
+        "RouteScenario_0_rep0",
+        "RouteScenario_1_rep0",
+    ]

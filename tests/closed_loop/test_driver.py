@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from bevad.closed_loop.driver import AgentSpec, LaneFollowerAgent, PlanningAgent, make_agent
+from bevad.geometry import se2_to_se3
+from tensordict_specs import keys as K
+
+
+class CountingPlanner:
+    """Plans 30 m straight ahead at 5 m/s and remembers what it was called with."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, td):
+        self.calls.append(td[K.IS_INIT].reshape(-1).tolist())
+        b = td.batch_size[0]
+        path = torch.stack([torch.arange(1.0, 31.0), torch.zeros(30)], -1).expand(b, 30, 2)
+        td.set(K.PLAN_PATH, path.clone())
+        td.set(K.PLAN_SPEED, torch.full((b, 15), 5.0))
+        traj = torch.stack([torch.arange(1.0, 16.0), torch.zeros(15), torch.zeros(15)], -1).expand(
+            b, 15, 3
+        )
+        td.set(K.PLAN_TRAJECTORY, traj.clone())
+        return td
+
+
+def _obs(x, is_init, speed=4.0):
+    b = len(x)
+    poses = np.stack([np.asarray(x, float), np.zeros(b), np.zeros(b)], 1)
+    return TensorDict(
+        {
+            K.OBS_EGO2WORLD: torch.as_tensor(se2_to_se3(poses), dtype=torch.float32),
+            K.OBS_EGO_SPEED: torch.full((b, 1), speed),
+            K.IS_INIT: torch.as_tensor(is_init).reshape(b, 1),
+        },
+        batch_size=[b],
+    )
+
+
+def test_planner_runs_at_model_rate_and_latches_is_init():
+    planner = CountingPlanner()
+    agent = PlanningAgent(planner, model_interval=4)
+    for tick in range(9):
+        init = [tick == 0, tick in (0, 2)]
+        out = agent(_obs([0.5 * tick, 0.5 * tick], init), tick)
+        if tick in (2, 3):  # slot 1 restarted at tick 2: it holds still until its first plan
+            assert out[K.ACTION_BRAKE][1, 0] == 1.0 and out[K.ACTION_THROTTLE][1, 0] == 0.0
+            assert out[K.ACTION_BRAKE][0, 0] == 0.0
+    assert planner.calls == [[True, True], [False, True], [False, False]]  # ticks 0, 4, 8
+
+
+def test_cached_plan_moves_with_the_ego():
+    planner = CountingPlanner()
+    agent = PlanningAgent(planner, model_interval=4)
+    agent(_obs([0.0], [True]), 0)
+    td = _obs([1.0], [False])
+    plan = agent._current_plan(td)
+    np.testing.assert_allclose(plan[K.PLAN_PATH][0, :3, 0].numpy(), [0.0, 1.0, 2.0], atol=1e-5)
+    np.testing.assert_allclose(plan[K.PLAN_TRAJECTORY][0, 0].numpy(), [0.0, 0.0, 0.0], atol=1e-5)
+    torch.testing.assert_close(plan[K.PLAN_SPEED], torch.full((1, 15), 5.0))
+
+
+def test_trajectory_representation_agent():
+    agent = PlanningAgent(CountingPlanner(), representation="trajectory", model_interval=2)
+    out = agent(_obs([0.0], [True], speed=2.0), 0)
+    assert out[K.ACTION_THROTTLE][0, 0] > 0 and out[K.ACTION_STEER][0, 0] == pytest.approx(
+        0.0, abs=1e-6
+    )
+
+
+def test_lane_follower_slows_for_curves():
+    agent = LaneFollowerAgent(cruise_speed=10.0, lat_accel=2.0)
+    straight = np.stack([np.arange(2.0, 62.0, 2.0), np.zeros(30)], 1)
+    ang = np.arange(1, 31) * 2.0 / 15.0  # 15 m radius
+    curve = np.stack([15 * np.sin(ang), 15 * (1 - np.cos(ang))], 1)
+    assert agent.plan(straight)[1][0] == 10.0
+    assert agent.plan(curve)[1][0] == pytest.approx(np.sqrt(2.0 * 15.0), rel=0.05)
+
+
+def test_make_agent_errors():
+    with pytest.raises(ValueError, match="unknown agent kind 'pilot'"):
+        make_agent(AgentSpec(kind="pilot"))
+    with pytest.raises(ValueError, match="needs a checkpoint directory"):
+        make_agent(AgentSpec(kind="policy"))
+    with pytest.raises(ValueError, match="model_interval must be >= 1"):
+        PlanningAgent(CountingPlanner(), model_interval=0)
+
+
+def test_agent_crash_is_recorded_as_failed():
+    pytest.importorskip("bevad.world.sim")
+    from bevad.closed_loop.driver import drive
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.world.routes import heldout_split
+
+    def broken(td):
+        raise RuntimeError("CUDA out of memory")
+
+    routes = heldout_split(2, seed=10_000)
+    cfg = EnvConfig(image_height=16, image_width=32)
+    recs = drive(routes, PlanningAgent(broken), cfg, num_envs=2, progress=False)
+    assert [r.status for r in recs] == [
+        "Failed - Agent crashed (RuntimeError: CUDA out of memory)"
+    ] * 2
+    assert [r.route_id for r in recs] == ["RouteScenario_0_rep0", "RouteScenario_1_rep0"]
