@@ -22,7 +22,7 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
@@ -257,6 +257,9 @@ def plan_pdm_closed_batch(
         np.repeat(np.stack([s.ego.velocity for s in scenes]), n_prop, 0),
         np.repeat(np.stack([s.ego.acceleration for s in scenes]), n_prop, 0),
     )
+    # The 15 proposals use np.linalg.solve: identical to pinv to ~1e-14 here (see simulation.py)
+    # and ~50x cheaper per fit; NAVSIM runs this once per scene at metric-caching time.
+    lqr = replace(lqr or LQRConfig(), solver="solve")
     states = simulate(ref, init, lqr).reshape(len(scenes), n_prop, -1, init.shape[-1])
     out = []
     for scene, forecast, prop, st in zip(scenes, forecasts, props, states, strict=True):
