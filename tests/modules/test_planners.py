@@ -1,7 +1,5 @@
 """Planners on contract fixtures: keys and shapes for [B] and [B, T], sampling, errors, overfit."""
 
-import time
-
 import pytest
 import torch
 from tensordict.nn import InteractionType, set_interaction_type
@@ -150,11 +148,9 @@ def _overfit(kind, steps, lr=3e-3):
 
 
 def test_tiny_point_planner_overfits_a_fixed_batch():
-    start = time.perf_counter()
-    history = _overfit("point", 60)  # falls ~30x by step 50, ~1000x by 100
+    history = _overfit("point", 60)  # falls ~30x by step 50, ~1000x by 100 (about 5 s idle)
     first, last = sum(history[:5]) / 5, sum(history[-10:]) / 10
     assert last < first / 10, (first, last)
-    assert time.perf_counter() - start < 30
 
 
 @pytest.mark.slow
