@@ -65,7 +65,7 @@ def train_step(perception, tokenizer, optimizer, td, frozen: bool) -> float:
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return float(loss)
+    return loss.detach().item()
 
 
 def main(argv: list[str] | None = None) -> dict:

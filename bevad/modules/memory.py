@@ -279,6 +279,12 @@ class PerceptionConfig:
     keep_image_features: bool = True
     validate_inputs: bool = True
 
+    def __post_init__(self) -> None:
+        for name in ("num_cameras", "image_height", "image_width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"PerceptionConfig.{name} must be a positive int, got {value!r}")
+
     @classmethod
     def tiny(
         cls, image_height: int = 128, image_width: int = 256, num_cameras: int = 6

@@ -183,3 +183,40 @@ def test_without_image_features():
     out = model(_stream((1, 2)))
     assert K.IMAGE_FEATURES not in out.keys(True)
     assert out[K.BEV_FEATURES].shape == (1, 2, 32, 8, 8)
+
+
+def test_chains_in_a_tensordict_sequential():
+    from tensordict.nn import TensorDictSequential
+
+    from bevad.modules.tokenizer import SceneTokenizer, SceneTokenizerConfig, SceneTokenizerModule
+
+    tok = SceneTokenizerModule(
+        SceneTokenizer(SceneTokenizerConfig.tiny(in_dim=32, bev_height=8, bev_width=8, d_model=16))
+    )
+    seq = TensorDictSequential(_model(), tok).eval()
+    out = seq(_stream((2, 3)))
+    assert out[K.SCENE_TOKENS].shape == (2, 3, 4, 16)
+    assert seq(_stream((2,)))[K.SCENE_MASK].shape == (2, 4)
+    assert K.BEV_FEATURES in seq.out_keys and K.OBS_IMAGES in seq.in_keys
+    perception_only = seq.select_subsequence(out_keys=[K.BEV_FEATURES])
+    assert len(perception_only.module) == 1
+
+
+def test_configs_load_with_dotted_overrides_and_paper_builds():
+    from bevad.config import ConfigError, load_config
+
+    cfg = load_config(
+        PerceptionConfig,
+        base={"backbone": {"kwargs": {"width": 8, "blocks": [1, 1, 1]}}},
+        overrides=["memory.mode=recurrent", "bev.x_range=[-20,20]", "backbone.lora.enabled=true"],
+    )
+    assert cfg.memory.mode == "recurrent" and tuple(cfg.bev.x_range) == (-20.0, 20.0)
+    assert cfg.backbone.lora.enabled and cfg.backbone.kwargs["width"] == 8
+    with pytest.raises(ConfigError, match="MemoryConfig.mode must be one of"):
+        load_config(PerceptionConfig, overrides=["memory.mode=bptt"])
+    with pytest.raises(ValueError, match="PerceptionConfig.num_cameras must be a positive int"):
+        PerceptionConfig(num_cameras=0)
+    paper = StreamingBEV.from_config(PerceptionConfig.paper())
+    n = sum(p.numel() for p in paper.parameters())
+    assert 7_000_000 < n < 9_000_000  # 7.79 M: ResNet-18-like trunk + 100 x 100 x 256 encoder
+    assert paper.bev_encoder.encoder.queries.weight.shape == (100 * 100, 256)
