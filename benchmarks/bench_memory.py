@@ -1,13 +1,15 @@
 """Training throughput: streaming BEV memory vs UniAD-style recurrent BEVs (paper supplement).
 
-Both modes train on the same ``[B, T]`` snippets with the same tiny perception stack
-(``PerceptionConfig.tiny``: ResNet image backbone, 2-layer 64-wide 32 x 32 BEV encoder) plus the
-tiny scene tokenizer, and every frame of a snippet gets a loss (a stand-in for the planner loss:
-the mean square of the scene tokens), one optimizer step per snippet:
+Both modes use the same tiny perception stack (``PerceptionConfig.tiny``: ResNet image backbone,
+2-layer 64-wide 32 x 32 BEV encoder) plus the tiny scene tokenizer, the same loss on every
+supervised frame (a stand-in for the planner loss: the mean square of the scene tokens) and one
+optimizer step per batch:
 
-* ``streaming``: the previous BEV comes from the memory (one BEV pass per trained frame);
-* ``recurrent``: for every frame the ``history`` (k = 4) previous BEVs are recomputed without
-  gradient (k + 1 BEV passes per trained frame once a stream has k frames of history).
+* ``streaming``: ``[B, T]`` snippets, every frame supervised, the previous BEV from the memory
+  (one BEV pass per trained sample);
+* ``recurrent``: UniAD samples, ``[B, k + 1]`` windows whose k = 4 past BEVs are recomputed
+  without gradient before the supervised last frame (``StreamingBEV.forward_window``; k + 1 BEV
+  passes and k + 1 image sets per trained sample).
 
 Two regimes: ``end-to-end`` (the whole perception stack is trained) and ``frozen`` (perception
 under ``torch.no_grad``, only the tokenizer trains, like the paper's second stage with a frozen
@@ -15,7 +17,7 @@ BEV backbone). The modes alternate (A B A B ...) so that the noise of a shared m
 
 Run::
 
-    OMP_NUM_THREADS=2 python benchmarks/bench_memory.py --batch 2 --snippet 10 --iters 3
+    OMP_NUM_THREADS=2 python benchmarks/bench_memory.py --batch 2 --snippet 5 --iters 3 --image 64x128
 """
 
 from __future__ import annotations
@@ -56,11 +58,12 @@ def snippet(batch: int, length: int, image_size: tuple[int, int], device: torch.
 
 def train_step(perception, tokenizer, optimizer, td, frozen: bool) -> float:
     td = td.clone(False)
+    run = perception.forward_window if perception.mode == "recurrent" else perception
     if frozen:
         with torch.no_grad():
-            perception(td)
+            td = run(td)
     else:
-        perception(td)
+        td = run(td)
     loss = tokenizer(td)["scene", "tokens"].square().mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -71,7 +74,7 @@ def train_step(perception, tokenizer, optimizer, td, frozen: bool) -> float:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch", type=int, default=2, help="streams per snippet (B)")
-    parser.add_argument("--snippet", type=int, default=10, help="frames per snippet (T)")
+    parser.add_argument("--snippet", type=int, default=5, help="frames per streaming snippet (T)")
     parser.add_argument("--history", type=int, default=4, help="k of the recurrent mode")
     parser.add_argument("--iters", type=int, default=3, help="timed snippets per mode and regime")
     parser.add_argument("--image", default="128x256", help="image H x W")
@@ -81,7 +84,11 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     h, w = (int(v) for v in args.image.lower().split("x"))
     device = torch.device(args.device)
-    data = snippet(args.batch, args.snippet, (h, w), device)
+    data = {
+        "streaming": snippet(args.batch, args.snippet, (h, w), device),
+        "recurrent": snippet(args.batch, args.history + 1, (h, w), device),
+    }
+    samples = {"streaming": args.batch * args.snippet, "recurrent": args.batch}
     results = {}
     for regime in args.regimes.split(","):
         frozen = regime == "frozen"
@@ -92,19 +99,18 @@ def main(argv: list[str] | None = None) -> dict:
                 [] if frozen else list(perception.parameters())
             )
             setups[mode] = (perception, tokenizer, torch.optim.AdamW(params, lr=1e-4))
-            train_step(*setups[mode], data, frozen)  # warm-up
+            train_step(*setups[mode], data[mode], frozen)  # warm-up
         times = {mode: [] for mode in setups}
         for _ in tqdm(range(args.iters), desc=regime, leave=False):
             for mode, setup in setups.items():
                 if device.type == "cuda":
                     torch.cuda.synchronize()
                 start = time.perf_counter()
-                train_step(*setup, data, frozen)
+                train_step(*setup, data[mode], frozen)
                 if device.type == "cuda":
                     torch.cuda.synchronize()
                 times[mode].append(time.perf_counter() - start)
-        samples = args.batch * args.snippet
-        rate = {mode: samples / statistics.median(t) for mode, t in times.items()}
+        rate = {mode: samples[mode] / statistics.median(t) for mode, t in times.items()}
         results[regime] = {
             "streaming_samples_per_s": rate["streaming"],
             "recurrent_samples_per_s": rate["recurrent"],

@@ -303,6 +303,14 @@ class PerceptionConfig:
         """Paper sizes: 6 cameras at 448 x 800, 256-wide 100 x 100 BEV over +-40 m, 3 layers."""
         return cls()
 
+    @classmethod
+    def low_res(cls) -> PerceptionConfig:
+        """The paper's "low-res BEV" ablation: ``paper`` with a native 25 x 25 BEV.
+
+        Pair it with :meth:`bevad.modules.tokenizer.SceneTokenizerConfig.low_res`.
+        """
+        return cls(bev=BEVEncoderConfig.low_res())
+
 
 class StreamingBEV(TensorDictModuleBase):
     """Images -> image features -> BEV, with the streaming (or recurrent) memory.
@@ -404,6 +412,27 @@ class StreamingBEV(TensorDictModuleBase):
             steps.append(frame.select(*self.out_keys, strict=False))
         td.update(torch.stack(steps, dim=1))
         return td
+
+    def forward_window(self, td: TensorDictBase) -> TensorDictBase:
+        """One UniAD training sample: a ``[B, T]`` window, supervised at its last frame only.
+
+        The BEVs of the last ``history`` frames before the last one are rebuilt without gradient
+        (starting with no history), then the last frame is encoded with gradient. This is the
+        recurrent baseline of ``benchmarks/bench_memory.py`` (T = history + 1); the persistent
+        memory is not touched.
+
+        Args:
+            td: ``[B, T]`` consecutive frames.
+
+        Returns:
+            The last frame, ``[B]``, with the output keys written.
+        """
+        if td.batch_dims != 2:
+            raise ValueError(
+                f"StreamingBEV.forward_window expects batch_size [B, T], got {list(td.batch_size)}"
+            )
+        last = td.batch_size[1] - 1
+        return self._encode(td[:, last], self._recurrent_history(td, last))
 
     def _recurrent_history(self, td: TensorDictBase, t: int) -> BEVMemory:
         """A fresh memory holding frame ``t - 1``'s BEV, recomputed without gradient (UniAD).

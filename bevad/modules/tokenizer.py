@@ -326,6 +326,11 @@ class SceneTokenizerModule(TensorDictModuleBase):
         self.in_keys = [K.BEV_FEATURES]
         self.out_keys = [K.SCENE_TOKENS, K.SCENE_MASK, K.SCENE_POSITIONS]
 
+    @classmethod
+    def from_config(cls, cfg: SceneTokenizerConfig) -> SceneTokenizerModule:
+        """Build the tokenizer and its TensorDict wrapper from a config."""
+        return cls(SceneTokenizer(cfg))
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Write the scene keys into ``td`` (any leading batch dims)."""
         cfg = self.tokenizer.cfg

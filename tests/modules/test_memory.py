@@ -220,3 +220,15 @@ def test_configs_load_with_dotted_overrides_and_paper_builds():
     n = sum(p.numel() for p in paper.parameters())
     assert 7_000_000 < n < 9_000_000  # 7.79 M: ResNet-18-like trunk + 100 x 100 x 256 encoder
     assert paper.bev_encoder.encoder.queries.weight.shape == (100 * 100, 256)
+
+
+def test_forward_window_is_the_last_frame_of_a_recurrent_snippet():
+    td = _stream((2, 5))
+    snippet = _model(mode="recurrent", history=4)(td.clone())[K.BEV_FEATURES][:, -1]
+    model = _model(mode="recurrent", history=4)
+    last = model.forward_window(td.clone())
+    assert last.batch_size == (2,)
+    torch.testing.assert_close(last[K.BEV_FEATURES], snippet, rtol=1e-4, atol=1e-4)
+    assert model.memory.bev is None  # the persistent memory is untouched
+    with pytest.raises(ValueError, match="forward_window expects batch_size"):
+        model.forward_window(td[:, 0])

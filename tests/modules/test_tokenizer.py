@@ -113,6 +113,16 @@ def test_test_time_only_masking():
     assert not never(bev)[1].any()
 
 
+def test_low_res_bev_end_to_end_shapes():
+    from bevad.modules.memory import PerceptionConfig
+
+    bev = PerceptionConfig.low_res().bev
+    assert (bev.bev_height, bev.bev_width, bev.embed_dim) == (25, 25, 256)
+    m = SceneTokenizerModule.from_config(SceneTokenizerConfig.low_res())
+    out = m(TensorDict({K.BEV_FEATURES: torch.randn(1, 256, 25, 25)}, [1]))
+    assert out[K.SCENE_TOKENS].shape == (1, 625, 512) and int((~out[K.SCENE_MASK]).sum()) == 384
+
+
 def test_low_res_pass_through():
     cfg = SceneTokenizerConfig.low_res(in_dim=8, d_model=16)
     tok = SceneTokenizer(cfg)
