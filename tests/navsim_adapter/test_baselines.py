@@ -32,8 +32,8 @@ def test_ego_mlp_learns_constant_velocity(tmp_path):
     scenes = [straight_scene(float(v)) for v in np.linspace(2.0, 12.0, 24)]
     x = np.stack([ego_status_features(s.agent_input) for s in scenes])
     y = np.stack([s.human_future for s in scenes])
-    model = EgoStatusMLP(hidden=64)
-    losses = model.fit(x, y, epochs=40, batch_size=12, lr=3e-3)
+    model = EgoStatusMLP(hidden=32)
+    losses = model.fit(x, y, epochs=40, batch_size=12, lr=1e-2)
     assert losses[-1] < 0.25 * losses[0]
     path = model.save(tmp_path / "mlp.safetensors")
     assert tuple(x.shape) == (24, 8)
@@ -44,7 +44,7 @@ def test_ego_mlp_learns_constant_velocity(tmp_path):
         sum(p.numel() for p in big.parameters())
         == 8 * 512 + 512 + 2 * (512 * 512 + 512) + 512 * 24 + 24
     )
-    small_loaded = EgoStatusMLP(hidden=64)
+    small_loaded = EgoStatusMLP(hidden=32)
     small_loaded.load_state_dict(
         torch.load if False else __import__("safetensors.torch").torch.load_file(str(path))
     )
