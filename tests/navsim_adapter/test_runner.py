@@ -61,5 +61,7 @@ def test_ray_backend_without_ray_is_a_clear_error():
         with pytest.raises(ValueError, match="needs ray"):
             score_scenes(scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False)
     else:  # pragma: no cover - only where ray is installed
-        rows = score_scenes(scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False)
+        rows = score_scenes(
+            scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False
+        )
         assert all(r["valid"] for r in rows)
