@@ -30,6 +30,7 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
 from bevad.data.dataset import BevADDataset
 from bevad.data.frames import ConvertConfig, episode_to_tensordict
+from bevad.data.registry import make_replay_buffer
 from bevad.data.sampler import StreamSampler
 from bevad.data.storage import SnippetStorage
 from bevad.geometry import camera_to_ego
@@ -101,16 +102,21 @@ def bench_samplers(ds: BevADDataset, snippets: int, length: int, rounds: int, ba
         if name.startswith("stream"):
             validate(batch, spec)
     rates: dict[str, list[float]] = {name: [] for name in buffers}
+    cpu_rates: dict[str, list[float]] = {name: [] for name in buffers}
     for _ in range(rounds):
         for name, rb in buffers.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(batches):
                 batch = rb.sample()
                 if name.startswith("stock"):
                     batch = batch.reshape(snippets, length)
                 del batch
-            rates[name].append(batches * snippets * length / (time.perf_counter() - t0))
-    return {name: statistics.median(v) for name, v in rates.items()}, rates
+            frames_done = batches * snippets * length
+            rates[name].append(frames_done / (time.perf_counter() - t0))
+            cpu_rates[name].append(frames_done / max(time.process_time() - c0, 1e-9))
+    med = {name: statistics.median(v) for name, v in rates.items()}
+    cpu = {name: statistics.median(v) for name, v in cpu_rates.items()}
+    return med, rates, cpu
 
 
 def bench_conversion(
@@ -148,9 +154,9 @@ def bench_conversion(
             )
         )
     cfg = ConvertConfig(image_height=h, image_width=w)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     episode_to_tensordict(info, out, cfg)
-    return frames / (time.perf_counter() - t0)
+    return frames / (time.perf_counter() - t0), frames / (time.process_time() - c0)
 
 
 def bench_mcap_conversion(tmp: Path, logs: int, frames: int, h: int, w: int) -> dict:
@@ -167,9 +173,24 @@ def bench_mcap_conversion(tmp: Path, logs: int, frames: int, h: int, w: int) -> 
     out = {"log_mb": mb}
     for workers in (1, 2):
         cfg = ConvertConfig(image_height=h, image_width=w)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         report = convert_logs(paths, tmp / f"ds{workers}", cfg, workers=workers, progress=False)
         out[workers] = report.frames / (time.perf_counter() - t0)
+        if workers == 1:
+            out["cpu"] = report.frames / (time.process_time() - c0)
+    # The on-the-fly JPEG mode: convert without images, then sample snippets decoded from the logs.
+    lazy_cfg = ConvertConfig(image_height=h, image_width=w, images="mcap")
+    t0 = time.perf_counter()
+    report = convert_logs(paths, tmp / "lazy", lazy_cfg, progress=False)
+    out["lazy_convert"] = report.frames / (time.perf_counter() - t0)
+    rb = make_replay_buffer(tmp / "lazy", batch_size=4, snippet_length=20, seed=0)
+    rb.sample()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        rb.sample()
+    out["lazy_sample"] = 5 * 4 * 20 / (time.perf_counter() - t0)
+    out["lazy_bytes"] = sum(f.stat().st_size for f in (tmp / "lazy" / "frames").rglob("*.memmap"))
+    out["lazy_bytes"] /= report.frames
     return out
 
 
@@ -200,26 +221,38 @@ def main() -> None:
             f"dataset: {len(ds)} frames, {args.cameras}x3x{args.height}x{args.width} uint8, "
             f"{size / 1e9:.2f} GB, {size / len(ds) / 1e6:.3f} MB/frame (built in {time.perf_counter() - t0:.0f} s)"
         )
-        med, allr = bench_samplers(ds, args.snippets, args.length, args.rounds, args.batches)
-        stock = med["stock SliceSampler"]
+        med, allr, cpu = bench_samplers(ds, args.snippets, args.length, args.rounds, args.batches)
+        stock, stock_cpu = med["stock SliceSampler"], cpu["stock SliceSampler"]
         print(
-            f"sampler, batches of [B={args.snippets}, n={args.length}] (median of {args.rounds} rounds):"
+            f"sampler, batches of [B={args.snippets}, n={args.length}] (median of {args.rounds} rounds; "
+            "wall clock, and per CPU-second of this process):"
         )
         for name, rate in med.items():
             print(
-                f"  {name:34s} {rate:7.0f} frames/s  {rate / stock:5.2f}x stock   rounds {[round(x) for x in allr[name]]}"
+                f"  {name:34s} {rate:7.0f} frames/s ({rate / stock:5.2f}x stock)  "
+                f"{cpu[name]:7.0f} frames/CPU-s ({cpu[name] / stock_cpu:5.2f}x)  "
+                f"rounds {[round(x) for x in allr[name]]}"
             )
-        conv = bench_conversion(args.cameras, args.height, args.width)
+        conv, conv_cpu = bench_conversion(args.cameras, args.height, args.width)
         print(
-            f"conversion (resize skipped at equal size + targets + validate, 1 core): {conv:.0f} frames/s"
+            f"episode_to_tensordict (no resize, targets + validate): {conv:.0f} frames/s wall, "
+            f"{conv_cpu:.0f} frames/CPU-s"
         )
-        conv2 = bench_conversion(args.cameras, args.height, args.width, scale=2)
-        print(f"conversion with 2x INTER_AREA down-scale: {conv2:.0f} frames/s")
+        conv2, conv2_cpu = bench_conversion(args.cameras, args.height, args.width, scale=2)
+        print(
+            f"episode_to_tensordict with 2x INTER_AREA down-scale: {conv2:.0f} frames/s wall, "
+            f"{conv2_cpu:.0f} frames/CPU-s"
+        )
         shutil.rmtree(tmp / "ds")
         m = bench_mcap_conversion(tmp, args.mcap_logs, args.mcap_frames, args.height, args.width)
         print(
             f"bevad convert of {args.mcap_logs} MCAP logs x {args.mcap_frames} frames ({m['log_mb']:.1f} MB, "
-            f"JPEG decode + targets + append): workers=1 {m[1]:.0f} frames/s, workers=2 {m[2]:.0f} frames/s"
+            f"JPEG decode + targets + append): workers=1 {m[1]:.0f} frames/s ({m['cpu']:.0f} frames/CPU-s), "
+            f"workers=2 {m[2]:.0f} frames/s (spawn start-up included)"
+        )
+        print(
+            f"--images mcap: convert {m['lazy_convert']:.0f} frames/s, {m['lazy_bytes'] / 1e3:.1f} KB/frame "
+            f"stored, sampling [4, 20] snippets with JPEG decode {m['lazy_sample']:.0f} frames/s"
         )
         print(f"load average at the end: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores)")
     finally:

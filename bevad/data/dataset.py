@@ -85,6 +85,7 @@ class EpisodeRecord:
         scenario / abilities / parameters / map_id / seed: from the log's EpisodeInfo.
         software_version: version of the software that wrote the log.
         converted_by: bevad version that converted it.
+        outcome: the expert's result from the log (success, infractions, route completion).
     """
 
     episode: int
@@ -99,6 +100,7 @@ class EpisodeRecord:
     seed: int = 0
     software_version: str = ""
     converted_by: str = ""
+    outcome: dict[str, Any] = field(default_factory=dict)
 
 
 def _jsonable(value: Any) -> Any:
@@ -385,6 +387,7 @@ class BevADDataset:
                 seed=int(info.seed),
                 software_version=str(info.software_version),
                 converted_by=bevad.__version__,
+                outcome=_jsonable(dict(getattr(info, "outcome", {}) or {})),
             )
             self.manifest["episodes"].append(asdict(record))
             self.manifest["num_frames"] = start + record.length
