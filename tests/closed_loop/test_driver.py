@@ -105,3 +105,25 @@ def test_agent_crash_is_recorded_as_failed():
         "Failed - Agent crashed (RuntimeError: CUDA out of memory)"
     ] * 2
     assert [r.route_id for r in recs] == ["RouteScenario_0_rep0", "RouteScenario_1_rep0"]
+
+
+@pytest.mark.slow
+def test_saved_policy_drives_through_the_loader(tmp_path):
+    pytest.importorskip("bevad.world.sim")
+    from bevad.closed_loop.driver import drive, load_policy_agent
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.policy import make_policy
+    from bevad.world.routes import heldout_split
+
+    overrides = ["perception.image_height=32", "perception.image_width=64"]
+    make_policy("tiny", overrides).save_pretrained(tmp_path)
+    agent, size = load_policy_agent(str(tmp_path), model_interval=4)
+    assert size == {"image_height": 32, "image_width": 64}
+    calls = []
+    planner = agent.planner
+    agent.planner = lambda td: calls.append(td.batch_size) or planner(td)
+    cfg = EnvConfig(**size)
+    cfg.criteria.max_ticks = 9
+    recs = drive(heldout_split(2, seed=10_000), agent, cfg, num_envs=2, progress=False)
+    assert [r.status for r in recs] == ["Failed - TickRuntime"] * 2
+    assert len(calls) == 3  # ticks 0, 4, 8 at 20 Hz: the 5 Hz model rate
