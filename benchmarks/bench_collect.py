@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import platform
 import tempfile
 import time
@@ -31,18 +32,26 @@ from bevad.world.rig import RigConfig, build_rig
 
 
 class ReplaySource:
-    """Hands out pre-simulated episodes (so a timing covers logging only)."""
+    """Hands out pre-simulated episodes (so a timing covers logging only).
 
-    def __init__(self, episodes):
-        self.episodes = episodes  # [(info, map_dict, scene, frames)]
+    Each episode is pickled to its own file, so a worker unpickles only the episode it logs.
+    """
+
+    def __init__(self, episodes, directory: Path):
+        self.paths = []
+        self.meta = []
+        for i, ep in enumerate(episodes):
+            path = Path(directory) / f"replay_{i}.pkl"
+            path.write_bytes(pickle.dumps(ep))
+            self.paths.append(path)
+            self.meta.append((ep[0].seed, ep[0].scenario))
 
     def plan(self, episodes, split, seed, scenarios):
-        return [EpisodeTask(i, e[0].seed, e[0].scenario) for i, e in enumerate(self.episodes)]
+        return [EpisodeTask(i, s, name) for i, (s, name) in enumerate(self.meta)]
 
     def run(self, task, cameras):
-        info, map_dict, scene, frames = self.episodes[task.index]
-        info = replace(info, cameras=list(cameras))
-        return Episode(info, map_dict, scene, [replace(f) for f in frames])
+        info, map_dict, scene, frames = pickle.loads(self.paths[task.index].read_bytes())
+        return Episode(replace(info, cameras=list(cameras)), map_dict, scene, frames)
 
 
 def simulate(n: int, max_frames: int, seed: int, cameras):
@@ -68,6 +77,48 @@ def mosaic(images: np.ndarray) -> np.ndarray:
     return np.concatenate([top, bottom], axis=0)
 
 
+def _workers(args, episodes, n_frames: int) -> None:
+    """Logged frames/s of :func:`collect` with 1 and 2 workers on the same episodes."""
+    # the collector with 1 and 2 workers, same episodes, side by side (wall clock). A warm-up run
+    # starts the forkserver (it imports the collector once); its time is the one-off start-up.
+    with tempfile.TemporaryDirectory() as store:
+        source = ReplaySource(episodes, Path(store))
+        (Path(store) / "t").mkdir()
+        tiny = ReplaySource(
+            [(i, m, sc, fr[:1]) for i, m, sc, fr in episodes[:2]], Path(store) / "t"
+        )
+        rates = {}
+        for workers in (2, 1, 2):
+            with tempfile.TemporaryDirectory() as d:
+                cfg = CollectConfig(
+                    out=Path(d),
+                    episodes=len(episodes),
+                    width=args.width,
+                    height=args.height,
+                    workers=workers,
+                    progress=False,
+                )
+                t = time.perf_counter()
+                if not rates:
+                    collect(replace(cfg, episodes=2), tiny)
+                    print(
+                        f"[collect] pool start-up (forkserver, first use): {time.perf_counter() - t:.1f} s"
+                    )
+                    rates[0] = 0.0
+                    continue
+                result = collect(cfg, source)
+                wall = time.perf_counter() - t
+                rates[workers] = n_frames / wall
+            cpu = sum(e.cpu_seconds for e in result.episodes)
+            print(
+                f"[collect, {workers} worker(s)] logged {rates[workers]:6.1f} frames/s (wall) | "
+                f"{n_frames / cpu:6.1f} frames/s per worker CPU-second | workers got "
+                f"{100 * cpu / (wall * workers):.0f} % of their cores"
+            )
+    print(f"speed-up with 2 workers (wall clock): {rates[2] / rates[1]:.2f}x")
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=4)
@@ -77,6 +128,7 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--mosaic", type=Path, default=None, help="save a 2x3 camera mosaic here")
     ap.add_argument("--mosaic-frame", type=int, default=40)
+    ap.add_argument("--skip-single", action="store_true", help="only the 1 vs 2 workers part")
     args = ap.parse_args()
 
     cameras = build_rig(RigConfig(width=args.width, height=args.height))
@@ -90,6 +142,8 @@ def main() -> None:
         f"simulation (expert + traffic, no rendering): {sim_cpu:.1f} frames/s per core (CPU), {sim_fps:.1f} wall"
     )
 
+    if args.skip_single:
+        return _workers(args, episodes, n_frames)
     # in-process, one core: render | encode + write | total, in CPU time of this process (the
     # per-core rate; the shared machine's wall clock is noisy) and in wall time
     print(f"load average before: {os.getloadavg()[0]:.1f}")
@@ -131,35 +185,7 @@ def main() -> None:
             f"frames/s per core | wall {n_frames / wall:6.1f} frames/s | {size / n_frames / 1e3:.1f} kB/frame"
         )
 
-    # the collector with 1 and 2 workers, same episodes, side by side (wall clock, and the CPU
-    # time the workers used)
-    import resource
-
-    source = ReplaySource(episodes)
-    rates = {}
-    for workers in (1, 2):
-        cpu0 = (
-            resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
-            + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
-        )
-        with tempfile.TemporaryDirectory() as d:
-            cfg = CollectConfig(
-                out=Path(d),
-                episodes=len(episodes),
-                width=args.width,
-                height=args.height,
-                workers=workers,
-                progress=False,
-            )
-            t = time.perf_counter()
-            collect(cfg, source)
-            rates[workers] = n_frames / (time.perf_counter() - t)
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-        child_cpu = ru.ru_utime + ru.ru_stime - cpu0
-        extra = f" | workers' CPU {child_cpu:.1f} s (incl. start-up)" if workers > 1 else ""
-        print(f"[collect, {workers} worker(s)] logged {rates[workers]:6.1f} frames/s (wall){extra}")
-    print(f"speed-up with 2 workers (wall clock): {rates[2] / rates[1]:.2f}x")
-    print(f"load average after: {os.getloadavg()[0]:.1f}")
+    _workers(args, episodes, n_frames)
 
 
 if __name__ == "__main__":

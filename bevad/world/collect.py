@@ -22,6 +22,7 @@ import logging
 import multiprocessing as mp
 import os
 import re
+import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -162,6 +163,7 @@ class EpisodeResult:
     frames: int
     success: bool | None
     skipped: bool = False
+    cpu_seconds: float = 0.0  # CPU time the worker spent on it (simulate + render + write)
 
 
 @dataclass
@@ -240,6 +242,7 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
     """Simulate, render and log one episode into ``episode_path(cfg.out, task.index)``."""
     from bevad.logs.writer import LogWriter
 
+    cpu0 = time.process_time()
     cameras = build_rig(RigConfig(width=cfg.width, height=cfg.height))
     episode = source.run(task, cameras)
     renderer = _renderer(episode.info.map_id, episode.scene, cameras)
@@ -264,7 +267,14 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
         outcome = episode.outcome() if episode.outcome is not None else episode.info.outcome
         writer.close(outcome)
     success = outcome.get("success")
-    return EpisodeResult(task.index, path, episode.info.scenario, writer.num_frames, success)
+    return EpisodeResult(
+        task.index,
+        path,
+        episode.info.scenario,
+        writer.num_frames,
+        success,
+        cpu_seconds=time.process_time() - cpu0,
+    )
 
 
 def _existing(path: Path) -> EpisodeResult:

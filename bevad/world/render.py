@@ -246,13 +246,11 @@ class _FaceBuilder:
                 ],
                 -1,
             )
-            n_box = len(self.box_c)
             parts_v.append(faces.reshape(-1, _MAXV, 3))
             parts_n.append(normals.reshape(-1, 3))
             rgb.append(np.repeat(np.asarray(self.box_rgb, float), 5, axis=0))
             emis.append(np.repeat(np.asarray(self.box_emissive, bool), 5))
             group.append(np.repeat(np.asarray(self.box_group, int), 5))
-            del n_box
         for verts, normal, colour, emissive, g in self.extra:
             pad = np.concatenate([verts, np.repeat(verts[-1:], _MAXV - len(verts), axis=0)])
             parts_v.append(pad[None])
@@ -595,8 +593,8 @@ class Renderer:
         else:
             self._centres, self._radii = np.zeros((0, 2)), np.zeros(0)
         log.debug(
-            "scene: %d polygons, %d marking quads, %d kerb strips",
-            *counts.shape,
+            "scene: %d ground tiles, %d marking strips, %d kerb strips",
+            len(polys),
             len(marks),
             len(kerbs),
         )
