@@ -277,20 +277,33 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
     )
 
 
-def _existing(path: Path) -> EpisodeResult:
-    """Summarise a complete log already on disk (resume)."""
+def _existing(path: Path, task: EpisodeTask, cfg: CollectConfig) -> EpisodeResult:
+    """Summarise a complete log already on disk (resume), checking it belongs to this run."""
     from bevad.logs.reader import LogError, LogReader
 
-    index = int(path.stem.split("_")[-1])
     try:
         reader = LogReader(path, decode_images=False)
     except LogError as err:
         raise CollectError(
             f"{path} exists but is not a complete log ({err}); it is never overwritten: "
-            f"delete it to collect episode {index} again"
+            f"delete it to collect episode {task.index} again"
         ) from err
+    cam = reader.cameras[0]
+    mismatch = []
+    if (cam.width, cam.height) != (cfg.width, cfg.height):
+        mismatch.append(f"images {cam.width}x{cam.height}, this run asks {cfg.width}x{cfg.height}")
+    if reader.info.seed != task.seed or (task.scenario and reader.info.scenario != task.scenario):
+        mismatch.append(
+            f"episode {reader.info.scenario} seed {reader.info.seed}, this run plans "
+            f"{task.scenario} seed {task.seed} (another --seed or --split?)"
+        )
+    if mismatch:
+        raise CollectError(
+            f"{path} belongs to another collection run ({'; '.join(mismatch)}); "
+            f"use a new --out directory (logs are never overwritten)"
+        )
     return EpisodeResult(
-        index,
+        task.index,
         path,
         reader.info.scenario,
         int(reader.num_frames or 0),
@@ -345,7 +358,7 @@ def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectR
     for task in tasks:
         path = episode_path(cfg.out, task.index)
         if path.exists():
-            results[task.index] = _existing(path)
+            results[task.index] = _existing(path, task, cfg)
         else:
             todo.append(task)
     if results:

@@ -207,3 +207,14 @@ def test_bevad_collect_on_the_world_resumes_to_the_same_files(tmp_path, capsys):
         == 2
     )
     assert "NoSuchScenario" in capsys.readouterr().err
+
+
+def test_resume_refuses_logs_of_another_run(reference, tmp_path):
+    ref_dir, _ = reference
+    (tmp_path / "episode_000000.mcap").write_bytes(episode_path(ref_dir, 0).read_bytes())
+    with pytest.raises(
+        CollectError, match=r"another collection run \(images 64x32, this run asks 32x16"
+    ):
+        collect(_cfg(tmp_path, width=32, height=16), SyntheticSource(num_frames=3))
+    with pytest.raises(CollectError, match=r"another --seed or --split"):
+        collect(_cfg(tmp_path, seed=8), SyntheticSource(num_frames=3))
