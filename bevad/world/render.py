@@ -319,11 +319,15 @@ def _static(fb, g, obj, kind) -> None:
             g, base, yaw, (0, 0, bottom + 0.5 * H), (0.52 * L, 0.52 * W, 0.15 * H), (245, 245, 245)
         )
     elif kind == "barrier":
-        n = 4
+        n = 4  # red/white stripes along the long side, whichever box axis that is
         for i in range(n):
-            x = -L / 2 + (i + 0.5) * L / n
             rgb = (215, 35, 30) if i % 2 == 0 else (240, 240, 240)
-            fb.box(g, base, yaw, (x, 0, bottom), (L / n, W, H), rgb)
+            if L >= W:
+                fb.box(g, base, yaw, (-L / 2 + (i + 0.5) * L / n, 0, bottom), (L / n, W, H), rgb)
+            else:
+                fb.box(g, base, yaw, (0, -W / 2 + (i + 0.5) * W / n, bottom), (L, W / n, H), rgb)
+    elif kind == "car_door":
+        fb.box(g, base, yaw, (0, 0, bottom + 0.3 * H), (L, W, 0.7 * H), (150, 40, 40))
     elif kind == "construction":
         fb.box(g, base, yaw, (0, 0, bottom), (L, W, 0.7 * H), (240, 195, 35))
         fb.box(g, base, yaw, (0, 0, bottom + 0.7 * H), (L, W, 0.3 * H), (30, 30, 30))
