@@ -12,6 +12,7 @@ footprint touches), so a lookup per vehicle is a scan over a few lanes.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -103,20 +104,30 @@ class Walker:
     loop: bool = False
     _cum: np.ndarray = field(default=None, repr=False)
 
+    on_sidewalk: bool = False  # never enters a lane, so vehicles need not look at it
+    _last: tuple | None = field(default=None, repr=False)
+
     def __post_init__(self):
         seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self._cum_list = self._cum.tolist()
 
     @property
     def active(self) -> bool:
         return self.start_time is not None
 
     def pose(self) -> tuple[np.ndarray, float]:
-        s = self.s % self._cum[-1] if self.loop else min(self.s, self._cum[-1])
-        xy = np.array([np.interp(s, self._cum, self.path[:, k]) for k in range(2)])
-        i = min(int(np.searchsorted(self._cum, s, side="right")) - 1, len(self.path) - 2)
+        """``(xy [2], heading)`` now (cached until the walker moves)."""
+        if self._last is not None and self._last[0] == self.s:
+            return self._last[1], self._last[2]
+        cum = self._cum
+        s = self.s % cum[-1] if self.loop else min(self.s, cum[-1])
+        i = min(max(bisect.bisect_right(self._cum_list, s) - 1, 0), len(self.path) - 2)
         d = self.path[i + 1] - self.path[i]
-        return xy, math.atan2(d[1], d[0])
+        u = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-12)
+        xy, h = self.path[i] + u * d, math.atan2(d[1], d[0])
+        self._last = (self.s, xy, h)
+        return xy, h
 
     def velocity(self, t: float) -> np.ndarray:
         if not self.moving(t):
@@ -255,9 +266,12 @@ class Traffic:
         return p
 
     def _on_lanes(self, corners, centre, half_extent, speed, key):
-        poly = shapely.Polygon(corners).buffer(-0.15)
+        # shrink the box by 15 cm a side, so merely touching a neighbour lane does not count
+        c = np.asarray(centre[:2])
+        inner = c + (corners - c) * np.clip(1.0 - 0.3 / np.maximum(2 * half_extent, 0.6), 0.5, 1.0)
+        poly = shapely.Polygon(inner)
         out = []
-        for lane in self.map.query("LANE", poly) + self.map.query("LANE_CONNECTOR", poly):
+        for lane in self.map.lanes_touching(poly):
             ln = self.map.lanes[lane]
             if ln.kind != "driving":
                 continue
@@ -285,12 +299,14 @@ class Traffic:
                     (v.s - half - lane.length, v.s + half - lane.length, v.speed, v.id)
                 )
         for w in self.walkers.values():
+            if w.on_sidewalk:
+                continue
             xy, h = w.pose()
             vel = w.velocity(self.t)
             ahead = xy + vel * 1.5  # where it will be: vehicles stop before a crossing walker
             lo, hi = np.minimum(xy, ahead) - 0.5, np.maximum(xy, ahead) + 0.5
             geom = shapely.box(lo[0], lo[1], hi[0], hi[1])
-            for lane in self.map.query("LANE", geom) + self.map.query("LANE_CONNECTOR", geom):
+            for lane in self.map.lanes_touching(geom):
                 s, _ = self.map.lanes[lane].project(xy)
                 occ.setdefault(lane, []).append((s - 0.6, s + 0.6, 0.0, w.id))
         if ego is not None:

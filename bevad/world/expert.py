@@ -140,15 +140,25 @@ class Expert:
         corners = ctr[:, None] + np.stack(
             [c * local[..., 0] - si * local[..., 1], si * local[..., 0] + c * local[..., 1]], -1
         )
-        horizon = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
-        shift = (vel * moving[:, None])[:, None, :] * horizon[None, :, None]  # [N,5,2]
-        pts = (corners[:, None] + shift[:, :, None]).reshape(-1, 2)  # [N*20, 2]
-        ps, pd, inside = self.path.project_many(pts, s - 20.0, s + 80.0)
         n = len(objs)
-        ps, pd, inside = ps.reshape(n, 20), pd.reshape(n, 20), inside.reshape(n, 20)
+        # walkers and cyclists also occupy where they will be over the next 2 s
+        mov = np.flatnonzero(moving)
+        future = (
+            corners[mov][:, None]
+            + vel[mov][:, None, None, :] * np.array([0.5, 1.0, 1.5, 2.0])[None, :, None, None]
+        )
+        pts = np.concatenate([corners.reshape(-1, 2), future.reshape(-1, 2)])
+        ps, pd, _ = self.path.project_many(pts, s - 20.0, s + 80.0)
         pd = pd - self.offset(ps)
-        s0, s1, d0, d1, dc = ps.min(1), ps.max(1), pd.min(1), pd.max(1), pd[:, :4].mean(1)
-        ok = np.ones(len(objs), bool)
+        cps, cpd = ps[: 4 * n].reshape(n, 4), pd[: 4 * n].reshape(n, 4)
+        s0, s1, d0, d1, dc = cps.min(1), cps.max(1), cpd.min(1), cpd.max(1), cpd.mean(1)
+        if len(mov):
+            fps, fpd = ps[4 * n :].reshape(len(mov), 16), pd[4 * n :].reshape(len(mov), 16)
+            s0[mov] = np.minimum(s0[mov], fps.min(1))
+            s1[mov] = np.maximum(s1[mov], fps.max(1))
+            d0[mov] = np.minimum(d0[mov], fpd.min(1))
+            d1[mov] = np.maximum(d1[mov], fpd.max(1))
+        ok = np.ones(n, bool)
         return [
             {
                 "obj": o,
@@ -229,6 +239,7 @@ class Expert:
             if h["obj"].is_static
             and first["s0"] - 1.0 <= h["s0"] <= first["s0"] + 40.0
             and h["d1"] > -w.params.width
+            and h["d0"] < w.params.width / 2 + 0.6  # in our lane, not parked beyond the next one
         ]
         s_end = max(h["s1"] for h in cluster + [first])
         need = max(h["d1"] for h in cluster + [first]) + w.params.width / 2 + 0.6

@@ -286,6 +286,7 @@ class RoadMap:
                 rb.polygon = self._roadblock_polygon(rb)
         self.signal_of_connector = {c: h.id for h in signals.values() for c in h.connector_ids}
         self._layers: dict[str, tuple[list[int], list[Any], shapely.STRtree]] = {}
+        self._all_lanes: tuple[list[int], shapely.STRtree] | None = None
 
     # --- layers --------------------------------------------------------------------------------
     def _roadblock_polygon(self, rb: Roadblock) -> Polygon:
@@ -317,6 +318,14 @@ class RoadMap:
             ids, polys = self._layer_items(layer)
             self._layers[layer] = (ids, polys, shapely.STRtree(polys))
         return self._layers[layer]
+
+    def lanes_touching(self, geometry: Any) -> list[int]:
+        """Lanes and lane connectors whose polygon intersects ``geometry`` (one STRtree query)."""
+        if self._all_lanes is None:
+            ids = list(self.lanes)
+            self._all_lanes = (ids, shapely.STRtree([self.lanes[i].polygon for i in ids]))
+        ids, tree = self._all_lanes
+        return [ids[k] for k in tree.query(geometry, predicate="intersects")]
 
     def query(self, layer: str, geometry: Any, predicate: str | None = "intersects") -> list[int]:
         """Ids of ``layer`` objects whose polygon meets ``geometry`` (STRtree query)."""
@@ -528,6 +537,14 @@ class RoadMap:
             scene.polygons.append((np.asarray(poly.exterior.coords), "sidewalk"))
         for poly in _polygons(self.drivable_area):
             scene.polygons.append((np.asarray(poly.exterior.coords), "road"))
+        # the blocks enclosed by a ring of roads are holes of the drivable area: paint them back
+        # as a 3 m sidewalk rim around off-road ground (the renderer fills exteriors only)
+        for poly in _polygons(self.drivable_area):
+            for ring in poly.interiors:
+                block = Polygon(ring)
+                scene.polygons.append((np.asarray(block.exterior.coords), "sidewalk"))
+                for inner in _polygons(block.buffer(-3.0)):
+                    scene.polygons.append((np.asarray(inner.exterior.coords), "offroad"))
         for ln in self.lanes.values():
             if ln.kind in ("parking", "shoulder"):
                 scene.polygons.append((np.asarray(ln.polygon.exterior.coords), ln.kind))

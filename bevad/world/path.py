@@ -21,6 +21,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -178,28 +179,39 @@ class RoutePath:
             ``(s [P], lateral [P], inside [P])``; points beyond the route's ends are projected
             onto its straight continuation (``s < 0`` or ``s > length``, ``inside`` False).
         """
-        lo = max(0, int(np.searchsorted(self.s, s_lo)) - 1)
-        hi = min(len(self.points) - 1, int(np.searchsorted(self.s, s_hi)) + 1)
-        a, b = self.points[lo:hi], self.points[lo + 1 : hi + 1]
+        # every other vertex (2 m apart) is plenty for obstacles and halves the work
+        pts, cum = self._coarse
+        lo = max(0, int(np.searchsorted(cum, s_lo)) - 1)
+        hi = min(len(pts) - 1, int(np.searchsorted(cum, s_hi)) + 1)
+        a, b = pts[lo:hi], pts[lo + 1 : hi + 1]
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
         rel = xy[:, None, :] - a[None]
         raw = (rel * ab[None]).sum(-1) / denom[None]
-        t = self._extend_ends(np.clip(raw, 0.0, 1.0), raw, lo, hi)
+        t = self._extend_ends(np.clip(raw, 0.0, 1.0), raw, lo, hi, len(pts))
         proj = a[None] + t[..., None] * ab[None]
-        dist = np.linalg.norm(xy[:, None, :] - proj, axis=-1)
-        k = np.argmin(dist, axis=1)
+        d2 = ((xy[:, None, :] - proj) ** 2).sum(-1)
+        k = np.argmin(d2, axis=1)
         rows = np.arange(len(xy))
-        s = self.s[lo + k] + t[rows, k] * np.sqrt(denom[k])
+        dist = np.sqrt(d2[rows, k])
+        s = cum[lo + k] + t[rows, k] * np.sqrt(denom[k])
         cross = ab[k, 0] * rel[rows, k, 1] - ab[k, 1] * rel[rows, k, 0]
-        return s, np.copysign(dist[rows, k], cross), (s >= 0.0) & (s <= self.length)
+        return s, np.copysign(dist, cross), (s >= 0.0) & (s <= self.length)
 
-    def _extend_ends(self, t: np.ndarray, raw: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    @functools.cached_property
+    def _coarse(self) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.points)
+        keep = np.unique(np.r_[np.arange(0, n, 2), n - 1])
+        return self.points[keep], self.s[keep]
+
+    def _extend_ends(
+        self, t: np.ndarray, raw: np.ndarray, lo: int, hi: int, n: int | None = None
+    ) -> np.ndarray:
         """Let the first and last route segments continue past their ends (``t`` < 0 or > 1)."""
         t = np.array(t, copy=True)
         if lo == 0:
             t[..., 0] = np.minimum(raw[..., 0], 1.0)
-        if hi == len(self.points) - 1:
+        if hi == (n or len(self.points)) - 1:
             t[..., -1] = np.maximum(raw[..., -1], 0.0)
         return t
 

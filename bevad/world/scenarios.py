@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+import shapely
 
 from bevad.world.lane_graph import RoadMap
 
@@ -193,15 +194,17 @@ def _route_point(world: World, route_s: float) -> tuple[list[int], float]:
 
 
 def _crosswalk_path(world: World, lane_id: int) -> np.ndarray | None:
-    """A walking line across the crosswalk that ``lane_id`` passes through, kerb to kerb."""
-    poly = world.map.lanes[lane_id].polygon
-    for cw in world.map.crosswalks.values():
-        if cw.polygon.intersects(poly):
-            q = np.asarray(cw.polygon.exterior.coords)[:4]
-            a, b = (q[0] + q[1]) / 2, (q[2] + q[3]) / 2
-            d = (b - a) / np.linalg.norm(b - a)
-            return np.stack([a - 2.5 * d, b + 2.5 * d])
-    return None
+    """A walking line across the crosswalk at the start of ``lane_id``, kerb to kerb and beyond."""
+    start = shapely.Point(*world.map.lanes[lane_id].centerline[0])
+    best = min(
+        world.map.crosswalks.values(), key=lambda cw: cw.polygon.distance(start), default=None
+    )
+    if best is None or best.polygon.distance(start) > 8.0:
+        return None
+    q = np.asarray(best.polygon.exterior.coords)[:4]
+    a, b = (q[0] + q[1]) / 2, (q[2] + q[3]) / 2
+    d = (b - a) / np.linalg.norm(b - a)
+    return np.stack([a - 3.0 * d, b + 6.0 * d])
 
 
 def _oncoming(world: World, lane_id: int, s: float, ahead: float) -> tuple[int, float] | None:

@@ -242,7 +242,9 @@ class World:
             ln = near[int(self.rng.integers(len(near)))]
             side = offset_polyline(ln.centerline, -(ln.width / 2 + 1.6))
             path = np.vstack([side, side[::-1]])
-            w = self.traffic.add_walker(path, float(self.rng.uniform(0.9, 1.5)), loop=True)
+            w = self.traffic.add_walker(
+                path, float(self.rng.uniform(0.9, 1.5)), loop=True, on_sidewalk=True
+            )
             w.s = float(self.rng.uniform(0.0, ln.length))
 
     def _clear_of_route(self, xy: np.ndarray) -> bool:
@@ -320,6 +322,8 @@ class World:
 
     def _respawn(self) -> None:
         ego_xy = self.ego.pose[:2]
+        if round(self.t / self.dt) % 2:  # once per 10 Hz frame is plenty
+            return
         far = [
             v
             for v in self.traffic.vehicles.values()
@@ -359,7 +363,11 @@ class World:
     def _frame(self) -> Frame:
         ego_xy = self.ego.pose[:2]
         r = self.config.visible_radius
-        objects = [o for o in self.objects if np.hypot(*(o.center[:2] - ego_xy)) < r]
+        objects = self.objects
+        if objects:
+            ctr = np.array([o.center[:2] for o in objects])
+            near = ((ctr - ego_xy) ** 2).sum(1) < r * r
+            objects = [o for o, keep in zip(objects, near, strict=True) if keep]
         size = SIZES.get("stop_sign", (0.1, 0.8, 2.2))
         for k, (x, y, h) in enumerate(self.map.stop_signs):
             if math.hypot(x - ego_xy[0], y - ego_xy[1]) < r:
