@@ -101,6 +101,21 @@ class MemoryConfig:
         if self.dt <= 0:
             raise ValueError(f"MemoryConfig.dt must be > 0, got {self.dt!r}")
 
+    @classmethod
+    def paper(cls) -> MemoryConfig:
+        """Streaming, previous BEV one 5 Hz step back (the reference pairs frames 0.2 s apart)."""
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> MemoryConfig:
+        """Same as :meth:`paper`: the memory has no size of its own."""
+        return cls()
+
+    @classmethod
+    def uniad(cls, history: int = 4) -> MemoryConfig:
+        """The recurrent baseline: ``history`` past BEVs recomputed without gradient."""
+        return cls(mode="recurrent", history=history)
+
 
 def relative_motion(
     ego_motion: str,
@@ -275,7 +290,7 @@ class PerceptionConfig:
     image_width: int = 800
     backbone: BackboneConfig = field(default_factory=BackboneConfig.paper)
     bev: BEVEncoderConfig = field(default_factory=BEVEncoderConfig.paper)
-    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig.paper)
     keep_image_features: bool = True
     validate_inputs: bool = True
 

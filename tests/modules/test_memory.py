@@ -214,6 +214,8 @@ def test_configs_load_with_dotted_overrides_and_paper_builds():
     assert cfg.backbone.lora.enabled and cfg.backbone.kwargs["width"] == 8
     with pytest.raises(ConfigError, match="MemoryConfig.mode must be one of"):
         load_config(PerceptionConfig, overrides=["memory.mode=bptt"])
+    assert MemoryConfig.uniad().mode == "recurrent" and MemoryConfig.uniad().history == 4
+    assert MemoryConfig.paper() == MemoryConfig.tiny() == MemoryConfig()
     with pytest.raises(ValueError, match="PerceptionConfig.num_cameras must be a positive int"):
         PerceptionConfig(num_cameras=0)
     paper = StreamingBEV.from_config(PerceptionConfig.paper())
