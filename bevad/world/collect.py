@@ -420,37 +420,6 @@ _SPLIT = re.compile(r"^(train|heldout)_(\d+)$")
 _MAP_CACHE: dict[str, tuple[dict, StaticScene]] = {}
 
 
-def with_block_holes(scene: StaticScene, road_map) -> StaticScene:
-    """Add the city blocks inside the road network back as sidewalk and off-road ground.
-
-    ``RoadMap.static_scene`` gives ground polygons by their exterior ring only, so the blocks
-    enclosed by a ring of roads would be painted as road. Each interior ring of the drivable
-    area is drawn as sidewalk right after the road surface, and the same ring shrunk by the 3 m
-    sidewalk as off-road ground, before lane surfaces and markings.
-    """
-    area = road_map.drivable_area
-    polys = list(getattr(area, "geoms", [area]))
-    holes = []
-    for poly in polys:
-        for ring in getattr(poly, "interiors", []):
-            import shapely
-
-            inner = shapely.Polygon(ring)
-            holes.append((np.asarray(inner.exterior.coords), "sidewalk"))
-            shrunk = inner.buffer(-3.0)
-            for part in getattr(shrunk, "geoms", [shrunk]):
-                if not part.is_empty and part.geom_type == "Polygon":
-                    holes.append((np.asarray(part.exterior.coords), "offroad"))
-    if not holes:
-        return scene
-    surfaces = [surf for _, surf in scene.polygons]
-    last_road = max(
-        (i for i, surf in enumerate(surfaces) if surf == "road"), default=len(surfaces) - 1
-    )
-    polygons = scene.polygons[: last_road + 1] + holes + scene.polygons[last_road + 1 :]
-    return StaticScene(polygons, list(scene.lines))
-
-
 class WorldSource:
     """Episodes from the built-in world: the route generator plans, :class:`World` runs the expert.
 
@@ -491,10 +460,7 @@ class WorldSource:
         world = World(task.spec, seed=task.seed)
         first = world.reset()
         if world.map.map_id not in _MAP_CACHE:
-            _MAP_CACHE[world.map.map_id] = (
-                world.map.to_dict(),
-                with_block_holes(world.static_scene, world.map),
-            )
+            _MAP_CACHE[world.map.map_id] = (world.map.to_dict(), world.static_scene)
         map_dict, scene = _MAP_CACHE[world.map.map_id]
         info = world.info
         info.cameras = list(cameras)

@@ -154,19 +154,6 @@ def test_world_source_plans_instances_and_splits():
         src.plan(None, "big", 0, None)
 
 
-def test_block_holes_are_drawn_as_sidewalk_and_ground():
-    maps = pytest.importorskip("bevad.world.maps")
-    m = maps.make_map("town01")
-    scene = m.static_scene()
-    patched = C.with_block_holes(scene, m)
-    added = len(patched.polygons) - len(scene.polygons)
-    assert added >= 2 * len(m.drivable_area.interiors) > 0
-    surfaces = [s for _, s in patched.polygons]
-    first_hole = surfaces.index("road") + 1
-    assert surfaces[first_hole] == "sidewalk" and "offroad" in surfaces[first_hole:]
-    assert patched.lines == scene.lines
-
-
 @pytest.mark.slow
 def test_bevad_collect_on_the_world_resumes_to_the_same_files(tmp_path, capsys):
     pytest.importorskip("bevad.world.sim")
