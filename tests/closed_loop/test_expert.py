@@ -13,9 +13,9 @@ def test_expert_success_rate_on_heldout_routes():
     from bevad.world.routes import heldout_split
 
     routes = heldout_split(16, seed=10_000)  # one route of each scenario type
-    # Off-road counts as "outside lanes"; wrong-way lane use does not: the world's expert passes
-    # blocked lanes through the oncoming lane, which LB's wrong-lane rule would penalise.
-    cfg = EnvConfig(render=False, wrong_lane_angle=None)
+    # Leaderboard rules, wrong-lane included: passing a blocked lane through the oncoming lane
+    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA (measured: 15 / 16).
+    cfg = EnvConfig(render=False)
     records = drive(routes, ExpertAgent(), cfg, num_envs=8, progress=False)
     summary = summarize(records)
     print("\nexpert on heldout_split(16, seed=10000):")
