@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 from tensordict import TensorDictBase
@@ -18,6 +19,13 @@ def subspec(spec: Composite, keys: Sequence) -> Composite:
     for key in keys:
         out[key] = spec[key]
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _observation_subspec(num_cameras: int, height: int, width: int, keys: tuple) -> Composite:
+    # building torchrl specs costs far more than checking a tensordict: build each one once
+    cfg = ContractConfig(num_cameras=num_cameras, image_height=height, image_width=width)
+    return subspec(observation_spec(cfg), keys)
 
 
 def check_observation(
@@ -41,11 +49,9 @@ def check_observation(
         where: the checking module's name, put at the start of the message.
         extra_problems: further problem lines found by the caller (e.g. a model-output key).
     """
-    cfg = ContractConfig(
-        num_cameras=int(num_cameras),
-        image_height=int(image_size[0]),
-        image_width=int(image_size[1]),
+    spec = _observation_subspec(
+        int(num_cameras), int(image_size[0]), int(image_size[1]), tuple(keys)
     )
-    problems = check(td, subspec(observation_spec(cfg), keys)) + list(extra_problems)
+    problems = check(td, spec) + list(extra_problems)
     if problems:
         raise ContractError(problems, where)
