@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import shapely
 from shapely.geometry import LineString
+from shapely.ops import substring
 
 from bevad.geometry import world_to_local_poses
 from navsim_adapter.map_api import MapLayer
@@ -142,13 +143,35 @@ def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.
     The IDM runs for all proposals at once; object arc positions and corridor membership are
     computed for every step in one shapely call per path.
     """
-    center = scene.centerline[:, :2]
+    # Only the stretch the proposals can reach matters (4 s at <= the speed limit + margin);
+    # clipping a long route keeps the per-step shapely queries cheap.
+    full = LineString(scene.centerline[:, :2])
+    s_ego = float(full.project(shapely.Point(*scene.ego.pose[:2])))
+    reach = (
+        10.0
+        + cfg.num_poses
+        * cfg.dt
+        * max(_speed_limit(scene, cfg), float(np.hypot(*scene.ego.velocity)))
+        * 1.5
+    )
+    local = substring(full, max(0.0, s_ego - 10.0), min(full.length, s_ego + reach))
+    center = (
+        shapely.get_coordinates(local)
+        if local.geom_type == "LineString" and local.length > 1.0
+        else scene.centerline[:, :2]
+    )
     limit = _speed_limit(scene, cfg)
     speed0 = float(np.hypot(*scene.ego.velocity))
     front = PACIFICA.front_length
     half_w = PACIFICA.width / 2
     n_steps = cfg.num_poses
     fracs = np.asarray(cfg.speed_fractions)
+    # Objects that never come near the paths' bounding box (+ a margin larger than the corridor
+    # and any box) cannot lead; dropping them first keeps the shapely work small.
+    lo, hi = center.min(0) - 10.0, center.max(0) + 10.0
+    xy = forecast.xy[:n_steps]
+    near_box = np.all((xy >= lo) & (xy <= hi), axis=-1).any(0)
+    forecast = _select(forecast, np.nonzero(near_box)[0])
     n_obj = len(forecast)
     paths, s0s, obj_s, obj_near, red_s = [], [], [], [], []
     boxes = _boxes_at(forecast, slice(0, n_steps)) if n_obj else None  # [K, N]
@@ -173,13 +196,16 @@ def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.
     idm = cfg.idm
     gap = np.full(len(s), np.inf)
     lead_v = np.zeros(len(s))
+    if n_obj:
+        obj_s_all = np.stack(obj_s)[path_of]  # [P, K, N] arc positions along each proposal's path
+        obj_near_all = np.stack(obj_near)[path_of]
     for k in range(n_steps):
         if k % cfg.leader_every == 0:
             gap = np.full(len(s), np.inf)
             lead_v = np.zeros(len(s))
             if n_obj:
-                so = np.stack(obj_s)[path_of, k]  # [P, N]
-                near = np.stack(obj_near)[path_of, k]
+                so = obj_s_all[:, k]  # [P, N]
+                near = obj_near_all[:, k]
                 gaps = np.where(
                     near & (so > s[:, None]), so - half_len - (s[:, None] + front), np.inf
                 )
@@ -219,6 +245,18 @@ def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.
         out[rows, :, 2] = np.arctan2(d[:, 1], d[:, 0]).reshape(len(rows), -1)
     out[:, 0] = scene.ego.pose
     return out
+
+
+def _select(obs: Observation, idx: np.ndarray) -> Observation:
+    return Observation(
+        [obs.tokens[i] for i in idx],
+        [obs.types[i] for i in idx],
+        obs.size[idx],
+        obs.xy[:, idx],
+        obs.heading[:, idx],
+        obs.velocity[:, idx],
+        obs.present[:, idx],
+    )
 
 
 def _boxes_at(obs: Observation, k) -> np.ndarray:
