@@ -525,17 +525,32 @@ class BEVEncoderModule(TensorDictModuleBase):
             )
         return tuple(self.image_size)
 
-    def check_inputs(self, td: TensorDictBase, image_size: tuple[int, int]) -> None:
-        """Raise one contract error naming every bad key this module reads."""
-        feats = td.get(K.IMAGE_FEATURES, None)
+    def check_inputs(
+        self, td: TensorDictBase, image_size: tuple[int, int], *, features: bool = True
+    ) -> None:
+        """Raise one contract error naming every bad key this module reads.
+
+        Args:
+            td: the input.
+            image_size: ``(H, W)`` the intrinsics refer to.
+
+        Keyword Args:
+            features: also check ``image.features`` (off when checking a snippet before the
+                image encoder ran).
+        """
+        feats = td.get(K.IMAGE_FEATURES, None) if features else None
         n = self.num_cameras or (feats.shape[-4] if feats is not None and feats.dim() >= 4 else 1)
+        if not features and self.num_cameras is None:
+            n = int(td.get(K.OBS_CAM2EGO).shape[-3]) if K.OBS_CAM2EGO in td.keys(True) else 1
         keys = [k for k in self.in_keys if k != K.IMAGE_FEATURES]
         if self.num_cameras is not None and K.OBS_IMAGES in td.keys(True):
             keys.append(K.OBS_IMAGES)
         problems = []
         c = self.encoder.cfg.embed_dim
         name = K.key_name(K.IMAGE_FEATURES)
-        if feats is None:
+        if not features:
+            pass
+        elif feats is None:
             problems.append(f"{name}: missing (run the image encoder first)")
         elif feats.dim() < 4 or feats.shape[-4] != n or feats.shape[-3] != c:
             problems.append(f"{name}: shape {list(feats.shape)}, expected [..., {n}, {c}, h, w]")

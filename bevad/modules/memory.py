@@ -42,6 +42,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass, field
 
@@ -418,15 +419,31 @@ class StreamingBEV(TensorDictModuleBase):
                 f"StreamingBEV.forward_snippet expects batch_size [B, T], got {list(td.batch_size)}"
             )
         steps = []
-        for t in range(td.batch_size[1]):
-            frame = td[:, t]
-            if self.mode == "recurrent":
-                self._encode(frame, self._recurrent_history(td, t))
-            else:
-                self._encode(frame, self.memory)
-            steps.append(frame.select(*self.out_keys, strict=False))
+        with self._checked_once(td):
+            for t in range(td.batch_size[1]):
+                frame = td[:, t]
+                if self.mode == "recurrent":
+                    self._encode(frame, self._recurrent_history(td, t))
+                else:
+                    self._encode(frame, self.memory)
+                steps.append(frame.select(*self.out_keys, strict=False))
         td.update(torch.stack(steps, dim=1))
         return td
+
+    @contextlib.contextmanager
+    def _checked_once(self, td: TensorDictBase):
+        """Check a whole snippet's inputs once, then run its steps without per-step checks."""
+        image, bev = self.image_encoder, self.bev_encoder
+        flags = (image.validate_inputs, bev.validate_inputs)
+        if flags[0]:
+            image.check_inputs(td)
+        if flags[1]:
+            bev.check_inputs(td, bev._image_size(td), features=False)
+        image.validate_inputs = bev.validate_inputs = False
+        try:
+            yield
+        finally:
+            image.validate_inputs, bev.validate_inputs = flags
 
     def forward_window(self, td: TensorDictBase) -> TensorDictBase:
         """One UniAD training sample: a ``[B, T]`` window, supervised at its last frame only.
@@ -447,7 +464,8 @@ class StreamingBEV(TensorDictModuleBase):
                 f"StreamingBEV.forward_window expects batch_size [B, T], got {list(td.batch_size)}"
             )
         last = td.batch_size[1] - 1
-        return self._encode(td[:, last], self._recurrent_history(td, last))
+        with self._checked_once(td):
+            return self._encode(td[:, last], self._recurrent_history(td, last))
 
     def _recurrent_history(self, td: TensorDictBase, t: int) -> BEVMemory:
         """A fresh memory holding frame ``t - 1``'s BEV, recomputed without gradient (UniAD).

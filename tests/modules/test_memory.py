@@ -166,6 +166,12 @@ def test_errors():
         model(td.exclude(K.IS_INIT))
     with pytest.raises(ContractError, match=r"obs\.images: missing"):
         model(td.exclude(K.OBS_IMAGES))
+    snippet = _stream((2, 3))
+    with pytest.raises(ContractError, match=r"obs\.images: shape \[2, 3, 6, 3, 16, 64\]"):
+        model(snippet.set(K.OBS_IMAGES, snippet[K.OBS_IMAGES][..., :16, :]))
+    with pytest.raises(ContractError, match=r"obs\.intrinsics: missing"):
+        model(_stream((2, 3)).exclude(K.OBS_INTRINSICS))
+    assert model.image_encoder.validate_inputs and model.bev_encoder.validate_inputs  # restored
     with pytest.raises(ValueError, match=r"batch_size must be \[\], \[B\] or \[B, T\]"):
         model(random_tensordict(SPEC, (1, 1, 1)))
     with pytest.raises(ValueError, match="MemoryConfig.mode must be one of"):
