@@ -93,3 +93,46 @@ def test_record_mcap_logs(routes, tmp_path):
     frames = list(reader.frames())
     assert frames[0].images.shape == (6, 16, 32, 3)
     assert np.isfinite(recs[0].route_completion)
+
+
+def test_world_events_reach_the_record_with_their_class(routes):
+    env = _env(routes[:1], num_envs=1, cycle=False, config={"render": False, "autopilot": True})
+    td = env.reset()
+    world = env.slots[0].world
+    vehicle = next((o for o in world.objects if o.category == "vehicle"), None)
+    # what the world reports when the ego hits something / enters a red connector / fails to yield
+    world.collisions.append({"track_id": 10_001, "kind": "pedestrian", "t": 0.0, "ego_speed": 3.0})
+    if vehicle is not None:
+        world.collisions.append(
+            {"track_id": vehicle.track_id, "kind": vehicle.kind, "t": 0.0, "ego_speed": 3.0}
+        )
+    world.red_lights.append(77)
+    world.infractions.append("failed_to_yield")
+    env.step(env.action_spec.zero().update(td))
+    env.slots[0].monitor.crash("Simulation crashed")
+    env._finish(env.slots[0])
+    rec = env.records[0]
+    assert len(rec.infractions["collisions_pedestrian"]) == 1
+    assert (
+        len(rec.infractions["red_light"]) == 1 and "red light 77" in rec.infractions["red_light"][0]
+    )
+    assert len(rec.infractions["yield_emergency_vehicle_infractions"]) == 1
+    # the two contacts came in the same tick at the same place: LB counts the first only
+    assert len(rec.infractions["collisions_vehicle"]) == 0
+    assert rec.penalty == pytest.approx(0.5 * 0.7 * 0.7)
+
+
+def test_outside_lanes_flag_on_the_map(routes):
+    env = _env(routes[:1], num_envs=1, config={"render": False})
+    env.reset()
+    slot = env.slots[0]
+    world = slot.world
+    assert not env._outside_lanes(world, slot.route_lane_set)  # on its route at the start
+    pose = world.ego.pose.copy()
+    world.ego.pose = pose + np.array([0.0, 0.0, np.pi])  # turned round in its own lane
+    assert env._outside_lanes(world, slot.route_lane_set)
+    env.cfg.wrong_lane_angle = None
+    assert not env._outside_lanes(world, slot.route_lane_set)
+    x0, y0, x1, y1 = world.map.bounds
+    world.ego.pose = np.array([x1 + 50.0, y1 + 50.0, 0.0])  # far off the road network
+    assert env._outside_lanes(world, slot.route_lane_set)
