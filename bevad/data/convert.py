@@ -15,8 +15,9 @@ every source log with its sha256, the conversion config and the software version
   convert. The command exits with status 1 when any log was skipped, 0 otherwise.
 * ``--images mcap`` stores every column but the images and decodes the JPEGs from the source
   logs at sampling time (for data too large to decode up front); the logs must stay in place.
-* ``--workers N`` decodes N logs at a time in a process pool; each worker stages its rows as a
-  small memmap and the parent appends them (one writer, no pickled images).
+* ``--workers N`` decodes N logs at a time in a process pool (forkserver: torch is imported
+  once); each worker stages its rows as a small memmap and the parent appends them (one writer,
+  no pickled images).
 """
 
 from __future__ import annotations
@@ -137,6 +138,7 @@ def convert_logs(
     workers: int = 1,
     read: ReadFn | None = None,
     progress: bool = True,
+    start_method: str = "forkserver",
 ) -> ConvertReport:
     """Convert logs into the dataset at ``out`` (created, or appended to).
 
@@ -151,6 +153,8 @@ def convert_logs(
         read: ``read(path) -> (EpisodeInfo, list[Frame])``; must be importable for workers > 1.
             Default: :func:`read_mcap_episode` (without image decoding for ``images="mcap"``).
         progress: show a tqdm bar.
+        start_method: multiprocessing start method of the pool. The default forkserver imports
+            torch once and forks the workers from it; ``"spawn"`` imports it in every worker.
 
     Returns:
         A :class:`ConvertReport`.
@@ -214,7 +218,10 @@ def convert_logs(
         staging.mkdir(exist_ok=True)
         digests = dict(todo)
         try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            ctx = get_context(start_method)
+            if start_method == "forkserver":
+                ctx.set_forkserver_preload(["bevad.data.convert"])
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
                 futures = {
                     pool.submit(_stage_worker, path, cfg, read, str(staging / digest)): path
                     for path, digest in todo

@@ -7,7 +7,8 @@ blocks instead of a per-row fancy index (measured about 3x faster on 6x3x128x256
 the pool references its memory any more (its storage use count is back to the pool's own
 reference): a batch the caller still holds, or any view of it, is never overwritten.
 
-Any other index (a flat index, a non-contiguous ``[B, n]`` index) falls back to
+``is_init`` is written True at each snippet's first frame (before any transform runs). Any
+other index (a flat index, a non-contiguous ``[B, n]`` index) falls back to
 :meth:`TensorStorage.get`.
 
 Examples:
@@ -26,10 +27,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
+from tensordict_specs import keys as K
+
 __all__ = ["SnippetStorage"]
 
 # Leaves with rows smaller than this are gathered with one fancy index (fewer kernel calls).
 _BLOCK_COPY_MIN_BYTES = 1 << 16
+
+
+#: buffer reuse needs torch's storage use count (private API); without it every batch is fresh
+CAN_REUSE_BUFFERS = hasattr(torch._C, "_storage_Use_Count")
 
 
 def _storage_refs(t: torch.Tensor) -> int:
@@ -81,7 +88,7 @@ class SnippetStorage(TensorStorage):
         **kwargs,
     ):
         super().__init__(storage, **kwargs)
-        self._pool = _BufferPool(max_buffers) if reuse_buffers else None
+        self._pool = _BufferPool(max_buffers) if reuse_buffers and CAN_REUSE_BUFFERS else None
 
     def get(self, index):
         if (
@@ -103,6 +110,11 @@ class SnippetStorage(TensorStorage):
         out = TensorDict({}, batch_size=[b, n])
         for key, leaf in self._storage.items(include_nested=True, leaves_only=True):
             shape = (b, n, *leaf.shape[1:])
+            if key == K.IS_INIT:  # a snippet is a stream: it starts at its first frame
+                is_init = torch.zeros(shape, dtype=leaf.dtype)
+                is_init[:, 0] = True
+                out.set(key, is_init)
+                continue
             row_bytes = leaf[0].numel() * leaf.element_size() if leaf.ndim > 1 else 0
             if row_bytes < _BLOCK_COPY_MIN_BYTES:
                 out.set(key, leaf[flat].reshape(shape))

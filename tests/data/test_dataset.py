@@ -106,7 +106,7 @@ def test_process_pool_matches_serial(tmp_path, monkeypatch):
     bad = tmp_path / "bad.log"
     bad.write_bytes(b"garbage")
     assert _convert(logs, tmp_path / "a").ok
-    pooled = _convert([*logs, bad], tmp_path / "b", workers=2)
+    pooled = _convert([*logs, bad], tmp_path / "b", workers=2, start_method="spawn")
     assert len(pooled.converted) == 3 and len(pooled.failed) == 1
     a, b = BevADDataset(tmp_path / "a"), BevADDataset(tmp_path / "b")
     order = {e.sha256: e.episode for e in b.episodes}

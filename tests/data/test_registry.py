@@ -48,3 +48,18 @@ def test_prefetch_gives_the_same_batches(small_dataset):
     b = make_replay_buffer(small_dataset, 2, 5, seed=7)
     for _ in range(3):
         assert torch.equal(a.sample()[K.FRAME], b.sample()[K.FRAME])
+
+
+def test_transforms_see_snippet_is_init(small_dataset):
+    from torchrl.envs.transforms import Transform
+
+    seen = []
+
+    class Record(Transform):
+        def forward(self, tensordict):
+            seen.append(tensordict[K.IS_INIT][..., 0].clone())
+            return tensordict
+
+    rb = make_replay_buffer(small_dataset, 3, 4, transform=Record())
+    rb.sample()
+    assert seen[0].tolist() == [[True, False, False, False]] * 3

@@ -11,6 +11,7 @@ def _frames(n=40):
             .reshape(n, 3, 160, 160)
             .to(torch.uint8),  # > 64 KB rows
             ("t", "x"): torch.randn(n, 5),
+            "is_init": (torch.arange(n) % 10 == 0)[:, None],
             "episode": torch.arange(n) // 10,
         },
         batch_size=[n],
@@ -25,7 +26,9 @@ def test_block_copy_matches_fancy_index():
     ref = frames[idx]
     assert out.batch_size == (3, 4)
     for key in ref.keys(True, True):
-        assert torch.equal(out[key], ref[key]), key
+        if key != "is_init":
+            assert torch.equal(out[key], ref[key]), key
+    assert out["is_init"][..., 0].tolist() == [[True, False, False, False]] * 3
     # non-contiguous index: the stock path
     odd = torch.tensor([[1, 5], [2, 9]])
     assert torch.equal(s.get(odd)["img"], frames[odd]["img"])
