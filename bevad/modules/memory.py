@@ -23,7 +23,8 @@ measures both. In a single-step call (closed loop) both modes use the cached pre
 UniAD does at inference.
 
 Ego-motion alignment (``ego_motion``): ``"pose"`` (default) warps the previous BEV with the
-relative SE(2) between the two frames' ``obs.ego2world``; ``"dynamics"`` integrates it from the
+relative SE(2) between the two frames' ``obs.ego2world`` (composed with ``aug.bev_from_ego``
+when the BEV camera augmentation built the BEV in a shifted / rotated frame); ``"dynamics"`` integrates it from the
 mean speed and mean yaw rate of the two frames over ``dt`` with a mid-angle translation, as the
 reference implementation does (it uses ground-truth poses only in a debug flag). Our simulator
 and logs give exact poses, so ``"pose"`` is the default; ``"dynamics"`` is the choice for
@@ -187,6 +188,38 @@ def warp_bev(bev: torch.Tensor, cur_to_prev: torch.Tensor, grid: BEVGrid) -> tor
     )
 
 
+def _bev_from_ego(td: TensorDictBase) -> torch.Tensor | None:
+    aug = td.get(K.AUG_BEV_FROM_EGO, None)
+    return None if aug is None else aug.float().detach()
+
+
+def _bev2world(td: TensorDictBase) -> torch.Tensor:
+    """``[B, 4, 4]`` pose of the frame the BEV is built in (the augmented BEV frame if any)."""
+    ego2world = td.get(K.OBS_EGO2WORLD).float()
+    aug = _bev_from_ego(td)
+    return ego2world if aug is None else ego2world @ invert_se3(aug)
+
+
+def _in_bev_frames(
+    cur_to_prev: torch.Tensor, prev_aug: torch.Tensor | None, aug: torch.Tensor | None
+) -> torch.Tensor:
+    """Ego-frame SE(2) motion -> between the (augmented) BEV frames of the two steps."""
+    if prev_aug is None and aug is None:
+        return cur_to_prev
+    rel = torch.zeros(
+        *cur_to_prev.shape[:-2], 4, 4, dtype=cur_to_prev.dtype, device=cur_to_prev.device
+    )
+    rel[..., :2, :2] = cur_to_prev[..., :2, :2]
+    rel[..., :2, 3] = cur_to_prev[..., :2, 2]
+    rel[..., 2, 2] = rel[..., 3, 3] = 1.0
+    if prev_aug is not None:
+        rel = prev_aug @ rel
+    if aug is not None:
+        rel = rel @ invert_se3(aug)
+    yaw = torch.atan2(rel[..., 1, 0], rel[..., 0, 0])
+    return se2_matrix(torch.stack([rel[..., 0, 3], rel[..., 1, 3], yaw], -1))
+
+
 def _speed_yaw(td: TensorDictBase) -> torch.Tensor:
     return torch.cat([td.get(K.OBS_EGO_SPEED), td.get(K.OBS_EGO_YAW_RATE)], -1).float()
 
@@ -210,7 +243,7 @@ class BEVMemory(nn.Module):
 
     def reset(self) -> None:
         """Forget every stream."""
-        self.bev = self.ego2world = self.speed_yaw = self.valid = None
+        self.bev = self.ego2world = self.speed_yaw = self.valid = self.bev_from_ego = None
 
     def _read_keys(self) -> list:
         if self.cfg.ego_motion == "pose":
@@ -246,7 +279,7 @@ class BEVMemory(nn.Module):
             valid = self.valid & ~is_init
             if self.cfg.ego_motion == "pose":
                 motion = relative_motion(
-                    "pose", prev_ego2world=self.ego2world, ego2world=td.get(K.OBS_EGO2WORLD).float()
+                    "pose", prev_ego2world=self.ego2world, ego2world=_bev2world(td)
                 )
             else:
                 motion = relative_motion(
@@ -255,6 +288,7 @@ class BEVMemory(nn.Module):
                     speed_yaw=_speed_yaw(td),
                     dt=self.cfg.dt,
                 )
+                motion = _in_bev_frames(motion, self.bev_from_ego, _bev_from_ego(td))
             prev = warp_bev(self.bev, motion, self.grid)
             prev = prev * valid.view(b, 1, 1, 1).to(prev.dtype)
         td.set(K.BEV_PREV_FEATURES, prev)
@@ -265,9 +299,10 @@ class BEVMemory(nn.Module):
         """Store this step's ``bev.features`` (detached) and pose for the next step."""
         self.bev = td.get(K.BEV_FEATURES).detach()
         if self.cfg.ego_motion == "pose":
-            self.ego2world = td.get(K.OBS_EGO2WORLD).float().detach()
+            self.ego2world = _bev2world(td).detach()
         else:
             self.speed_yaw = _speed_yaw(td).detach()
+            self.bev_from_ego = _bev_from_ego(td)
         self.valid = torch.ones(self.bev.shape[0], dtype=torch.bool, device=self.bev.device)
 
 

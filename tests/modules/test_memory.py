@@ -240,3 +240,28 @@ def test_forward_window_is_the_last_frame_of_a_recurrent_snippet():
     assert model.memory.bev is None  # the persistent memory is untouched
     with pytest.raises(ValueError, match="forward_window expects batch_size"):
         model.forward_window(td[:, 0])
+
+
+@pytest.mark.parametrize("ego_motion", ["pose", "dynamics"])
+def test_alignment_follows_the_augmented_bev_frame(ego_motion):
+    from bevad.geometry import invert_se3
+
+    td = _stream((1, 2))
+    td[K.OBS_EGO_SPEED] = torch.full((1, 2, 1), 10.0)  # 2 m per 0.2 s step, as the poses
+    td[K.OBS_EGO_YAW_RATE] = torch.full((1, 2, 1), 0.25)  # 0.05 rad per step, as the poses
+    td[K.OBS_EGO2WORLD] = se2_to_se3(torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])).unsqueeze(0)
+    aug = se2_to_se3(torch.tensor([[0.0, 0.5, 0.3], [0.0, -0.5, -0.2]])).unsqueeze(0)
+    td[K.AUG_BEV_FROM_EGO] = aug
+    model = _model(ego_motion=ego_motion)
+    out = model(td)
+    # expected: previous BEV frame <- current BEV frame = A0 @ inv(E0) @ E1 @ inv(A1)
+    ego_rel = (
+        invert_se3(td[K.OBS_EGO2WORLD][:, 0]) @ td[K.OBS_EGO2WORLD][:, 1]
+        if ego_motion == "pose"
+        else se2_to_se3(torch.tensor([[2.0 * math.cos(0.025), 2.0 * math.sin(0.025), 0.05]]))
+    )
+    rel = aug[:, 0] @ ego_rel @ invert_se3(aug[:, 1])
+    yaw = torch.atan2(rel[:, 1, 0], rel[:, 0, 0])
+    motion = se2_matrix(torch.stack([rel[:, 0, 3], rel[:, 1, 3], yaw], -1))
+    want = warp_bev(out[K.BEV_FEATURES][:, 0], motion, model.memory.grid)
+    torch.testing.assert_close(out[K.BEV_PREV_FEATURES][:, 1], want, rtol=1e-4, atol=1e-5)
