@@ -439,7 +439,11 @@ class ClosedLoopSummary:
             ("IR_s (static / route)", f"{self.ir_s:.3f}"),
             ("IR_d (dynamic / route)", f"{self.ir_d:.3f}"),
         ]
-        rows += [(f"  {name}", f"{value:.2f} %") for name, value in self.abilities.items()]
+        # Bench2Drive's mean is over all five abilities; one without routes counts 0 in it
+        rows += [
+            (f"  {'mean of the 5' if name == 'mean' else name}", f"{value:.2f} %")
+            for name, value in self.abilities.items()
+        ]
         if self.efficiency is not None:
             rows.append(("Efficiency", f"{self.efficiency:.2f}"))
         width = max(len(r[0]) for r in rows)
