@@ -334,6 +334,7 @@ def write_fixture_maps(root):
     return root
 
 
+@pytest.mark.slow
 def test_nuplan_gpkg_map_and_scoring(tmp_path, log_path):
     from navsim_adapter.openscene import nuplan_map_provider
 
