@@ -248,7 +248,7 @@ def main() -> None:
         print(
             f"bevad convert of {args.mcap_logs} MCAP logs x {args.mcap_frames} frames ({m['log_mb']:.1f} MB, "
             f"JPEG decode + targets + append): workers=1 {m[1]:.0f} frames/s ({m['cpu']:.0f} frames/CPU-s), "
-            f"workers=2 {m[2]:.0f} frames/s (spawn start-up included)"
+            f"workers=2 {m[2]:.0f} frames/s (pool start-up included)"
         )
         print(
             f"--images mcap: convert {m['lazy_convert']:.0f} frames/s, {m['lazy_bytes'] / 1e3:.1f} KB/frame "
