@@ -30,7 +30,6 @@ in CARLA.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -42,8 +41,14 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from bevad.closed_loop.criteria import Contact, CriteriaConfig, RouteMonitor
+from bevad.closed_loop.criteria import CriteriaConfig, RouteMonitor
 from bevad.closed_loop.metrics import RouteRecord
+from bevad.closed_loop.world_events import (
+    EventCursor,
+    StopSignCheck,
+    outside_route_lanes,
+    world_events,
+)
 from bevad.geometry import se2_to_se3, world_to_local_poses
 from tensordict_specs import ContractConfig, action_spec, observation_spec
 from tensordict_specs import keys as K
@@ -56,24 +61,6 @@ INFO_ACTIVE = ("info", "active")
 INFO_ROUTE = ("info", "route_index")
 INFO_COMPLETION = ("info", "route_completion")
 EXPERT_ACTION = ("expert", "action")  # [3] steer, throttle, brake the expert would apply
-
-#: world ``ObjectState.category`` -> leaderboard collision class (CARLA's type_id rule).
-_COLLISION_CLASS = {
-    "vehicle": "vehicle",
-    "bike": "vehicle",  # CARLA bicycles are vehicle.* actors
-    "person": "pedestrian",
-    "static_object": "layout",
-    "traffic_light.red": "layout",
-    "traffic_light.green": "layout",
-    "traffic_sign.stop": "layout",
-}
-#: world ``World.infractions`` strings -> leaderboard record keys.
-_WORLD_INFRACTIONS = {
-    "failed_to_yield": "yield_emergency_vehicle_infractions",
-    "ran_stop_sign": "stop_infraction",
-    "stop_sign": "stop_infraction",
-    "scenario_timeout": "scenario_timeouts",
-}
 
 
 def route_id_for(index: int, repetition: int = 0) -> str:
@@ -98,6 +85,8 @@ class EnvConfig:
         wrong_lane_angle: degrees of heading error against a lane that count as wrong-way
             driving (an "outside route lanes" infraction, as in LB); None: only off-road counts.
         background_vehicles: override the scenarios' traffic density (None: scenario default).
+        stop_speed: the ego has stopped at a stop sign below this speed, m/s (LB: 0.1).
+        stop_distance: ... within this distance of the stop line, m (LB: 4).
         record_dir: write one MCAP log per route here (``route_<index>.mcap``; None: no logs).
         record_interval: control ticks between logged frames (2: 10 Hz, as ``bevad collect``).
     """
@@ -112,6 +101,8 @@ class EnvConfig:
     criteria: CriteriaConfig = field(default_factory=CriteriaConfig)
     wrong_lane_angle: float | None = 120.0
     background_vehicles: int | None = None
+    stop_speed: float = 0.1
+    stop_distance: float = 4.0
     record_dir: str | None = None
     record_interval: int = 2
 
@@ -133,13 +124,12 @@ class _Slot:
         self.done = False
         self.images: np.ndarray | None = None
         self.ticks = 0
-        self.n_collisions = 0
-        self.n_red = 0
-        self.n_infractions = 0
         self.last_completion = 0.0
         self.frame = None
         self.writer = None
         self.route_lane_set: set[int] = set()
+        self.seen = EventCursor()
+        self.stop_check = StopSignCheck()
         self.expert_action = np.zeros(3, np.float32)
         self.started = 0.0
 
@@ -270,7 +260,7 @@ class ClosedLoopEnv(EnvBase):
             background_vehicles=self.cfg.background_vehicles,
         )
         slot.route_index, slot.active, slot.done = index, True, False
-        slot.ticks = slot.n_collisions = slot.n_red = slot.n_infractions = 0
+        slot.ticks = 0
         slot.last_completion = 0.0
         slot.started = time.perf_counter()
         slot.monitor = None
@@ -278,6 +268,7 @@ class ClosedLoopEnv(EnvBase):
             slot.world = World(inst, seed=self.world_seed + int(inst.seed), config=world_cfg)
             route = slot.world.route
             slot.route_lane_set = set(slot.world.route_lanes)
+            slot.seen, slot.stop_check = EventCursor(), StopSignCheck()
             limit = max(slot.world.map.lanes[lid].speed_limit for lid in slot.world.route_lanes)
             junction = next(
                 (
@@ -380,28 +371,7 @@ class ClosedLoopEnv(EnvBase):
             frame.images = None
 
     def _outside_lanes(self, world, route_lanes: set[int]) -> bool:
-        """LB's ``OutsideRouteLanesTest`` on our map: off every driving lane (the route's own
-        lanes, e.g. a parking lane it starts in, count as on-lane), or wrong-way in a lane outside
-        junctions (heading error above ``wrong_lane_angle``; ``None`` disables that part)."""
-        centre = world.ego.center
-        lanes = world.map.lanes_at(centre[:2], driving_only=False)
-        lanes = [
-            lid for lid in lanes if lid in route_lanes or world.map.lanes[lid].kind == "driving"
-        ]
-        if not lanes:
-            return True
-        if self.cfg.wrong_lane_angle is None:
-            return False
-        limit = math.radians(self.cfg.wrong_lane_angle)
-        for lid in lanes:
-            lane = world.map.lanes[lid]
-            if lane.is_connector:
-                return False
-            s, _ = lane.project(centre[:2])
-            err = abs((centre[2] - lane.interpolate(s)[2] + math.pi) % (2 * math.pi) - math.pi)
-            if err <= limit:
-                return False
-        return True
+        return outside_route_lanes(world, route_lanes, self.cfg.wrong_lane_angle)
 
     def _tick(self, slot: _Slot, control: np.ndarray | None) -> None:
         world, mon = slot.world, slot.monitor
@@ -418,42 +388,8 @@ class ClosedLoopEnv(EnvBase):
                     }
                 )
             slot.ticks += 1
-            contacts = []
-            for c in world.collisions[slot.n_collisions :]:
-                category = next(
-                    (o.category for o in world.objects if o.track_id == c["track_id"]), None
-                )
-                if category is None:
-                    from bevad.world.actors import CATEGORY
-
-                    category = CATEGORY.get(c["kind"], "vehicle")
-                contacts.append(
-                    Contact(
-                        int(c["track_id"]),
-                        _COLLISION_CLASS.get(category, "vehicle"),
-                        tuple(world.ego.center[:2]),
-                    )
-                )
-            slot.n_collisions = len(world.collisions)
-            events = [
-                (
-                    "red_light",
-                    f"Agent ran a red light {lid} at (x={world.ego.pose[0]:.3f}, y={world.ego.pose[1]:.3f}, z=0.000)",
-                )
-                for lid in world.red_lights[slot.n_red :]
-            ]
-            slot.n_red = len(world.red_lights)
-            for name in world.infractions[slot.n_infractions :]:
-                key = _WORLD_INFRACTIONS.get(name)
-                if key is None:
-                    log.warning(
-                        "route %d: world infraction %r has no leaderboard key; ignored",
-                        slot.route_index,
-                        name,
-                    )
-                    continue
-                events.append((key, f"Agent infraction: {name}"))
-            slot.n_infractions = len(world.infractions)
+            contacts, events = world_events(world, slot.seen, slot.route_index)
+            events += slot.stop_check(world, self.cfg.stop_speed, self.cfg.stop_distance)
             ego = slot.frame.ego
             mon.update(
                 ego.pose,

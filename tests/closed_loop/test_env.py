@@ -7,6 +7,7 @@ pytest.importorskip("bevad.world.sim")
 from torchrl.envs.utils import check_env_specs
 
 from bevad.closed_loop.env import INFO_ACTIVE, ClosedLoopEnv, EnvConfig
+from bevad.closed_loop.metrics import infraction_penalty
 from bevad.world.routes import heldout_split
 from tensordict_specs import keys as K
 
@@ -136,3 +137,17 @@ def test_outside_lanes_flag_on_the_map(routes):
     x0, y0, x1, y1 = world.map.bounds
     world.ego.pose = np.array([x1 + 50.0, y1 + 50.0, 0.0])  # far off the road network
     assert env._outside_lanes(world, slot.route_lane_set)
+
+
+def test_running_a_stop_sign_is_a_stop_infraction():
+    from bevad.closed_loop.driver import LaneFollowerAgent, drive
+
+    route = next(r for r in heldout_split(16, seed=10_000) if r.scenario == "StopSign")
+    (rec,) = drive(
+        [route], LaneFollowerAgent(), EnvConfig(render=False), num_envs=1, progress=False
+    )
+    # the lane follower is blind to signs: it rolls through the stop-controlled junction
+    (msg,) = rec.infractions["stop_infraction"]
+    assert msg.startswith("Agent ran a stop with id=")
+    others = {k: v for k, v in rec.infractions.items() if k != "stop_infraction"}
+    assert rec.penalty == pytest.approx(0.8 * infraction_penalty(others), abs=1e-6)
