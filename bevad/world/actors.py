@@ -105,6 +105,7 @@ class Walker:
     _cum: np.ndarray = field(default=None, repr=False)
 
     on_sidewalk: bool = False  # never enters a lane, so vehicles need not look at it
+    blocked_for: float = 0.0
     _last: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self):
@@ -135,8 +136,16 @@ class Walker:
         _, h = self.pose()
         return self.speed * np.array([math.cos(h), math.sin(h)])
 
+    def heading_of_motion(self) -> float:
+        _, h = self.pose()
+        return h if self.speed >= 0 else h + math.pi
+
     def moving(self, t: float) -> bool:
-        return self.active and t >= self.start_time and (self.loop or self.s < self._cum[-1])
+        if not self.active or t < self.start_time:
+            return False
+        if self.speed < 0:  # walking back to where it came from
+            return self.s > 0.0
+        return self.loop or self.s < self._cum[-1]
 
 
 @dataclass
@@ -321,9 +330,17 @@ class Traffic:
         self.t = t
         occ = self.occupancy(ego)
         self.last_occ = occ
+        blockers = self._walker_blockers(ego)
         for w in self.walkers.values():
-            if w.moving(t):
-                w.s += w.speed * dt
+            if not w.moving(t):
+                continue
+            if blockers and self._walker_blocked(w, blockers):
+                w.blocked_for += dt
+                if w.blocked_for > 3.0 and w.speed > 0:  # give up and step back to the kerb
+                    w.speed, w.blocked_for = -w.speed, 0.0
+                continue
+            w.blocked_for = 0.0
+            w.s = max(0.0, w.s + w.speed * dt)
         for v in sorted(self.vehicles.values(), key=lambda v: v.id):
             if v.done or v.frozen:
                 continue
@@ -342,6 +359,26 @@ class Traffic:
         self.rules.release(actor_id)
         self.vehicles.pop(actor_id, None)
         self._pose_cache.pop(actor_id, None)
+
+    def _walker_blockers(self, ego: dict | None) -> list:
+        """Boxes walkers must not walk into: the ego and vehicles standing on a lane."""
+        boxes = []
+        if ego is not None:
+            boxes.append(shapely.Polygon(ego["corners"]))
+        for v in self.vehicles.values():
+            if v.speed < 2.0:
+                p = self.vehicle_pose(v)
+                boxes.append(shapely.Polygon(box_corners(p, v.size[0], v.size[1])))
+        return boxes
+
+    def _walker_blocked(self, w: Walker, boxes: list) -> bool:
+        """Pedestrians stop rather than walk into a car in front of them."""
+        if w.on_sidewalk:
+            return False
+        xy, _ = w.pose()
+        h = w.heading_of_motion()
+        ahead = shapely.Point(xy[0] + 0.9 * math.cos(h), xy[1] + 0.9 * math.sin(h))
+        return any(b.distance(ahead) < 0.35 for b in boxes)
 
     def _advance(self, v: Vehicle) -> None:
         lane = self.map.lanes[v.route[v.idx]]

@@ -12,8 +12,8 @@ Every agent (a traffic vehicle or the ego) that wants to enter a lane connector 
 
 Granting commits the agent to the connector until it leaves it (:meth:`release`). Requests are
 answered one at a time within a step, so two agents never enter conflicting connectors together.
-Conflicts are connector pairs from different approaches whose centerlines cross or that end in
-the same lane.
+Conflicts are connector pairs from different approaches whose centerlines cross, and any pair
+that ends in the same lane (also two lanes of one approach merging into one).
 """
 
 from __future__ import annotations
@@ -48,12 +48,13 @@ class RightOfWay:
                 la = lanes[a]
                 for b in ids[i + 1 :]:
                     lb = lanes[b]
-                    if (
+                    same_arm = (
                         lanes[la.predecessors[0]].roadblock_id
                         == lanes[lb.predecessors[0]].roadblock_id
-                    ):
-                        continue
-                    if not (set(la.successors) & set(lb.successors) or la.line.crosses(lb.line)):
+                    )
+                    merge = bool(set(la.successors) & set(lb.successors))
+                    # lanes of one approach only conflict where they merge into one exit lane
+                    if not (merge or (not same_arm and la.line.crosses(lb.line))):
                         continue
                     self.conflicts[a].add(b)
                     self.conflicts[b].add(a)

@@ -46,7 +46,9 @@ def test_yellow_only_stops_who_can_stop(m):
 def test_occupied_conflict_blocks_and_left_yields_to_straight(m):
     rules = RightOfWay(m)
     left = next(
-        c for c in sorted(rules.yields_to) if m.lanes[c].turn == "left" and rules.yields_to[c]
+        c
+        for c in sorted(rules.yields_to)
+        if m.lanes[c].turn == "left" and rules.yields_to[c] and c in m.signal_of_connector
     )
     rival = sorted(rules.yields_to[left])[0]
     assert left in rules.conflicts[rival]
