@@ -272,10 +272,21 @@ def reference_poses(
     if todo:
         from navsim_adapter.pdm_closed import plan_pdm_closed_batch
 
-        for i, poses in zip(
-            todo, plan_pdm_closed_batch([scenes[i] for i in todo], lqr=cfg.lqr), strict=True
-        ):
-            out[i] = (poses, 0.1)
+        try:
+            planned = plan_pdm_closed_batch([scenes[i] for i in todo], lqr=cfg.lqr)
+        except Exception:  # find the culprit scene by scene; the others still get a reference
+            planned = []
+            for i in todo:
+                try:
+                    planned.append(plan_pdm_closed_batch([scenes[i]], lqr=cfg.lqr)[0])
+                except Exception as err:
+                    planned.append(
+                        SceneError(
+                            f"scene {scenes[i].token!r}: PDM-Closed reference failed: {err!r}"
+                        )
+                    )
+        for i, poses in zip(todo, planned, strict=True):
+            out[i] = poses if isinstance(poses, SceneError) else (poses, 0.1)
     return out  # type: ignore[return-value]
 
 
@@ -329,7 +340,6 @@ def score_batch(
     rows: dict[int, dict] = {}
     ok: list[int] = []
     agent_poses: list[np.ndarray] = []
-    ref_poses: list[tuple[np.ndarray, float]] = []
     for i, scene in enumerate(scenes):
         try:
             scene.validate()
@@ -340,8 +350,16 @@ def score_batch(
         except (SceneError, PlanError) as err:
             log.warning("%s", err)
             rows[i] = _nan_row(cfg, scene.token, str(err))
+    refs_all = reference_poses([scenes[i] for i in ok], cfg, references)
+    for i, ref in zip(list(ok), refs_all, strict=True):
+        if isinstance(ref, SceneError):
+            log.warning("%s", ref)
+            rows[i] = _nan_row(cfg, scenes[i].token, str(ref))
+    keep = [k for k, ref in enumerate(refs_all) if not isinstance(ref, SceneError)]
+    ok = [ok[k] for k in keep]
+    agent_poses = [agent_poses[k] for k in keep]
+    ref_poses = [refs_all[k] for k in keep]
     good = [scenes[i] for i in ok]
-    ref_poses = reference_poses(good, cfg, references)
     v2 = cfg.version == "v2"
     # Rows: references, agents, and (v2 filter) the logged human future.
     all_scenes = good + good + (good if v2 else [])

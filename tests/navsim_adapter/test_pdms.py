@@ -133,3 +133,20 @@ def test_v2_extended_comfort_pairs_with_previous_frame():
     }
     assert np.isnan(rows["p"]["ec"]) and rows["c"]["ec"] == 1.0
     assert rows["c"]["score"] == pytest.approx(1.0)
+
+
+def test_failing_reference_invalidates_only_that_scene(monkeypatch):
+    import navsim_adapter.pdm_closed as P
+
+    real = P.plan_pdm_closed_batch
+
+    def flaky(scenes, cfg=None, lqr=None):
+        if any(s.token == "bad" for s in scenes):
+            raise RuntimeError("no lane")
+        return real(scenes, cfg, lqr)
+
+    monkeypatch.setattr(P, "plan_pdm_closed_batch", flaky)
+    scenes = [straight_scene(5.0, token="ok"), straight_scene(5.0, token="bad")]
+    rows = {r["token"]: r for r in score_batch(scenes, [cv_plan(5.0)] * 2)}
+    assert rows["ok"]["valid"] and not rows["bad"]["valid"]
+    assert "PDM-Closed reference failed" in rows["bad"]["error"]
