@@ -16,8 +16,15 @@ snippets from those episodes' rows of the one memmap (``StreamSampler(episodes=.
   each split holds every scenario in (close to) the full set's proportion, contains the smaller
   splits, and the largest one is the whole train split.
 
+* **the world's own splits** ``train_<n>``: ``bevad collect --split train_<N>`` writes the
+  master list of route-scenario instances in order as ``episode_<index>.mcap``, and the world's
+  data-scaling split ``train_<n>`` is its first ``n`` instances
+  (:func:`bevad.world.routes.data_scaling_splits`). ``train_<n>`` here selects the episodes whose
+  source log is ``episode_<index>.mcap`` with ``index < n``: exactly the world's split, provided the
+  logs came from one ``--split train_<N>`` collection with ``N >= n``.
+
 Names accepted by :func:`resolve_split`: ``all``, ``train``, ``val``, ``scaling_0`` ...
-``scaling_{K-1}`` (subsets of ``train``), or an explicit list of episode ids.
+``scaling_{K-1}`` (subsets of ``train``), ``train_<n>``, or an explicit list of episode ids.
 
 Examples:
     >>> from bevad.data.dataset import EpisodeRecord
@@ -30,15 +37,32 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from collections import defaultdict
 from collections.abc import Sequence
 
 from bevad.data.dataset import EpisodeRecord
 
-__all__ = ["SplitError", "resolve_split", "scaling_splits", "split_names", "train_val_split"]
+__all__ = [
+    "SplitError",
+    "collection_index",
+    "resolve_split",
+    "scaling_splits",
+    "split_names",
+    "train_val_split",
+]
 
 #: EpisodeInfo.parameters key holding the world's scaling-split index of an episode.
 SCALING_SPLIT_KEY = "scaling_split"
+#: log names written by ``bevad collect`` (``episode_000123.mcap``)
+_COLLECT_NAME = re.compile(r"episode_(\d+)\.mcap$")
+_WORLD_SPLIT = re.compile(r"train_(\d+)$")
+
+
+def collection_index(record: EpisodeRecord) -> int | None:
+    """Position of an episode in its ``bevad collect`` run, from the log name (None if not one)."""
+    m = _COLLECT_NAME.search(str(record.source).replace("\\", "/").rsplit("/", 1)[-1])
+    return int(m.group(1)) if m else None
 
 
 class SplitError(ValueError):
@@ -110,7 +134,13 @@ def scaling_splits(
 
 def split_names(num_scaling_splits: int = 5) -> list[str]:
     """Every split name :func:`resolve_split` accepts."""
-    return ["all", "train", "val", *(f"scaling_{k}" for k in range(num_scaling_splits))]
+    return [
+        "all",
+        "train",
+        "val",
+        *(f"scaling_{k}" for k in range(num_scaling_splits)),
+        "train_<n>",
+    ]
 
 
 def resolve_split(
@@ -136,6 +166,20 @@ def resolve_split(
             raise SplitError(
                 f"episodes {unknown} are not in the dataset (it has 0..{len(known) - 1})"
             )
+        return ids
+    world = _WORLD_SPLIT.match(split)
+    if world is not None:
+        n = int(world.group(1))
+        index = {e.episode: collection_index(e) for e in episodes}
+        unnamed = [e for e, i in index.items() if i is None]
+        if unnamed:
+            raise SplitError(
+                f"split {split!r} needs logs named episode_<index>.mcap by `bevad collect --split "
+                f"train_<N>`; episodes {unnamed[:5]} come from other files"
+            )
+        ids = sorted(e for e, i in index.items() if i < n)
+        if not ids:
+            raise SplitError(f"split {split!r} holds no episodes ({len(known)} in the dataset)")
         return ids
     tv = train_val_split(episodes, val_fraction, seed)
     if split in tv:

@@ -48,9 +48,22 @@ def test_resolve_split_names_and_errors():
     train = resolve_split(eps, "train", val_fraction=0.25)
     assert set(resolve_split(eps, "scaling_4", val_fraction=0.25)) == set(train)
     assert resolve_split(eps, [3, 1]) == [1, 3]
-    with pytest.raises(SplitError, match="unknown split 'tain'; valid: all, train, val, scaling_0"):
+    with pytest.raises(
+        SplitError, match="unknown split 'tain'; valid: all, train, val, scaling_0.*train_<n>"
+    ):
         resolve_split(eps, "tain")
     with pytest.raises(SplitError, match=r"episodes \[99\] are not in the dataset"):
         resolve_split(eps, [99])
     with pytest.raises(SplitError, match="split 'val' holds no episodes"):
         resolve_split(eps, "val", val_fraction=0.0)
+
+
+def test_world_train_n_split_from_collect_log_names():
+    eps = [
+        EpisodeRecord(i, 0, 10, f"/logs/episode_{j:06d}.mcap", f"{i:064x}")
+        for i, j in enumerate([3, 0, 7, 1, 2])
+    ]
+    assert resolve_split(eps, "train_2") == [1, 3]  # collection indices 0 and 1
+    assert resolve_split(eps, "train_4") == [0, 1, 3, 4]
+    with pytest.raises(SplitError, match="needs logs named episode_<index>.mcap"):
+        resolve_split([*eps, EpisodeRecord(5, 0, 10, "/x/other.mcap", "f" * 64)], "train_2")
