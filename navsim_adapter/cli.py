@@ -70,6 +70,11 @@ def _add_score(subparsers) -> None:
     )
     p.add_argument("--maps-root", help="OpenScene logs: NUPLAN_MAPS_ROOT with the nuPlan GPKG maps")
     p.add_argument(
+        "--references",
+        help="explicit EP references {token: [40, 3] ego-frame poses at 0.1 s} in any submission "
+        "format (e.g. from a metric cache); PDM-Closed is planned for tokens without one",
+    )
+    p.add_argument(
         "--no-navsim-exact",
         action="store_true",
         help="use the corrected LQR banded matrix instead of NAVSIM's",
@@ -152,11 +157,13 @@ def run_score(args: argparse.Namespace) -> int:
                 len(unknown),
                 unknown[:3],
             )
+    references = read_submission(args.references) if args.references else None
     rows = score_scenes(
         scenes,
         planner=planner,
         plans=plans,
         cfg=cfg,
+        references=references,
         workers=args.workers,
         backend=args.backend,
         chunk_size=args.chunk_size,

@@ -186,3 +186,33 @@ def test_clear_errors(scene_file, tmp_path, capsys):
         main(["score", "--scenes", str(scene_file), "--planner", str(ckpt), "--no-progress"]) == 2
     )
     assert "no registered checkpoint loader" in capsys.readouterr().err
+
+
+def test_explicit_references_file(tmp_path, capsys):
+    scenes = [straight_scene(10.0, token="free")]
+    path = save_scenes(scenes, tmp_path / "one.scenes.pkl")
+    t = np.arange(1, 41) * 0.1
+    far = np.stack([20.0 * t, np.zeros(40), np.zeros(40)], -1)  # a reference twice as fast
+    refs = write_submission(tmp_path / "refs.json", {"free": far})
+    out = tmp_path / "r.csv"
+    assert (
+        main(
+            [
+                "score",
+                "--scenes",
+                str(path),
+                "--planner",
+                "human",
+                "--references",
+                str(refs),
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    ep = float(read_rows(out)[0]["ego_progress"])
+    assert 0.45 < ep < 0.6  # ~40 m of the human vs ~80 m of the reference
