@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, str] = {
     "contract": "bevad.contract_cli",
     "collect": "bevad.world.collect",
     "convert": "bevad.data.convert",
+    "train": "recipes.cli",
     "demo": "bevad.demo",
     "drive": "bevad.closed_loop.cli",
     "score": "navsim_adapter.cli",

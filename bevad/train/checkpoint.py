@@ -75,7 +75,7 @@ def save_checkpoint(
     model: nn.Module,
     config: dict,
     *,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: torch.optim.Optimizer | dict | None = None,
     extra_state: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``checkpoints/<step>`` under ``run_dir`` and point ``checkpoints/last`` at it.
@@ -87,7 +87,8 @@ def save_checkpoint(
         config: the resolved config as plain dicts (saved as YAML beside the weights).
 
     Keyword Args:
-        optimizer: saved with its state when given.
+        optimizer: saved with its state when given (an optimizer, or a state dict taken earlier,
+            e.g. in train mode before switching a schedule-free optimizer to eval).
         extra_state: anything else picklable by ``torch.save`` (sampler state, logger state).
 
     Returns:
@@ -103,7 +104,7 @@ def save_checkpoint(
     (tmp / "pretrained_model" / CONFIG_FILE).write_text(OmegaConf.to_yaml(OmegaConf.create(config)))
     state = {"step": step, "rng": rng_state(), "extra": extra_state or {}}
     if optimizer is not None:
-        state["optimizer"] = optimizer.state_dict()
+        state["optimizer"] = optimizer if isinstance(optimizer, dict) else optimizer.state_dict()
     torch.save(state, tmp / STATE_FILE)
     if final.exists():
         shutil.rmtree(final)
@@ -162,6 +163,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return out
 
 
+def _plain(value: Any) -> Any:
+    # YAML reads tuples back as lists; they are the same config value.
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
 def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
     """Dotted keys whose values differ between two nested config dicts."""
     diffs = []
@@ -170,6 +176,6 @@ def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str
         a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
         if isinstance(a, dict) and isinstance(b, dict):
             diffs += config_differences(a, b, name + ".")
-        elif a != b:
+        elif _plain(a) != _plain(b):
             diffs.append(f"{name}: checkpoint has {a!r}, config has {b!r}")
     return diffs

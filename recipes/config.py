@@ -1,0 +1,219 @@
+"""The schema of a training config and how a YAML file + overrides become one.
+
+A recipe config is a :class:`TrainConfig`. Its ``policy`` block starts from the preset named by
+``policy_preset`` (``tiny`` or ``paper``), so a YAML file only lists what an experiment changes::
+
+    # bevad train recipes/configs/bevad_m.yaml steps=1000
+    description: BevAD-M, diffusion planner with path + speed
+    policy_preset: paper
+    policy:
+      planner: {kind: diffusion, num_inference_steps: 2}
+
+``tiny=true`` swaps in the ``tiny`` preset while keeping the experiment's changes, so every paper
+config has a CPU variant without a second file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from bevad.config import ConfigError, load_config, load_yaml
+from bevad.data.augmentation import AugmentationConfig
+from bevad.modules.configuration_bevad import PRESETS, PolicyConfig, policy_config
+
+__all__ = [
+    "DataConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "list_configs",
+    "load_train_config",
+    "resolve_config_path",
+]
+
+STAGES = ("perception", "planning", "joint")
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@dataclass
+class DataConfig:
+    """Where the snippets come from.
+
+    Args:
+        dataset: directory made by ``bevad convert``.
+        batch_size: B, snippets per optimizer step (per rank).
+        snippet_length: n, consecutive frames per snippet (paper: about 20).
+        split: ``train``, ``all``, or a data-scaling split ``scaling_k``.
+        val_split: split used for validation (``val``; empty string disables validation).
+        val_fraction: fraction of episodes held out as ``val``.
+        augment: BEV camera augmentation on the training samples (paper: on).
+        augmentation: its ranges.
+        prefetch: batches prepared ahead in background threads (0 keeps resume exact).
+    """
+
+    dataset: str = "runs/demo/data"
+    batch_size: int = 2
+    snippet_length: int = 4
+    split: str = "train"
+    val_split: str = "val"
+    val_fraction: float = 0.1
+    augment: bool = True
+    augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
+    prefetch: int = 0
+
+
+@dataclass
+class OptimConfig:
+    """Schedule-free AdamW (paper: lr 2e-4, weight decay 0.01, backbone LoRA x0.1, clip 35).
+
+    Args:
+        lr: base learning rate.
+        weight_decay: AdamW weight decay.
+        lora_lr_scale: multiplier for LoRA adapter parameters.
+        grad_clip: max gradient norm (0 disables).
+        warmup_steps: schedule-free warm-up steps.
+    """
+
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    lora_lr_scale: float = 0.1
+    grad_clip: float = 35.0
+    warmup_steps: int = 0
+
+
+@dataclass
+class TrainConfig:
+    """One training run.
+
+    Args:
+        description: one line shown by ``bevad train --list``.
+        policy_preset: ``tiny`` or ``paper``; the ``policy`` block overrides it.
+        tiny: use the ``tiny`` preset whatever ``policy_preset`` says (CPU variant).
+        tiny_overrides: dotted overrides applied only when ``tiny`` is true, for experiments whose
+            CPU variant needs other sizes (e.g. p=5 patches need a BEV side divisible by 5).
+        policy: the policy (see :class:`bevad.modules.configuration_bevad.PolicyConfig`).
+        data: snippets.
+        optim: optimizer.
+        stage: ``perception`` (detection warm-up), ``planning`` or ``joint`` (paper stage 2 with
+            detection kept as an auxiliary task).
+        freeze_bev: freeze the perception stack (image backbone + BEV encoder) and detection.
+        init_from: a checkpoint whose weights start this run (stage 2 after stage 1).
+        steps: optimizer steps.
+        log_every: steps between logged scalars.
+        val_every: steps between validations (0 disables).
+        val_batches: batches per validation.
+        save_every: steps between checkpoints (the last step is always saved).
+        seed: seeds model init, sampler, augmentation and noise.
+        device: ``auto``, ``cpu`` or ``cuda``.
+        precision: ``auto`` (bf16 autocast on CUDA with bf16 support, else fp32), ``fp32``, ``bf16``.
+        output_dir: run directory (config, checkpoints, logs).
+        logger: ``csv``, ``tensorboard``, ``wandb``, ``mlflow`` or ``none``.
+        progress: show a progress bar.
+        log_samples: each rank appends ``step episode frame`` of every snippet it trains on to
+            ``logs/samples_rank<r>.txt`` (to check what the sampler feeds each rank).
+    """
+
+    description: str = ""
+    policy_preset: str = "tiny"
+    tiny: bool = False
+    tiny_overrides: list[str] = field(default_factory=list)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    stage: str = "joint"
+    freeze_bev: bool = False
+    init_from: str = ""
+    steps: int = 100
+    log_every: int = 10
+    val_every: int = 50
+    val_batches: int = 2
+    save_every: int = 100
+    seed: int = 0
+    device: str = "auto"
+    precision: str = "auto"
+    output_dir: str = "runs/train"
+    logger: str = "csv"
+    progress: bool = True
+    log_samples: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ConfigError(f"stage = {self.stage!r} is not one of {', '.join(STAGES)}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(
+                f"precision = {self.precision!r} is not one of {', '.join(PRECISIONS)}"
+            )
+        for name in ("steps", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} = {getattr(self, name)!r} must be > 0")
+        for name in ("batch_size", "snippet_length"):
+            if getattr(self.data, name) <= 0:
+                raise ConfigError(f"data.{name} = {getattr(self.data, name)!r} must be > 0")
+        if self.stage == "perception" and not self.policy.detection.enabled:
+            raise ConfigError(
+                "stage=perception trains the BEV with detection supervision, but "
+                "policy.detection.enabled is false"
+            )
+        if self.stage == "perception" and self.freeze_bev:
+            raise ConfigError("stage=perception with freeze_bev=true would train nothing")
+        if self.freeze_bev and self.policy.perception is None:
+            raise ConfigError("freeze_bev=true needs a perception stack (policy.perception)")
+
+
+def configs_dir() -> Path:
+    """The shipped configs (installed as package data)."""
+    return Path(__file__).resolve().parent / "configs"
+
+
+def resolve_config_path(name: str | Path) -> Path:
+    """A path as given, or the name of a shipped config (``bevad_m`` or ``bevad_m.yaml``)."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    shipped = configs_dir() / (path.name if path.suffix else f"{path.name}.yaml")
+    if shipped.is_file():
+        return shipped
+    raise ConfigError(
+        f"config not found: {name} (neither a file nor a shipped config; see bevad train --list)"
+    )
+
+
+def list_configs() -> list[tuple[str, str]]:
+    """``(name, description)`` of every shipped config, sorted by name."""
+    out = []
+    for path in sorted(configs_dir().glob("*.yaml")):
+        node = OmegaConf.load(path)
+        out.append((path.stem, str(node.get("description", ""))))
+    return out
+
+
+def _peek(path: Path | None, overrides: list[str]) -> tuple[str, list[str]]:
+    """The preset name and the tiny-only overrides, read before the full typed merge."""
+    node = load_yaml(path) if path is not None else OmegaConf.create({})
+    for item in overrides:
+        if "=" in item:
+            node = OmegaConf.merge(node, OmegaConf.from_dotlist([item]))
+    if bool(node.get("tiny", False)):
+        return "tiny", [str(o) for o in node.get("tiny_overrides", [])]
+    preset = str(node.get("policy_preset", "tiny"))
+    if preset not in PRESETS:
+        raise ConfigError(f"policy_preset = {preset!r} is not one of {', '.join(sorted(PRESETS))}")
+    return preset, []
+
+
+def load_train_config(
+    path: str | Path | None = None, overrides: list[str] | None = None
+) -> TrainConfig:
+    """YAML file (or shipped config name) + ``key=value`` overrides -> a checked :class:`TrainConfig`.
+
+    Raises:
+        ConfigError: naming the bad key or value (unknown keys list the valid ones).
+    """
+    overrides = list(overrides or [])
+    resolved = resolve_config_path(path) if path is not None else None
+    preset, tiny_overrides = _peek(resolved, overrides)
+    base = {"policy": policy_config(preset).to_dict()}
+    # Order: preset < file < tiny-only overrides < command line.
+    return load_config(TrainConfig, resolved, [*tiny_overrides, *overrides], base=base)

@@ -1,0 +1,10 @@
+# bevad train recipes/configs/point_trajectory.yaml init_from=runs/bev_pretrain
+# Planner x representation (paper Table 3): point planner, trajectory output.
+description: "Planner ablation: point planner with the entangled (trajectory) representation"
+policy_preset: paper
+policy:
+  planner: {kind: point, representation: entangled, num_inference_steps: 10}
+data: {batch_size: 8}
+stage: planning
+freeze_bev: true
+steps: 50000

@@ -1,0 +1,9 @@
+# bevad train recipes/configs/scaling_diffusion_3.yaml data.dataset=runs/world/data
+# Data-scaling study (paper Fig. 1): cumulative split 3 of 5, each double the previous, same scenario mix.
+description: "Data scaling: diffusion planner on cumulative split 3 of 5 (x8 the smallest)"
+policy_preset: paper
+policy:
+  planner: {kind: diffusion, representation: disentangled, num_inference_steps: 2}
+data: {split: scaling_3, batch_size: 16}
+stage: joint
+steps: 100000

@@ -1,0 +1,10 @@
+# bevad train recipes/configs/tokenizer_p1_masked.yaml init_from=runs/bev_pretrain
+# Tokenizer ablation (paper Table 2): patch size p=1 with the crop mask, frozen pre-trained BEV.
+description: "Tokenizer ablation: p=1 (pool 1 x unshuffle 1) with the crop mask, frozen BEV"
+policy_preset: paper
+policy:
+  tokenizer: {pool: 1, unshuffle: 1, mask_mode: crop, masking: always}
+data: {batch_size: 8}
+stage: planning
+freeze_bev: true
+steps: 50000

@@ -1,0 +1,393 @@
+"""Imitation learning for BevAD on streams of consecutive frames (paper section 3, supplement).
+
+Launch::
+
+    bevad train recipes/configs/bevad_m.yaml tiny=true steps=200 data.dataset=runs/demo/data
+    torchrun --nproc_per_node 2 -m recipes.train_il recipes/configs/bevad_m.yaml tiny=true
+
+One optimizer step consumes a ``[B, n]`` batch of snippets: the perception stack runs along each
+snippet with the streaming BEV memory (the previous BEV is reused, detached, never recomputed),
+every frame is planned and supervised, and the loss is the sum of the named terms (planning x100,
+detection x1). ``stage`` picks the paper's two stages: ``perception`` (detection supervision
+only, to warm up the BEV) then ``planning``/``joint`` with ``freeze_bev`` on or off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import InteractionType, set_interaction_type
+from tqdm.auto import tqdm
+
+from bevad.config import ConfigError, config_to_dict, save_config
+from bevad.data.registry import make_replay_buffer
+from bevad.policy import BevADPolicy, make_policy
+from bevad.train import (
+    MetricLogger,
+    build_optimizer,
+    init_distributed,
+    load_checkpoint,
+    optimizer_mode,
+    save_checkpoint,
+)
+from bevad.train.checkpoint import CheckpointError, config_differences, set_rng_state
+from recipes.config import TrainConfig, load_train_config
+from recipes.validation import open_loop_metrics
+from tensordict_specs import keys as K
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ILRecipe", "recipe_main"]
+
+_PERCEPTION_STAGES = ("perception", "detection")
+
+
+class ILRecipe:
+    """The imitation-learning recipe: ``setup()``, ``train()``, ``save_checkpoint()``, ``cleanup()``.
+
+    Args:
+        cfg: the resolved training config.
+
+    Keyword Args:
+        resume: continue from ``<output_dir>/checkpoints/last`` (model, optimizer, sampler,
+            augmentation and RNG state, step), exactly.
+    """
+
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False):
+        self.cfg = cfg
+        self.resume = resume
+        self.run_dir = Path(cfg.output_dir)
+        self.step = 0
+        self.dist = init_distributed(cfg.device)
+        self.device = self.dist.device
+        if cfg.precision == "bf16" and self.device.type == "cpu":
+            log.warning("bf16 autocast on CPU is slow; precision=fp32 is usually faster here")
+        self.autocast_dtype = self._autocast_dtype()
+
+    # --- setup -----------------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Build, in dependency order: data, policy, loss, optimizer, logger; then resume."""
+        torch.manual_seed(self.cfg.seed + self.dist.rank)
+        self._setup_data()
+        self._setup_policy()
+        self._setup_loss()
+        self._setup_optimizer()
+        self._setup_logger()
+        if self.resume:
+            self._resume()
+        elif self.dist.is_main:
+            save_config(self.cfg, self.run_dir)
+
+    def _setup_data(self) -> None:
+        d = self.cfg.data
+        common = dict(
+            batch_size=d.batch_size,
+            snippet_length=d.snippet_length,
+            val_fraction=d.val_fraction,
+            rank=self.dist.rank,
+            world_size=self.dist.world_size,
+        )
+        self.buffer = make_replay_buffer(
+            d.dataset,
+            seed=self.cfg.seed,
+            split=d.split,
+            augment=d.augmentation if d.augment else False,
+            prefetch=d.prefetch or None,
+            **common,
+        )
+        self.val_buffer = None
+        if d.val_split and self.cfg.val_every > 0:
+            try:
+                self.val_buffer = make_replay_buffer(
+                    d.dataset, seed=self.cfg.seed + 1, split=d.val_split, **common
+                )
+            except ValueError as err:  # e.g. too few episodes for a val split
+                log.warning("validation disabled: %s", err)
+        self._check_data_matches_policy()
+
+    def _check_data_matches_policy(self) -> None:
+        perception = self.cfg.policy.perception
+        if perception is None:
+            return
+        contract = self.buffer.dataset.contract_config()
+        want = (perception.num_cameras, perception.image_height, perception.image_width)
+        have = (contract.num_cameras, contract.image_height, contract.image_width)
+        if want != have:
+            raise ConfigError(
+                f"the dataset has {have[0]} cameras at {have[1]}x{have[2]} but the policy expects "
+                f"{want[0]} at {want[1]}x{want[2]}; set policy.perception.num_cameras="
+                f"{have[0]} policy.perception.image_height={have[1]} "
+                f"policy.perception.image_width={have[2]} (or convert at the policy's size)"
+            )
+
+    def _setup_policy(self) -> None:
+        policy = make_policy(self.cfg.policy)
+        if self.cfg.init_from:
+            ck = load_checkpoint(self.cfg.init_from)
+            missing, unexpected = policy.load_state_dict(ck["model_state"], strict=False)
+            log.info(
+                "initialised from %s (%d missing, %d unexpected keys)",
+                ck["dir"],
+                len(missing),
+                len(unexpected),
+            )
+        if self.cfg.freeze_bev:
+            for name in _PERCEPTION_STAGES:
+                if name in policy.module:
+                    policy.module[name].requires_grad_(False)
+        self.policy: BevADPolicy = policy.to(self.device).train()
+        self.model = self.policy
+        if self.dist.is_distributed:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # The perception stack runs once per frame of a snippet, so its parameters are used
+            # several times per backward; the graph is the same every step, which static_graph
+            # tells DDP (it also copes with stage-unused parameters).
+            self.model = DistributedDataParallel(self.policy, static_graph=True)
+        n_train = sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
+        n_all = sum(p.numel() for p in self.policy.parameters())
+        log.info(
+            "policy %s: %.2fM parameters (%.2fM trainable)",
+            self.cfg.policy.name,
+            n_all / 1e6,
+            n_train / 1e6,
+        )
+
+    def _setup_loss(self) -> None:
+        self.loss_module = self.policy.loss_module().to(self.device)
+
+    def _setup_optimizer(self) -> None:
+        o = self.cfg.optim
+        self.optimizer = build_optimizer(
+            self.policy,
+            lr=o.lr,
+            weight_decay=o.weight_decay,
+            lr_scales={"*lora_*": o.lora_lr_scale},
+            warmup_steps=o.warmup_steps,
+        )
+
+    def _setup_logger(self) -> None:
+        self.metrics = MetricLogger(
+            self.run_dir / "logs",
+            backend=self.cfg.logger,
+            experiment="metrics",
+            enabled=self.dist.is_main,
+        )
+        self.metrics.log_hparams(config_to_dict(self.cfg))
+
+    def _resume(self) -> None:
+        try:
+            ck = load_checkpoint(self.run_dir)
+        except CheckpointError as err:
+            raise CheckpointError(f"cannot resume: {err}") from None
+        saved_policy = ck["config"].get("policy", {})
+        diffs = config_differences(saved_policy, self.cfg.policy.to_dict(), "policy.")
+        if diffs:
+            raise CheckpointError(
+                f"checkpoint {ck['dir']} was made with an incompatible policy config:\n  "
+                + "\n  ".join(diffs)
+            )
+        extra = ck.get("extra", {})
+        self.policy.load_state_dict(extra.get("train_weights", ck["model_state"]))
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.buffer.sampler.load_state_dict(extra["sampler"])
+        if extra.get("transform") is not None and self.buffer.transform is not None:
+            self.buffer.transform.load_state_dict(extra["transform"])
+        set_rng_state(ck["rng"])
+        self.step = ck["step"]
+        log.info("resumed from %s at step %d", ck["dir"], self.step)
+
+    # --- training --------------------------------------------------------------------------------
+    def _autocast_dtype(self) -> torch.dtype | None:
+        p = self.cfg.precision
+        if p == "bf16" or (
+            p == "auto" and self.device.type == "cuda" and torch.cuda.is_bf16_supported()
+        ):
+            return torch.bfloat16
+        return None
+
+    def _autocast(self):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    def _stage_loss(self, losses) -> torch.Tensor:
+        stage = self.cfg.stage
+        terms = [k for k in losses.keys() if str(k).startswith("loss_")]
+        if stage == "perception":
+            terms = [k for k in terms if str(k).startswith("loss_det")]
+        elif stage == "planning":
+            terms = [k for k in terms if not str(k).startswith("loss_det")]
+        if not terms:
+            raise ConfigError(f"stage={stage} has no loss terms with this policy config")
+        return sum(losses[k] for k in terms)
+
+    def train_step(self, batch) -> dict[str, float]:
+        """One optimizer step on a ``[B, n]`` batch; returns the scalars to log."""
+        batch = batch.to(self.device)
+        with self._autocast():
+            out = self.model(batch)
+            losses = self.loss_module(out)
+            loss = self._stage_loss(losses)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"step {self.step}: the loss is {loss.item()} "
+                f"({ {k: float(v) for k, v in losses.items()} }); lower optim.lr or check the data"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        clip = self.cfg.optim.grad_clip
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else math.inf)
+        self.optimizer.step()
+        scalars = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
+        scalars["train/loss"] = float(loss.detach())
+        scalars["train/grad_norm"] = float(grad_norm)
+        scalars["train/lr"] = self.optimizer.param_groups[-1]["lr"]
+        return scalars
+
+    def train(self) -> dict[str, float]:
+        """Run until ``steps``; returns the last logged scalars."""
+        cfg = self.cfg
+        frames_per_step = cfg.data.batch_size * cfg.data.snippet_length * self.dist.world_size
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            desc="train",
+            disable=not (cfg.progress and self.dist.is_main),
+            dynamic_ncols=True,
+        )
+        last: dict[str, float] = {}
+        while self.step < cfg.steps:
+            t0 = time.perf_counter()
+            batch = self.buffer.sample()
+            t1 = time.perf_counter()
+            if cfg.log_samples:
+                self._log_samples(batch)
+            scalars = self.train_step(batch)
+            t2 = time.perf_counter()
+            self.step += 1
+            scalars["time/data_s"] = t1 - t0
+            scalars["time/compute_s"] = t2 - t1
+            scalars["train/samples_per_s"] = frames_per_step / max(t2 - t0, 1e-9)
+            self.metrics.update(**scalars)
+            bar.update(1)
+            bar.set_postfix(
+                loss=f"{scalars['train/loss']:.3f}", fps=f"{scalars['train/samples_per_s']:.1f}"
+            )
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                last = self.metrics.flush(self.step)
+            if (
+                cfg.val_every
+                and self.val_buffer is not None
+                and (self.step % cfg.val_every == 0 or self.step == cfg.steps)
+            ):
+                val = self.validate()
+                self.metrics.update(**val)
+                last.update(self.metrics.flush(self.step))
+            if self.step % cfg.save_every == 0 or self.step == cfg.steps:
+                self.save_checkpoint()
+        bar.close()
+        return last
+
+    def _log_samples(self, batch) -> None:
+        path = self.run_dir / "logs" / f"samples_rank{self.dist.rank}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        starts = zip(batch[K.EPISODE][:, 0].tolist(), batch[K.FRAME][:, 0].tolist(), strict=True)
+        with path.open("a") as f:
+            f.writelines(f"{self.step} {e} {fr}\n" for e, fr in starts)
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Open-loop L2 (path @10 m / @20 m, trajectory @1 s / @2 s) on held-out snippets."""
+        self.policy.eval()
+        self.val_buffer.sampler.load_state_dict(self._val_sampler_start)
+        totals: dict[str, float] = {}
+        with (
+            optimizer_mode(self.optimizer, "eval"),
+            set_interaction_type(InteractionType.DETERMINISTIC),
+        ):
+            for _ in range(self.cfg.val_batches):
+                batch = self.val_buffer.sample().to(self.device)
+                with self._autocast():
+                    out = self.policy(batch)
+                for k, v in open_loop_metrics(out).items():
+                    totals[k] = totals.get(k, 0.0) + v / self.cfg.val_batches
+        self.policy.train()
+        return {
+            f"eval/{k}": float(self.dist.all_reduce_mean(torch.tensor(v)))
+            for k, v in totals.items()
+        }
+
+    @property
+    def _val_sampler_start(self) -> dict:
+        # Every validation sees the same snippets, so the curve measures the model, not the draw.
+        if not hasattr(self, "_val_state"):
+            self._val_state = self.val_buffer.sampler.state_dict()
+        return self._val_state
+
+    def save_checkpoint(self) -> Path | None:
+        """Write ``checkpoints/<step>`` (rank 0 only) with everything ``--resume`` needs."""
+        self.dist.barrier()
+        if not self.dist.is_main:
+            return None
+        transform = self.buffer.transform
+        extra = {
+            "sampler": self.buffer.sampler.state_dict(),
+            "transform": transform.state_dict() if transform is not None else None,
+            "metrics_history": self.metrics.history,
+            # Schedule-free AdamW trains on one weight sequence (y) and evaluates on another (x).
+            # The checkpoint's model file holds x, for inference; resume needs y, bit for bit.
+            "train_weights": {
+                k: v.detach().cpu().clone() for k, v in self.policy.state_dict().items()
+            },
+        }
+        optimizer_state = self.optimizer.state_dict()  # in train mode, as resume needs it
+        with optimizer_mode(self.optimizer, "eval"):
+            path = save_checkpoint(
+                self.run_dir,
+                self.step,
+                self.policy,
+                config_to_dict(self.cfg),
+                optimizer=optimizer_state,
+                extra_state=extra,
+            )
+        log.info("saved %s", path)
+        return path
+
+    def cleanup(self) -> None:
+        self.dist.close()
+
+
+def recipe_main(cfg: TrainConfig, *, resume: bool = False) -> dict[str, float]:
+    """Set up, train and clean up; returns the last logged scalars."""
+    recipe = ILRecipe(cfg, resume=resume)
+    try:
+        recipe.setup()
+        return recipe.train()
+    finally:
+        recipe.cleanup()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m recipes.train_il CONFIG [key=value ...] [--resume]`` (what torchrun launches)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    resume = "--resume" in argv
+    argv = [a for a in argv if a != "--resume"]
+    path = argv[0] if argv and "=" not in argv[0] else None
+    overrides = [a for a in argv if a is not path]
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    recipe_main(load_train_config(path, overrides), resume=resume)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

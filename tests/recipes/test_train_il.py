@@ -1,0 +1,137 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bevad.config import ConfigError
+from bevad.train.checkpoint import CheckpointError
+from recipes.config import list_configs, load_train_config
+from recipes.train_il import ILRecipe, recipe_main
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest import MICRO
+
+
+def _cfg(dataset, out, *extra):
+    return load_train_config(
+        None, [*MICRO, f"data.dataset={dataset}", f"output_dir={out}", "val_every=0", *extra]
+    )
+
+
+def _losses(recipe):
+    return [(h["step"], h["train/loss"]) for h in recipe.metrics.history]
+
+
+def test_trains_and_loss_is_finite(tiny_dataset, tmp_path):
+    recipe = ILRecipe(_cfg(tiny_dataset, tmp_path, "steps=2", "log_every=1", "val_every=2"))
+    recipe.setup()
+    last = recipe.train()
+    assert recipe.step == 2
+    assert torch.isfinite(torch.tensor(last["train/loss"]))
+    assert {"train/loss_path", "train/loss_speed", "train/loss_det_cls"} <= set(last)
+    assert {"eval/l2_path_10m", "eval/l2_traj_1s"} <= set(last)
+    assert (tmp_path / "config.yaml").is_file()
+    assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000002"
+
+
+def test_resume_continues_exactly(tiny_dataset, tmp_path):
+    full = ILRecipe(_cfg(tiny_dataset, tmp_path / "full", "steps=4", "log_every=1"))
+    full.setup()
+    full.train()
+
+    first = ILRecipe(_cfg(tiny_dataset, tmp_path / "cut", "steps=2", "log_every=1"))
+    first.setup()
+    first.train()
+    second = ILRecipe(_cfg(tiny_dataset, tmp_path / "cut", "steps=4", "log_every=1"), resume=True)
+    second.setup()
+    assert second.step == 2
+    second.train()
+    assert _losses(first) + _losses(second) == _losses(full)
+
+
+def test_resume_refuses_incompatible_checkpoint(tiny_dataset, tmp_path):
+    recipe_main(_cfg(tiny_dataset, tmp_path, "steps=1"))
+    other = ILRecipe(_cfg(tiny_dataset, tmp_path, "steps=2", "policy.head.ffn_dim=64"), resume=True)
+    with pytest.raises(
+        CheckpointError, match=r"incompatible policy config:\n  policy.head.ffn_dim"
+    ):
+        other.setup()
+    missing = ILRecipe(_cfg(tiny_dataset, tmp_path / "none", "steps=2"), resume=True)
+    with pytest.raises(CheckpointError, match="cannot resume: no checkpoint at"):
+        missing.setup()
+
+
+def test_stages_and_freezing(tiny_dataset, tmp_path):
+    pre = ILRecipe(_cfg(tiny_dataset, tmp_path / "pre", "steps=1", "stage=perception"))
+    pre.setup()
+    out = pre.train()
+    assert out["train/loss"] == pytest.approx(
+        sum(v for k, v in out.items() if k.startswith("train/loss_det"))
+    )
+    frozen = ILRecipe(
+        _cfg(tiny_dataset, tmp_path / "plan", "steps=1", "stage=planning", "freeze_bev=true",
+             f"init_from={tmp_path / 'pre'}")
+    )  # fmt: skip
+    frozen.setup()
+    before = {k: v.clone() for k, v in frozen.policy.module["perception"].state_dict().items()}
+    frozen.train()
+    after = frozen.policy.module["perception"].state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_dataset_and_policy_must_agree(tiny_dataset, tmp_path):
+    cfg = _cfg(tiny_dataset, tmp_path, "policy.perception.image_height=64")
+    with pytest.raises(
+        ConfigError, match=r"dataset has 6 cameras at 32x64 but the policy expects 6 at 64x64"
+    ):
+        ILRecipe(cfg).setup()
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("stepz=3", r"unknown config key 'stepz'.*valid keys here: .*steps"),
+        ("policy.head.num_layer=3", r"unknown config key 'policy.head.num_layer'"),
+        ("steps=many", r"bad value for config key 'steps'"),
+        ("stage=warmup", r"stage = 'warmup' is not one of perception, planning, joint"),
+        ("policy.planner.kind=gan", r"PlannerConfig.kind = 'gan' is not one of"),
+    ],
+)
+def test_bad_override_is_a_clear_error(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_train_config("bevad_m", [override])
+
+
+def test_every_shipped_config_loads_and_builds():
+    from bevad.policy import make_policy
+
+    names = [name for name, _ in list_configs()]
+    assert len(names) >= 25
+    for name in names:
+        paper = load_train_config(name)
+        assert paper.policy.name == "paper", name
+        tiny = load_train_config(name, ["tiny=true"])
+        policy = make_policy(tiny.policy)
+        assert "planner" in policy.module.keys(), name
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_see_different_snippets(tiny_dataset, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
+        "-m", "recipes.train_il", *MICRO, f"data.dataset={tiny_dataset}", f"output_dir={tmp_path}",
+        "steps=2", "val_every=0", "log_samples=true", "device=cpu",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    seen = [
+        set((tmp_path / "logs" / f"samples_rank{r}.txt").read_text().splitlines()) for r in (0, 1)
+    ]
+    assert all(len(s) == 4 for s in seen)  # 2 steps x batch 2
+    episodes = [{line.split()[1] for line in s} for s in seen]
+    assert not episodes[0] & episodes[1]
+    assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000002"
