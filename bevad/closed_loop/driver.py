@@ -6,8 +6,9 @@ An *agent* maps the env's observation tensordict to actions, one call per contro
   BevAD policy) and :class:`~bevad.control.PIDControl`. The planner runs every
   ``model_interval`` ticks (paper: 5 Hz plan with 20 Hz control, interval 4) on the whole batch,
   so its streaming BEV memory sees one frame per model step; in between, the cached plan is
-  re-expressed in the current ego frame (the path and trajectory are moved by the ego motion since
-  the plan was made; the speed profile is kept) and the controller runs every tick. A slot that
+  re-read as of now (the speed profile and trajectory advanced in time by the ticks since the
+  plan was made, the path and trajectory moved into the current ego frame by the ego motion) and
+  the controller runs every tick. A slot that
   started since the last model call is passed to the planner with ``is_init`` True, and brakes
   until its first plan.
 * :class:`ExpertAgent`: the world's privileged expert (the env runs in autopilot).
@@ -124,6 +125,7 @@ class PlanningAgent:
         representation: ``"path"`` (path + speed) or ``"trajectory"`` for the controller.
         model_interval: control ticks per planner call (paper: 4, i.e. 5 Hz at 20 Hz control).
         controller: controller gains.
+        control_dt: seconds per control tick.
     """
 
     autopilot = False
@@ -134,11 +136,14 @@ class PlanningAgent:
         representation: str = "path",
         model_interval: int = 4,
         controller: ControllerConfig | None = None,
+        control_dt: float = 0.05,
     ):
         if model_interval < 1:
             raise ValueError(f"model_interval must be >= 1, got {model_interval}")
         self.planner = planner
         self.model_interval = int(model_interval)
+        self.control_dt = float(control_dt)
+        self._plan_tick = 0
         self.control = PIDControl(controller, representation=representation)
         self.reset()
 
@@ -150,7 +155,7 @@ class PlanningAgent:
         self._pending_init: torch.Tensor | None = None
 
     @torch.no_grad()
-    def _replan(self, td: TensorDictBase) -> None:
+    def _replan(self, td: TensorDictBase, tick: int = 0) -> None:
         obs = td.clone(False)
         obs.set(K.IS_INIT, self._pending_init.clone().reshape(-1, 1))
         out = self.planner(obs)
@@ -160,18 +165,34 @@ class PlanningAgent:
             if k in out.keys(True)
         }
         self._plan_pose = td.get(K.OBS_EGO2WORLD).detach().double().clone()
+        self._plan_tick = tick
         self._has_plan = torch.ones(td.batch_size[0], dtype=torch.bool)
         self._pending_init.zero_()
 
-    def _current_plan(self, td: TensorDictBase) -> dict[Any, torch.Tensor]:
-        """The cached plan moved into the current ego frame."""
+    @staticmethod
+    def _advance(values: torch.Tensor, elapsed: float, dt: float) -> torch.Tensor:
+        """Samples at ``dt, 2 dt, ...`` re-read ``elapsed`` s later (linear, the last one held)."""
+        n = values.shape[1]
+        pos = torch.clamp(torch.arange(n, dtype=torch.float64) + elapsed / dt, max=n - 1)
+        lo = pos.floor().long()
+        hi = torch.clamp(lo + 1, max=n - 1)
+        w = (pos - lo).to(values.dtype).reshape(1, n, *([1] * (values.dim() - 2)))
+        return values[:, lo] * (1 - w) + values[:, hi] * w
+
+    def _current_plan(self, td: TensorDictBase, tick: int | None = None) -> dict[Any, torch.Tensor]:
+        """The cached plan as seen now: the speed profile and trajectory advanced by the time
+        since the plan was made, the path and trajectory moved into the current ego frame."""
         now = td.get(K.OBS_EGO2WORLD).detach().double()
         rel = invert_se3(now) @ self._plan_pose  # plan-time ego frame -> current ego frame
+        elapsed = 0.0 if tick is None else (tick - self._plan_tick) * self.control_dt
+        dt = self.control.trajectory_dt
         out = {}
         for key, value in self._plan.items():
             if key == K.PLAN_SPEED:
-                out[key] = value
+                out[key] = self._advance(value, elapsed, dt) if elapsed else value
                 continue
+            if key == K.PLAN_TRAJECTORY and elapsed:
+                value = self._advance(value, elapsed, dt)
             xy = value[..., :2].double()
             pts = torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
             moved = transform_points(rel, pts)[..., :2]  # rel [B, 4, 4], pts [B, N, 3]
@@ -190,8 +211,8 @@ class PlanningAgent:
         self._pending_init |= is_init
         self._has_plan &= ~is_init
         if tick % self.model_interval == 0 or self._plan is None:
-            self._replan(td)
-        plan = self._current_plan(td)
+            self._replan(td, tick)
+        plan = self._current_plan(td, tick)
         ctrl_in = td.clone(False)
         for key, value in plan.items():
             ctrl_in.set(key, value)

@@ -63,6 +63,18 @@ def test_cached_plan_moves_with_the_ego():
     torch.testing.assert_close(plan[K.PLAN_SPEED], torch.full((1, 15), 5.0))
 
 
+def test_cached_plan_is_advanced_in_time():
+    agent = PlanningAgent(CountingPlanner(), model_interval=4)
+    agent(_obs([0.0], [True]), 0)
+    agent._plan[K.PLAN_SPEED] = torch.arange(1.0, 16.0)[None]  # 1 m/s at 0.2 s ... 15 m/s at 3 s
+    td = _obs([0.0], [False])
+    speed = agent._current_plan(td, tick=2)[K.PLAN_SPEED][0]  # 0.1 s later: half a step on
+    np.testing.assert_allclose(speed[:3].numpy(), [1.5, 2.5, 3.5], atol=1e-6)
+    assert speed[-1] == 15.0  # the end is held
+    traj = agent._current_plan(td, tick=4)[K.PLAN_TRAJECTORY][0]  # one step on: 2 m, 3 m, ...
+    np.testing.assert_allclose(traj[:2, 0].numpy(), [2.0, 3.0], atol=1e-5)
+
+
 def test_trajectory_representation_agent():
     agent = PlanningAgent(CountingPlanner(), representation="trajectory", model_interval=2)
     out = agent(_obs([0.0], [True], speed=2.0), 0)
