@@ -116,6 +116,11 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _config_json(cfg: ConvertConfig) -> dict:
+    """The config as it reads back from the manifest (tuples become lists)."""
+    return json.loads(json.dumps(config_to_dict(cfg)))
+
+
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=False))
@@ -227,7 +232,7 @@ class BevADDataset:
             {
                 "format_version": FORMAT_VERSION,
                 "software_version": bevad.__version__,
-                "config": config_to_dict(cfg),
+                "config": _config_json(cfg),
                 "contract": None,  # set by the first append (camera count comes from the logs)
                 "num_frames": 0,
                 "episodes": [],
@@ -237,7 +242,7 @@ class BevADDataset:
 
     def check_config(self, cfg: ConvertConfig) -> None:
         """Refuse to mix rows converted with another image size or target settings."""
-        mine, theirs = self.manifest["config"], config_to_dict(cfg)
+        mine, theirs = self.manifest["config"], _config_json(cfg)
         if mine != theirs:
             diff = sorted(
                 f"{k}: dataset {mine.get(k)!r} vs requested {theirs.get(k)!r}"
@@ -254,7 +259,10 @@ class BevADDataset:
     def config(self) -> ConvertConfig:
         """The conversion config recorded in the manifest."""
         raw = dict(self.manifest["config"])
-        raw["targets"] = TargetConfig(**raw.get("targets", {}))
+        targets = dict(raw.get("targets", {}))
+        if "traffic_light_size" in targets:
+            targets["traffic_light_size"] = tuple(targets["traffic_light_size"])
+        raw["targets"] = TargetConfig(**targets)
         return ConvertConfig(**raw)
 
     def contract_config(self) -> ContractConfig:

@@ -244,7 +244,14 @@ def episode_to_tensordict(
     times = (stamps - stamps[0]) * 1e-9
     poses = np.stack([np.asarray(fr.ego.pose, dtype=np.float64) for fr in frames])
     speeds = np.array([fr.ego.speed for fr in frames], dtype=np.float64)
-    targets = episode_targets(times, poses, speeds, [fr.objects for fr in frames], cfg.targets)
+    targets = episode_targets(
+        times,
+        poses,
+        speeds,
+        [fr.objects for fr in frames],
+        cfg.targets,
+        traffic_lights=[fr.traffic_lights for fr in frames],
+    )
 
     contract = cfg.contract(n_cam)
     n_cmd, n_nav = len(contract.commands), len(contract.navsim_commands)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -48,6 +49,7 @@ __all__ = [
     "episode_targets",
     "future_poses",
     "future_values",
+    "traffic_light_category",
 ]
 
 # A target time within this many seconds past the last logged frame still counts as logged
@@ -70,6 +72,8 @@ class TargetConfig:
         bev_range: half size of the square BEV range in metres; boxes whose centre lies outside
             ``|x| <= bev_range and |y| <= bev_range`` are dropped (reference: 40 m).
         path_subdivisions: Hermite sub-segments per logged pose pair when densifying the path.
+        traffic_light_size: ``(length, width, height)`` of a traffic-light head box (the log
+            gives only the head's position; this is the size the renderer draws).
     """
 
     num_trajectory_steps: int = 15
@@ -81,6 +85,7 @@ class TargetConfig:
     max_boxes: int = 64
     bev_range: float = 40.0
     path_subdivisions: int = 16
+    traffic_light_size: tuple[float, float, float] = (0.35, 0.35, 1.0)
 
     def __post_init__(self) -> None:
         for name in ("num_trajectory_steps", "num_path_points", "num_navsim_poses", "max_boxes"):
@@ -249,6 +254,14 @@ def driven_path(
     return local[:, :2], valid
 
 
+def traffic_light_category(state: str) -> str:
+    """Detection class of a signal head: yellow counts as red, anything but red/yellow as green.
+
+    This is the reference's class mapping (off/unknown heads count as green).
+    """
+    return "traffic_light.red" if state in ("red", "yellow") else "traffic_light.green"
+
+
 def box_targets(
     objects: Sequence,
     ego_pose: np.ndarray,
@@ -256,6 +269,8 @@ def box_targets(
     max_boxes: int,
     bev_range: float,
     classes: Sequence[str] = K.DETECTION_CLASSES,
+    traffic_lights: Sequence = (),
+    traffic_light_size: Sequence[float] = (0.35, 0.35, 1.0),
 ) -> dict[str, np.ndarray]:
     """Detection targets of one frame in the ego frame, nearest first, padded to ``max_boxes``.
 
@@ -267,6 +282,10 @@ def box_targets(
         max_boxes: M.
         bev_range: boxes with ``|x| > bev_range`` or ``|y| > bev_range`` are dropped.
         classes: the label vocabulary; objects of another category are dropped.
+        traffic_lights: :class:`bevad.world.types.TrafficLightState` heads, added as static
+            boxes of class ``traffic_light.red``/``green`` (the reference includes
+            traffic-control elements in the detection targets).
+        traffic_light_size: box size of a head.
 
     Returns:
         ``boxes [M, 7]`` (x, y, z, length, width, height, yaw), ``velocity [M, 2]`` (the object's
@@ -274,7 +293,17 @@ def box_targets(
     """
     ego_pose = np.asarray(ego_pose, dtype=np.float64)
     rows, vels, labels = [], [], []
-    for obj in objects:
+    heads = [
+        SimpleNamespace(
+            category=traffic_light_category(tl.state),
+            center=np.asarray(tl.position, dtype=np.float64),
+            size=np.asarray(traffic_light_size, dtype=np.float64),
+            yaw=0.0,
+            velocity=np.zeros(2),
+        )
+        for tl in traffic_lights
+    ]
+    for obj in [*objects, *heads]:
         if obj.category not in classes:
             continue
         center = np.asarray(obj.center, dtype=np.float64)
@@ -308,6 +337,7 @@ def episode_targets(
     speeds: np.ndarray,
     objects: Sequence[Sequence],
     cfg: TargetConfig,
+    traffic_lights: Sequence[Sequence] | None = None,
 ) -> dict[tuple[str, str], np.ndarray]:
     """All targets of every frame of one episode.
 
@@ -317,6 +347,7 @@ def episode_targets(
         speeds: ``[T]`` signed ego speeds, m/s.
         objects: per frame, the list of :class:`~bevad.world.types.ObjectState`.
         cfg: horizons and box settings.
+        traffic_lights: per frame, the :class:`~bevad.world.types.TrafficLightState` heads.
 
     Returns:
         ``{target key: array [T, ...]}`` for every ``target.*`` key of the contract.
@@ -374,7 +405,14 @@ def episode_targets(
         )
         path, path_valid = driven_path(track, poses[i], i, npth, cfg.path_spacing)
         out[K.TARGET_PATH][i], out[K.TARGET_PATH_VALID][i] = path, path_valid
-        boxes = box_targets(objects[i], poses[i], max_boxes=m, bev_range=cfg.bev_range)
+        boxes = box_targets(
+            objects[i],
+            poses[i],
+            max_boxes=m,
+            bev_range=cfg.bev_range,
+            traffic_lights=traffic_lights[i] if traffic_lights is not None else (),
+            traffic_light_size=cfg.traffic_light_size,
+        )
         out[K.TARGET_BOXES][i] = boxes["boxes"]
         out[K.TARGET_BOX_VELOCITY][i] = boxes["velocity"]
         out[K.TARGET_LABELS][i] = boxes["labels"]

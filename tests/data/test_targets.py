@@ -146,3 +146,21 @@ def test_boxes_padded_with_mask():
 def test_target_config_rejects_bad_values():
     with pytest.raises(ValueError, match="TargetConfig.path_spacing"):
         TargetConfig(path_spacing=0.0)
+
+
+def test_traffic_lights_become_red_or_green_boxes():
+    from bevad.world.types import TrafficLightState
+
+    lights = [
+        TrafficLightState(1, "yellow", np.array([20.0, 3.0, 4.5])),
+        TrafficLightState(2, "green", np.array([10.0, -2.0, 4.5])),
+        TrafficLightState(3, "red", np.array([90.0, 0.0, 4.5])),  # out of range
+    ]
+    out = box_targets([], np.zeros(3), max_boxes=4, bev_range=40.0, traffic_lights=lights)
+    assert out["mask"].tolist() == [True, True, False, False]
+    red, green = (
+        K.DETECTION_CLASSES.index("traffic_light.red"),
+        K.DETECTION_CLASSES.index("traffic_light.green"),
+    )
+    assert out["labels"][:2].tolist() == [green, red]  # nearest first
+    np.testing.assert_allclose(out["boxes"][1], [20.0, 3.0, 4.5, 0.35, 0.35, 1.0, 0.0])
