@@ -362,13 +362,24 @@ class Traffic:
 
     def _walker_blockers(self, ego: dict | None) -> list:
         """Boxes walkers must not walk into: the ego and vehicles standing on a lane."""
+        crossing = [
+            w.pose()[0] for w in self.walkers.values() if not w.on_sidewalk and w.moving(self.t)
+        ]
+        if not crossing:
+            return []
+        pts = np.array(crossing)
+
+        def near(xy) -> bool:
+            return bool((np.abs(pts - xy[:2]).max(1) < 10.0).any())
+
         boxes = []
-        if ego is not None:
+        if ego is not None and near(ego["center"]):
             boxes.append(shapely.Polygon(ego["corners"]))
         for v in self.vehicles.values():
             if v.speed < 2.0:
                 p = self.vehicle_pose(v)
-                boxes.append(shapely.Polygon(box_corners(p, v.size[0], v.size[1])))
+                if near(p):
+                    boxes.append(shapely.Polygon(box_corners(p, v.size[0], v.size[1])))
         return boxes
 
     def _walker_blocked(self, w: Walker, boxes: list) -> bool:
