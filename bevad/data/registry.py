@@ -74,6 +74,8 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         rank: this process's rank (default: torch.distributed's, else 0).
         world_size: number of ranks (same default rule, else 1).
         prefetch: batches prepared ahead in background threads.
+        order: ``"random"`` (training) or ``"sequential"`` (evaluation: each non-overlapping
+            snippet once per epoch, see :class:`StreamSampler`).
         reuse_buffers: let the storage reuse output buffers that nothing references any more.
 
     Raises:
@@ -96,6 +98,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         rank: int | None = None,
         world_size: int | None = None,
         prefetch: int | None = None,
+        order: str = "random",
         reuse_buffers: bool = True,
     ):
         self.dataset_id = str(dataset_id)
@@ -115,7 +118,12 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         )
         self.num_snippets, self.snippet_length = int(batch_size), int(snippet_length)
         sampler = StreamSampler(
-            snippet_length, episodes=self.episodes, seed=seed, rank=rank, world_size=world_size
+            snippet_length,
+            episodes=self.episodes,
+            seed=seed,
+            rank=rank,
+            world_size=world_size,
+            order=order,
         )
         transforms: list[Transform] = []
         if augment:
@@ -198,7 +206,7 @@ def make_replay_buffer(
         split: see :class:`BevADExperienceReplay`.
         augment: add the BEV camera augmentation (training only).
         **kwargs: the other :class:`BevADExperienceReplay` options (rank, world_size, prefetch,
-            val_fraction, reuse_buffers).
+            order, val_fraction, reuse_buffers).
 
     Returns:
         The buffer; ``rb.sample()`` gives a ``[B, n]`` tensordict, ``rb.sampler.state_dict()``

@@ -120,6 +120,10 @@ class StreamSampler(Sampler):
         world_size: number of ranks; same default rule, else 1.
         episode_key: column with the episode id.
         frame_key: column with the frame index.
+        order: ``"random"`` (training: uniform over every valid start, with replacement) or
+            ``"sequential"`` (evaluation: non-overlapping snippets in storage order, each once
+            per epoch; :attr:`ran_out` turns True on the batch that completes an epoch, which
+            is filled up from the start of the next so batches keep their shape).
 
     Raises:
         SamplerError: on a bad length or rank, or (at the first sample) when there are fewer
@@ -136,7 +140,13 @@ class StreamSampler(Sampler):
         world_size: int | None = None,
         episode_key: str = K.EPISODE,
         frame_key: str = K.FRAME,
+        order: str = "random",
     ):
+        if order not in ("random", "sequential"):
+            raise SamplerError(f"order must be 'random' or 'sequential', got {order!r}")
+        self.order = order
+        self._cursor = 0
+        self._ran_out = False
         if int(snippet_length) < 1:
             raise SamplerError(f"snippet_length must be >= 1, got {snippet_length}")
         self.snippet_length = int(snippet_length)
@@ -173,6 +183,8 @@ class StreamSampler(Sampler):
             )
             mine = torch.isin(start_ep, torch.tensor(parts[self.rank], dtype=episode.dtype))
             starts = starts[mine]
+        if self.order == "sequential" and starts.numel():
+            starts = self._non_overlapping(starts, episode[starts])
         if starts.numel() == 0:
             raise SamplerError(
                 f"no episode{' in the split' if self.episodes is not None else ''} has "
@@ -180,6 +192,19 @@ class StreamSampler(Sampler):
             )
         self._starts, self._built_for = starts, n_rows
         return starts
+
+    def _non_overlapping(self, starts: torch.Tensor, start_ep: torch.Tensor) -> torch.Tensor:
+        keep, last, last_ep = [], None, None
+        for s_, e in zip(starts.tolist(), start_ep.tolist(), strict=True):
+            if e != last_ep or s_ >= last + self.snippet_length:
+                keep.append(s_)
+                last, last_ep = s_, e
+        return torch.tensor(keep, dtype=torch.int64)
+
+    @property
+    def ran_out(self) -> bool:
+        """True right after the batch that completed a sequential epoch."""
+        return self._ran_out
 
     def starts(self, storage: Storage) -> torch.Tensor:
         """``[S]`` valid snippet start rows of this rank (computed once per storage size)."""
@@ -203,7 +228,15 @@ class StreamSampler(Sampler):
                 f"use batch_size = num_snippets * {n}"
             )
         starts = self.starts(storage)
-        pick = torch.randint(starts.numel(), (batch_size // n,), generator=self._generator)
+        b = batch_size // n
+        if self.order == "sequential":
+            pick = (self._cursor + torch.arange(b)) % starts.numel()
+            self._cursor += b
+            self._ran_out = self._cursor >= starts.numel()
+            if self._ran_out:  # the next epoch continues where the fill-up stopped
+                self._cursor %= starts.numel()
+        else:
+            pick = torch.randint(starts.numel(), (b,), generator=self._generator)
         index = starts[pick][:, None] + torch.arange(n)
         is_init = torch.zeros(*index.shape, 1, dtype=torch.bool)
         is_init[:, 0] = True
@@ -219,11 +252,13 @@ class StreamSampler(Sampler):
             "world_size": self.world_size,
             "episodes": self.episodes,
             "num_batches": self.num_batches,
+            "order": self.order,
+            "cursor": self._cursor,
             "generator": self._generator.get_state(),
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        for name in ("snippet_length", "rank", "world_size", "episodes"):
+        for name in ("snippet_length", "rank", "world_size", "episodes", "order"):
             if state_dict.get(name) != getattr(self, name):
                 raise SamplerError(
                     f"checkpoint sampler has {name}={state_dict.get(name)!r}, this one "
@@ -231,10 +266,12 @@ class StreamSampler(Sampler):
                 )
         self.seed = int(state_dict["seed"])
         self.num_batches = int(state_dict["num_batches"])
+        self._cursor = int(state_dict.get("cursor", 0))
         self._generator.set_state(state_dict["generator"])
 
     def _empty(self) -> None:
         self._starts, self._built_for = None, -1
+        self._cursor, self._ran_out = 0, False
 
     def dumps(self, path: str | Path) -> None:
         path = Path(path)

@@ -63,3 +63,10 @@ def test_transforms_see_snippet_is_init(small_dataset):
     rb = make_replay_buffer(small_dataset, 3, 4, transform=Record())
     rb.sample()
     assert seen[0].tolist() == [[True, False, False, False]] * 3
+
+
+def test_sequential_validation_buffer(small_dataset):
+    rb = make_replay_buffer(small_dataset, 2, 10, split="val", val_fraction=0.3, order="sequential")
+    batch = rb.sample()
+    assert batch.batch_size == (2, 10)
+    assert set(batch[K.EPISODE].reshape(-1).tolist()) <= set(rb.episodes)

@@ -109,3 +109,21 @@ def test_split_restriction_and_errors(small_dataset):
 def test_distributed_defaults_without_process_group():
     assert distributed_rank() == (0, 1)
     assert distributed_rank(1, 4) == (1, 4)
+
+
+def test_sequential_order_visits_non_overlapping_snippets_once_per_epoch(small_dataset):
+    rb = _rb(small_dataset, n=10, b=4, order="sequential")
+    starts = rb.sampler.starts(rb.storage)
+    # non-overlapping windows per episode: floor(len / 10) of them (30, 25, 40, 12, 33, 28)
+    assert starts.numel() == 3 + 2 + 4 + 1 + 3 + 2
+    seen = []
+    while True:
+        seen += rb.sample()["index"][:, 0].tolist()
+        if rb.sampler.ran_out:
+            break
+    assert seen[: starts.numel()] == starts.tolist()  # in storage order, each once
+    assert len(seen) == 16 and seen[15:] == starts[:1].tolist()  # last batch filled from the start
+    rb.sample()
+    assert not rb.sampler.ran_out
+    with pytest.raises(SamplerError, match="order must be 'random' or 'sequential'"):
+        StreamSampler(5, order="shuffled")
