@@ -114,10 +114,14 @@ class BevADPolicy(TensorDictSequential):
     def from_pretrained(cls, directory: str | Path) -> BevADPolicy:
         """Rebuild a policy from :meth:`save_pretrained` output, in eval mode.
 
+        ``directory`` may also be a training run directory or one of its checkpoints (the latest
+        is taken: ``<run>/checkpoints/last``), whose ``pretrained_model`` holds the weights the
+        schedule-free optimizer evaluates with.
+
         Raises:
             ConfigError: if the directory lacks ``config.yaml`` or ``model.safetensors``.
         """
-        directory = Path(directory)
+        directory = _pretrained_dir(Path(directory))
         for name in (CONFIG_FILE, WEIGHTS_FILE):
             if not (directory / name).is_file():
                 raise ConfigError(f"{directory} is not a saved BevAD policy: {name} is missing")
@@ -125,6 +129,17 @@ class BevADPolicy(TensorDictSequential):
         policy = make_policy(cfg)
         policy.load_state_dict(load_file(str(directory / WEIGHTS_FILE)))
         return policy.eval()
+
+
+def _pretrained_dir(path: Path) -> Path:
+    if (path / CONFIG_FILE).is_file() and (path / WEIGHTS_FILE).is_file():
+        return path
+    from bevad.train.checkpoint import CheckpointError, find_last_checkpoint
+
+    try:
+        return find_last_checkpoint(path) / "pretrained_model"
+    except CheckpointError:
+        return path  # from_pretrained names the missing file
 
 
 def make_policy(config: PolicyConfig | str = "tiny", overrides: Sequence[str] = ()) -> BevADPolicy:

@@ -131,6 +131,10 @@ class ILRecipe:
         if self.cfg.init_from:
             ck = load_checkpoint(self.cfg.init_from)
             missing, unexpected = policy.load_state_dict(ck["model_state"], strict=False)
+            if len(missing) == len(policy.state_dict()):
+                raise CheckpointError(
+                    f"init_from={self.cfg.init_from}: none of its weights fit this policy"
+                )
             log.info(
                 "initialised from %s (%d missing, %d unexpected keys)",
                 ck["dir"],
@@ -357,6 +361,7 @@ class ILRecipe:
                 config_to_dict(self.cfg),
                 optimizer=optimizer_state,
                 extra_state=extra,
+                model_config=self.policy.config.to_dict(),
             )
         log.info("saved %s", path)
         return path

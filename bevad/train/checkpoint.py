@@ -3,7 +3,8 @@
 Layout (LeRobot-like)::
 
     <run>/checkpoints/000200/
-        pretrained_model/config.yaml      resolved training config (policy config inside)
+        pretrained_model/config.yaml      the model's own config (what from_pretrained reads)
+        pretrained_model/train_config.yaml  the resolved training config
         pretrained_model/model.safetensors
         training_state.pt                 optimizer, sampler, RNG states, step
     <run>/checkpoints/last                text file naming the latest step directory
@@ -36,7 +37,8 @@ __all__ = [
 ]
 
 MODEL_FILE = "model.safetensors"
-CONFIG_FILE = "config.yaml"
+CONFIG_FILE = "train_config.yaml"
+MODEL_CONFIG_FILE = "config.yaml"
 STATE_FILE = "training_state.pt"
 
 
@@ -64,7 +66,8 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def _model_state(model: nn.Module) -> dict[str, torch.Tensor]:
-    inner = getattr(model, "module", model)  # unwrap DDP
+    # Unwrap DDP only: other containers (TensorDictSequential) also have a ``.module``.
+    inner = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
     # safetensors refuses shared storage; clone makes every tensor its own.
     return {k: v.detach().cpu().contiguous().clone() for k, v in inner.state_dict().items()}
 
@@ -77,6 +80,7 @@ def save_checkpoint(
     *,
     optimizer: torch.optim.Optimizer | dict | None = None,
     extra_state: dict[str, Any] | None = None,
+    model_config: dict | None = None,
 ) -> Path:
     """Write ``checkpoints/<step>`` under ``run_dir`` and point ``checkpoints/last`` at it.
 
@@ -90,6 +94,8 @@ def save_checkpoint(
         optimizer: saved with its state when given (an optimizer, or a state dict taken earlier,
             e.g. in train mode before switching a schedule-free optimizer to eval).
         extra_state: anything else picklable by ``torch.save`` (sampler state, logger state).
+        model_config: the model's own config, saved as ``pretrained_model/config.yaml`` so the
+            directory is also a ``from_pretrained`` directory.
 
     Returns:
         The checkpoint directory.
@@ -102,6 +108,10 @@ def save_checkpoint(
     (tmp / "pretrained_model").mkdir(parents=True)
     save_file(_model_state(model), str(tmp / "pretrained_model" / MODEL_FILE))
     (tmp / "pretrained_model" / CONFIG_FILE).write_text(OmegaConf.to_yaml(OmegaConf.create(config)))
+    if model_config is not None:
+        (tmp / "pretrained_model" / MODEL_CONFIG_FILE).write_text(
+            OmegaConf.to_yaml(OmegaConf.create(model_config))
+        )
     state = {"step": step, "rng": rng_state(), "extra": extra_state or {}}
     if optimizer is not None:
         state["optimizer"] = optimizer if isinstance(optimizer, dict) else optimizer.state_dict()

@@ -34,6 +34,10 @@ def test_trains_and_loss_is_finite(tiny_dataset, tmp_path):
     assert {"train/loss_path", "train/loss_speed", "train/loss_det_cls"} <= set(last)
     assert {"eval/l2_path_10m", "eval/l2_traj_1s"} <= set(last)
     assert (tmp_path / "config.yaml").is_file()
+    from bevad.policy import BevADPolicy
+
+    restored = BevADPolicy.from_pretrained(tmp_path)
+    assert not restored.training and restored.config == recipe.policy.config
     assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000002"
 
 

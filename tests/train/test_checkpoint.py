@@ -59,11 +59,11 @@ def test_missing_and_incomplete(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint at"):
         load_checkpoint(tmp_path)
     step = save_checkpoint(tmp_path, 1, _model(), {})
-    (step / "pretrained_model" / "config.yaml").unlink()
-    with pytest.raises(CheckpointError, match="incomplete: config.yaml is missing"):
+    (step / "pretrained_model" / "train_config.yaml").unlink()
+    with pytest.raises(CheckpointError, match="incomplete: train_config.yaml is missing"):
         load_checkpoint(tmp_path)
     (step / "pretrained_model" / "model.safetensors").write_bytes(b"garbage")
-    (step / "pretrained_model" / "config.yaml").write_text("{}\n")
+    (step / "pretrained_model" / "train_config.yaml").write_text("{}\n")
     with pytest.raises(CheckpointError, match="cannot read"):
         load_checkpoint(tmp_path)
 
