@@ -306,6 +306,25 @@ class Expert:
             frontier = nxt
         return True
 
+    def _maybe_nudge(self, rows, s: float, v: float, half: float) -> None:
+        """Keep right of an oncoming vehicle that cuts into our lane (InvadingTurn)."""
+        if any(o.e > s for o in self.offsets):  # not on top of a bypass, a yield or a nudge
+            return
+        w = self.world
+        for r in rows:
+            o = r["obj"]
+            if o.is_static or o.category != "vehicle" or not (0.0 < r["d0"] < half):
+                continue
+            h = self.path.sample(r["s0"])[2]
+            along = float(o.velocity[0] * math.cos(h) + o.velocity[1] * math.sin(h))
+            ahead = r["s0"] - (s + w.params.front_overhang)
+            if along > -0.5 or not 0.0 < ahead < 45.0:
+                continue
+            shift = -min(half - r["d0"] + 0.25, 1.0)
+            meet = s + ahead * v / max(v - along, 0.1)  # where we pass each other
+            self.offsets.append(_Offset(s, s + 6.0, meet + 8.0, meet + 16.0, shift, "nudge"))
+            return
+
     def _maybe_yield(self, rows, s: float) -> None:
         w = self.world
         behind = [
@@ -426,6 +445,7 @@ class Expert:
         half = w.params.width / 2 + cfg.corridor_margin
         self._route_change_gap(rows, s, v)
         self._maybe_yield(rows, s)
+        self._maybe_nudge(rows, s, v, half)
         hits = self._blocking(rows, s, half)
         self._maybe_bypass(rows, hits, s, v)
         hits = self._blocking(self._objects(s), s, half) if self.offsets else hits

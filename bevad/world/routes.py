@@ -52,15 +52,22 @@ class RouteError(ValueError):
     """Bad arguments to the route generator (sizes, maps, scenarios)."""
 
 
-def _passable(m: RoadMap, lane_id: int) -> bool:
+def _passable(m: RoadMap, lane_id: int, bends: bool = True) -> bool:
     ln = m.lanes[lane_id]
     if ln.kind != "driving":
         return False
-    return not ln.is_connector or m.intersections[ln.intersection_id].control == "none"
+    return not ln.is_connector or (bends and m.intersections[ln.intersection_id].control == "none")
 
 
 def _walk(
-    m: RoadMap, lane_id: int, s: float, lo: float, hi: float, forward: bool, grid_step: float = GRID
+    m: RoadMap,
+    lane_id: int,
+    s: float,
+    lo: float,
+    hi: float,
+    forward: bool,
+    grid_step: float = GRID,
+    bends: bool = True,
 ) -> list[tuple[list[int], float]]:
     """Every point ``lo..hi`` metres from ``(lane_id, s)`` on a grid, without junctions.
 
@@ -83,7 +90,7 @@ def _walk(
             continue
         nxt = lane.successors if forward else lane.predecessors
         for n in nxt:
-            if _passable(m, n) and n not in lanes:
+            if _passable(m, n, bends) and n not in lanes:
                 chain = lanes + [n] if forward else [n] + lanes
                 stack.append((chain, 0.0 if forward else m.lanes[n].length, done + room))
     return out
@@ -119,8 +126,8 @@ def route_options(name: str, m: RoadMap, trigger: tuple[int, float]) -> tuple[li
         return starts, ends
     # the few ramps get a finer grid so ramp scenarios have enough distinct routes
     step = GRID / 2.5 if sc.location == "ramp" else GRID
-    starts = _walk(m, lane_id, s, *sc.before, False, step)
-    ends = _walk(m, lane_id, s, *sc.after, True, step)
+    starts = _walk(m, lane_id, s, *sc.before, False, step, sc.cross_bends)
+    ends = _walk(m, lane_id, s, *sc.after, True, step, sc.cross_bends)
     if name == "HighwayExit":
         # start one lane further left, so the route includes the lane change to the exit lane
         starts = [

@@ -123,6 +123,7 @@ class Scenario:
     after: ClassVar[tuple[float, float]] = (25.0, 60.0)  # m from trigger to route end
     background: ClassVar[int] = 18
     ego_speed: ClassVar[float] = 0.6  # initial speed as a fraction of the speed limit
+    cross_bends: ClassVar[bool] = True  # may routes run through the grid's corner bends
 
     # --- where ---------------------------------------------------------------------------------
     def lane_ok(self, m: RoadMap, lane_id: int) -> bool:
@@ -621,6 +622,7 @@ class YieldToEmergencyVehicle(Scenario):
 class InvadingTurn(Scenario):
     name = "InvadingTurn"
     abilities = ("Give_Way",)
+    cross_bends = False  # an invading car cutting a tight corner bend is unavoidable
 
     def lane_ok(self, m, lane_id):
         ln = m.lanes[lane_id]
