@@ -30,14 +30,17 @@ ARTIFACT = Path(__file__).resolve().parents[1] / "artifacts" / "train_il_losses.
 TERMS = ("loss", "loss_path", "loss_speed", "loss_det_cls", "loss_det_box")
 
 
-def _read_csv_losses(run_dir: Path) -> dict[str, list[list[float]]]:
-    """``{term: [[step, value], ...]}`` from torchrl's CSVLogger files under ``<run>/logs``."""
-    out = {}
+def _read_csv_losses(run_dir: Path) -> tuple[list[int], dict[str, list[float]]]:
+    """``(steps, {term: values})`` from torchrl's CSVLogger files under ``<run>/logs``."""
+    steps, out = None, {}
     for term in TERMS:
         path = run_dir / "logs" / "metrics" / "scalars" / "train" / f"{term}.csv"
         with path.open() as f:
-            out[term] = [[int(step), float(value)] for step, value in csv.reader(f)]
-    return out
+            rows = [(int(step), float(value)) for step, value in csv.reader(f)]
+        out[term] = [value for _, value in rows]
+        assert steps is None or steps == [step for step, _ in rows], term
+        steps = [step for step, _ in rows]
+    return steps, out
 
 
 def test_train_list_shows_every_config_with_its_description(capsys):
@@ -66,7 +69,6 @@ def test_train_dry_run_builds_the_policy(capsys):
     assert out.startswith("tiny: ") and "perception, detection, tokenizer, planner" in out
 
 
-@pytest.mark.slow
 def test_train_then_resume_matches_stored_losses(tiny_dataset, tmp_path, capsys):
     args = [*MICRO, f"data.dataset={tiny_dataset}", f"output_dir={tmp_path}", "log_every=1",
             "val_every=0", "seed=0"]  # fmt: skip
@@ -75,14 +77,21 @@ def test_train_then_resume_matches_stored_losses(tiny_dataset, tmp_path, capsys)
     assert main(["train", "bevad_m", *args, "steps=4", "--resume"]) == 0
     assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000004"
     printed = capsys.readouterr().out
-    got = _read_csv_losses(tmp_path)
-    assert [step for step, _ in got["loss"]] == [1, 2, 3, 4]  # the resumed run appends
-    assert f"train/loss{' ' * 18}{got['loss'][-1][1]:.4f}" in printed
+    steps, got = _read_csv_losses(tmp_path)
+    assert steps == [1, 2, 3, 4]  # the resumed run appends to the same CSV files
+    printed_loss = [
+        line.split()[1] for line in printed.splitlines() if line.split()[0] == "train/loss"
+    ]
+    assert printed_loss == [f"{got['loss'][1]:.4f}", f"{got['loss'][3]:.4f}"]
     if os.environ.get("BEVAD_REGENERATE"):
         ARTIFACT.parent.mkdir(parents=True, exist_ok=True)
-        ARTIFACT.write_text(json.dumps({"config": "bevad_m", "losses": got}, indent=1) + "\n")
+        ARTIFACT.write_text(
+            json.dumps({"config": "bevad_m", "steps": steps, "losses": got}, indent=1) + "\n"
+        )
         pytest.skip(f"regenerated {ARTIFACT}")
-    stored = json.loads(ARTIFACT.read_text())["losses"]
+    stored = json.loads(ARTIFACT.read_text())
+    assert stored["steps"] == steps
+    stored = stored["losses"]
     assert set(stored) == set(TERMS)
     for term in TERMS:
         # Small tolerance: other CPUs / BLAS builds round differently; any real change is far bigger.
