@@ -4,6 +4,8 @@
     bevad score --scenes logs/ --planner human --version v2 --workers 2
     bevad score --scenes navsim_logs/test --maps-root $NUPLAN_MAPS_ROOT --submission submission.pkl
     bevad score --scenes data/val.scenes.pkl --planner runs/bevad_s/checkpoint  # via a loader hook
+    bevad score --metric-cache $NAVSIM_EXP_ROOT/metric_cache --submission submission.pkl
+    bevad score --metric-cache cache/ --scenes navsim_logs/test --maps-root maps/ --planner human
     bevad leaderboard add --db lb.sqlite --name cv --results runs/cv.csv --split world-val
     bevad leaderboard show --db lb.sqlite --format md
     bevad leaderboard show --db lb.sqlite --format html --out leaderboard.html
@@ -46,8 +48,19 @@ def _add_score(subparsers) -> None:
     p.add_argument(
         "--scenes",
         nargs="+",
-        required=True,
-        help="world .mcap logs, OpenScene .pkl logs, *.scenes.pkl files or directories",
+        help="world .mcap logs, OpenScene .pkl logs, *.scenes.pkl files or directories "
+        "(optional with --metric-cache: then only tokens in both are scored)",
+    )
+    p.add_argument(
+        "--metric-cache",
+        help="an official NAVSIM metric cache directory: score against its observation, map, "
+        "route and PDM-Closed reference (unpickling needs navsim + nuplan-devkit)",
+    )
+    p.add_argument(
+        "--cache-module",
+        action="append",
+        default=[],
+        help="extra module allowed in metric-cache pickles besides navsim/nuplan (repeatable)",
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument(
@@ -140,7 +153,23 @@ def run_score(args: argparse.Namespace) -> int:
         from navsim_adapter.openscene import nuplan_map_provider
 
         provider = nuplan_map_provider(args.maps_root)
-    scenes = load_scenes(args.scenes, stride=args.stride, map_provider=provider)
+    if not args.scenes and not args.metric_cache:
+        raise ValueError("give --scenes (logs, scene files) and/or --metric-cache DIR")
+    if args.metric_cache:
+        from navsim_adapter.metric_cache import scenes_for_scoring
+
+        log_scenes = (
+            load_scenes(args.scenes, stride=args.stride, map_provider=provider)
+            if args.scenes
+            else None
+        )
+        scenes, notes = scenes_for_scoring(
+            args.metric_cache, log_scenes, args.cache_module, progress=not args.no_progress
+        )
+        for note in notes:
+            print(f"metric cache: {note}", file=sys.stderr)
+    else:
+        scenes = load_scenes(args.scenes, stride=args.stride, map_provider=provider)
     if not scenes:
         raise ValueError(
             f"no scenes in {args.scenes}: logs too short (a scene needs 1.5 s history + 5 s future)?"
@@ -151,7 +180,13 @@ def run_score(args: argparse.Namespace) -> int:
     else:
         plans = read_submission(args.submission)
         unknown = sorted(set(plans) - {s.token for s in scenes})
-        if unknown:
+        if unknown and args.metric_cache:
+            print(
+                f"metric cache: {len(unknown)} submission tokens have no cache entry, ignored: "
+                f"{unknown[:10]}",
+                file=sys.stderr,
+            )
+        elif unknown:
             log.warning(
                 "%d submission tokens are not in the scenes (e.g. %s); ignored",
                 len(unknown),
