@@ -32,7 +32,6 @@ import csv
 import importlib
 import logging
 import lzma
-import math
 import pickle
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -288,21 +287,52 @@ def _occupancy_polygons(occ) -> tuple[list[str], list]:
     return tokens, list(geoms)
 
 
-def _box_heading(poly: Polygon, length: float, width: float, hint: float) -> float:
-    """Heading of a rectangle polygon: of the four axis directions that fit ``length x width``,
-    the one nearest ``hint`` (a square fits all four; the box shape is the same for each)."""
-    c = np.asarray(poly.exterior.coords)[:3]
-    e1, e2 = c[0] - c[1], c[1] - c[2]
-    base = math.atan2(e1[1], e1[0])
-    l1, l2 = float(np.hypot(*e1)), float(np.hypot(*e2))
-    # k even: e1 runs along the heading (length); k odd: along the width.
-    fit = [
-        abs(l1 - length) + abs(l2 - width) if k % 2 == 0 else abs(l1 - width) + abs(l2 - length)
-        for k in range(4)
-    ]
-    best = min(fit)
-    cands = [base + k * math.pi / 2 for k in range(4) if fit[k] <= best + 1e-6]
-    return float(wrap_angle(min(cands, key=lambda h: abs(wrap_angle(h - hint)))))
+def _box_centers_headings(
+    polys: Sequence[Polygon],
+    size: np.ndarray,
+    steps: np.ndarray,
+    cols: np.ndarray,
+    first_h: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres ``[M, 2]`` and headings ``[M]`` of rectangle polygons, vectorised.
+
+    Of the four axis directions of each rectangle that fit its track's ``length x width`` (a
+    square fits all four), the one nearest the track's previous heading is taken, so headings
+    stay continuous; the polygon, which is all the scorer uses per step, is the same for each.
+    A track's first appearance takes ``first_h`` (NAVSIM reads the first-seen box).
+    """
+    m = len(polys)
+    if m == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    arr = np.asarray(polys, dtype=object)
+    if np.all(shapely.get_num_coordinates(arr) == 5):
+        c = shapely.get_coordinates(arr).reshape(m, 5, 2)[:, :4]
+    else:
+        c = np.stack([np.asarray(p.exterior.coords)[:4] for p in polys])
+    centers = c.mean(1)
+    e1, e2 = c[:, 0] - c[:, 1], c[:, 1] - c[:, 2]
+    base = np.arctan2(e1[:, 1], e1[:, 0])
+    l1, l2 = np.hypot(*e1.T), np.hypot(*e2.T)
+    length, width = size[cols, 0], size[cols, 1]
+    even = np.abs(l1 - length) + np.abs(l2 - width)  # e1 along the heading
+    odd = np.abs(l1 - width) + np.abs(l2 - length)
+    fit = np.stack([even, odd, even, odd], 1)
+    ok = fit <= fit.min(1, keepdims=True) + 1e-6
+    cands = base[:, None] + np.arange(4) * (np.pi / 2)
+    headings = np.zeros(m)
+    last_h = np.full(len(first_h), np.nan)
+    for step in np.unique(steps):
+        rows = np.nonzero(steps == step)[0]
+        k = cols[rows]
+        new = np.isnan(last_h[k])
+        hint = np.where(new, first_h[k], last_h[k])
+        err = np.abs(wrap_angle(cands[rows] - hint[:, None]))
+        err[~ok[rows]] = np.inf
+        h = wrap_angle(cands[rows, np.argmin(err, 1)])
+        h = np.where(new, first_h[k], h)
+        headings[rows] = h
+        last_h[k] = h
+    return centers, headings
 
 
 def _observation(obs, where: str) -> tuple[Observation, list[list[Polygon]]]:
@@ -327,7 +357,6 @@ def _observation(obs, where: str) -> tuple[Observation, list[list[Polygon]]]:
     present = np.zeros((t_n, n), dtype=bool)
     size = np.zeros((n, 2))
     first_h = np.zeros(n)
-    last_h = np.full(n, np.nan)
     types = []
     for tok in tokens:
         o = unique[tok]
@@ -342,27 +371,27 @@ def _observation(obs, where: str) -> tuple[Observation, list[list[Polygon]]]:
             raise MetricCacheError(f"{where}: object {tok!r} has unknown type {kind!r}")
         types.append(kind)
     reds: list[list[Polygon]] = []
+    steps, cols, polys = [], [], []
     for step, occ in enumerate(maps):
         step_reds = []
         for tok, poly in zip(*_occupancy_polygons(occ), strict=True):
             if tok.startswith(red_prefix):
                 step_reds.append(poly)
-                continue
-            if tok not in col:
+            elif tok not in col:
                 raise MetricCacheError(
                     f"{where}: observation step {step} has track {tok!r}, which is not in "
                     "observation.unique_objects"
                 )
-            k = col[tok]
-            cen = poly.centroid
-            xy[step, k] = (cen.x, cen.y)
-            if np.isnan(last_h[k]):
-                heading[step, k] = first_h[k]  # first appearance: NAVSIM reads this heading
             else:
-                heading[step, k] = _box_heading(poly, size[k, 0], size[k, 1], last_h[k])
-            last_h[k] = heading[step, k]
-            present[step, k] = True
+                steps.append(step)
+                cols.append(col[tok])
+                polys.append(poly)
         reds.append(step_reds)
+    steps_a, cols_a = np.asarray(steps, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+    centers, heads = _box_centers_headings(polys, size, steps_a, cols_a, first_h)
+    xy[steps_a, cols_a] = centers
+    heading[steps_a, cols_a] = heads
+    present[steps_a, cols_a] = True
     keep = present.any(0)
     idx = np.nonzero(keep)[0]
     observation = Observation(

@@ -99,14 +99,12 @@ class InterpolatedTrajectory:
             ]
         )
         arr[:, 2] = np.unwrap(arr[:, 2])
-        out = []
-        for tp in times:
-            if not t[0] <= tp.time_us <= t[-1]:
-                raise AssertionError(f"time {tp.time_us} outside the trajectory")
-            v = np.array([np.interp(tp.time_us, t, arr[:, j]) for j in range(7)])
-            v[2] = math.atan2(math.sin(v[2]), math.cos(v[2]))
-            out.append(ego_state(v[:3], v[3:], tp.time_us))
-        return out
+        q = np.array([tp.time_us for tp in times], dtype=np.float64)
+        if len(q) and not (t[0] <= q.min() and q.max() <= t[-1]):
+            raise AssertionError("requested times outside the trajectory")
+        v = np.stack([np.interp(q, t, arr[:, j]) for j in range(7)], -1)
+        v[:, 2] = np.arctan2(np.sin(v[:, 2]), np.cos(v[:, 2]))
+        return [ego_state(row[:3], row[3:], tp.time_us) for row, tp in zip(v, times, strict=True)]
 
 
 class TrackedObjectType(Enum):
