@@ -54,6 +54,11 @@ def main() -> None:
             lambda: load_metric_cache_scenes(root, extra_modules=STANDINS, progress=False)
         )
         assert not errors, errors
+        _, t_read2, _ = timed(
+            lambda: load_metric_cache_scenes(
+                root, extra_modules=STANDINS, progress=False, workers=2
+            )
+        )
     conv = list(cached.values())
     _, t_conv, c_conv = timed(
         lambda: score_scenes(conv, planner=planner, workers=args.workers, progress=False)
@@ -68,6 +73,7 @@ def main() -> None:
     print("| step | scenes/s (wall) | CPU-ms/scene |")
     print("|---|---|---|")
     print(f"| read + convert cache | {n / t_read:.0f} | {1000 * c_read / n:.2f} |")
+    print(f"| read + convert cache, 2 processes | {n / t_read2:.0f} | |")
     print(f"| score converted scenes | {n / t_conv:.0f} | {1000 * c_conv / n:.2f} |")
     tot, ctot = t_read + t_conv, c_read + c_conv
     print(f"| **from metric cache, total** | **{n / tot:.0f}** | {1000 * ctot / n:.2f} |")

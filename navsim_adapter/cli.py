@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -164,7 +165,11 @@ def run_score(args: argparse.Namespace) -> int:
             else None
         )
         scenes, notes = scenes_for_scoring(
-            args.metric_cache, log_scenes, args.cache_module, progress=not args.no_progress
+            args.metric_cache,
+            log_scenes,
+            args.cache_module,
+            progress=not args.no_progress,
+            workers=args.workers or os.cpu_count() or 1,
         )
         for note in notes:
             print(f"metric cache: {note}", file=sys.stderr)

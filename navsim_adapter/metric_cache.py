@@ -32,8 +32,10 @@ import csv
 import importlib
 import logging
 import lzma
+import multiprocessing as mp
 import pickle
 from collections.abc import Iterable, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -516,12 +518,37 @@ def _link_previous(scenes: Sequence[Scene]) -> None:
                 cur.previous_token = prev.token
 
 
+def _convert_chunk(items, extra_modules: tuple[str, ...]) -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    for token, path in items:
+        try:
+            obj = load_cache_object(path, extra_modules)
+            log_name = getattr(obj, "log_name", None) or Path(path).parts[-4]
+            out.append((token, cache_to_scene(obj, token, str(log_name))))
+        except DevkitMissingError:
+            raise
+        except MetricCacheError as err:
+            out.append((token, str(err)))
+    return out
+
+
+def _collect(out, scenes: dict, errors: dict, bar) -> None:
+    for token, value in out:
+        if isinstance(value, str):
+            log.warning("%s", value)
+            errors[token] = value
+        else:
+            scenes[token] = value
+    bar.update(len(out))
+
+
 def load_metric_cache_scenes(
     root: str | Path,
     tokens: Iterable[str] | None = None,
     *,
     extra_modules: Sequence[str] = (),
     progress: bool = True,
+    workers: int = 1,
 ) -> tuple[dict[str, Scene], dict[str, str]]:
     """Read and convert a cache directory.
 
@@ -530,6 +557,7 @@ def load_metric_cache_scenes(
         tokens: only these tokens (the others are not unpickled).
         extra_modules: module prefixes allowed besides ``nuplan`` / ``navsim``.
         progress: show a tqdm bar.
+        workers: processes reading files in parallel (fork).
 
     Returns:
         ``(scenes, errors)``: ``{token: Scene}`` in cache order and ``{token: message}`` for files
@@ -541,16 +569,24 @@ def load_metric_cache_scenes(
         files = {t: p for t, p in files.items() if t in wanted}
     scenes: dict[str, Scene] = {}
     errors: dict[str, str] = {}
-    for token, path in tqdm(files.items(), desc="metric cache", unit="scene", disable=not progress):
-        try:
-            obj = load_cache_object(path, extra_modules)
-            log_name = getattr(obj, "log_name", None) or path.parts[-4]
-            scenes[token] = cache_to_scene(obj, token, str(log_name))
-        except DevkitMissingError:
-            raise
-        except MetricCacheError as err:
-            log.warning("%s", err)
-            errors[token] = str(err)
+    items = list(files.items())
+    size = max(1, min(32, len(items) // (4 * max(workers, 1))))
+    chunks = [items[i : i + size] for i in range(0, len(items), size)]
+    bar = tqdm(total=len(items), desc="metric cache", unit="scene", disable=not progress)
+    job = partial(_convert_chunk, extra_modules=tuple(extra_modules))
+    try:
+        if workers > 1 and len(chunks) > 1:
+            # lzma + unpickling dominate; forked workers read files in parallel
+            ctx = mp.get_context("fork")
+            with ctx.Pool(min(workers, len(chunks))) as pool:
+                results = pool.imap(job, chunks)
+                for out in results:
+                    _collect(out, scenes, errors, bar)
+        else:
+            for chunk in chunks:
+                _collect(job(chunk), scenes, errors, bar)
+    finally:
+        bar.close()
     _link_previous(list(scenes.values()))
     return scenes, errors
 
@@ -588,6 +624,7 @@ def scenes_for_scoring(
     extra_modules: Sequence[str] = (),
     *,
     progress: bool = True,
+    workers: int = 1,
 ) -> tuple[list[Scene], list[str]]:
     """The scenes ``bevad score --metric-cache`` scores, and notes on the token sets.
 
@@ -600,7 +637,7 @@ def scenes_for_scoring(
     """
     wanted = None if log_scenes is None else [s.token for s in log_scenes]
     cached, errors = load_metric_cache_scenes(
-        cache_dir, wanted, extra_modules=extra_modules, progress=progress
+        cache_dir, wanted, extra_modules=extra_modules, progress=progress, workers=workers
     )
     notes = (
         [f"{len(errors)} cache files could not be read, skipped: {dict(list(errors.items())[:5])}"]

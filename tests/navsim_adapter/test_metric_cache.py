@@ -120,6 +120,9 @@ def test_token_filter_and_previous_token_link(tmp_path, scene_and_ref):
         _write(tmp_path, s, ref)
     scenes, _ = load_metric_cache_scenes(tmp_path, extra_modules=STANDINS, progress=False)
     assert scenes["tok_b"].previous_token == "tok_a" and scenes["tok_a"].previous_token is None
+    par, _ = load_metric_cache_scenes(tmp_path, extra_modules=STANDINS, progress=False, workers=2)
+    assert list(par) == list(scenes) and par["tok_b"].previous_token == "tok_a"
+    np.testing.assert_array_equal(par["tok_a"].observation.xy, scenes["tok_a"].observation.xy)
     only, _ = load_metric_cache_scenes(
         tmp_path, ["tok_b", "missing"], extra_modules=STANDINS, progress=False
     )
