@@ -143,6 +143,7 @@ def scenes_from_frames(
     log_name: str,
     *,
     stride: int = 5,
+    cameras: Sequence | None = None,
 ) -> list[Scene]:
     """Scenes of one episode's 10 Hz ``bevad.world.types.Frame`` list.
 
@@ -152,6 +153,8 @@ def scenes_from_frames(
         map_api: the episode's map.
         log_name: prefix of the scene tokens (``<log_name>_<frame index>``).
         stride: frames between scene starts.
+        cameras: the rig (``CameraSpec`` list); with images, the agent input's sensor payload
+            then carries the calibration and the CARLA command too, as a camera planner needs.
 
     Returns:
         Scenes for every frame with 1.5 s of history and 5 s of future.
@@ -176,7 +179,7 @@ def scenes_from_frames(
             velocities=dyn[:, :2].copy(),
             accelerations=dyn[:, 2:].copy(),
             commands=np.stack([_one_hot(f.navsim_command) for f in hist]),
-            cameras=None if cur.images is None else {"images": cur.images},
+            cameras=_sensors(cur, cameras),
         )
         scenes.append(
             Scene(
@@ -203,6 +206,20 @@ def scenes_from_frames(
     return scenes
 
 
+def _sensors(frame, cameras: Sequence | None) -> dict | None:
+    """The agent input's sensor payload: images, and calibration when the rig is known."""
+    if frame.images is None:
+        return None
+    out = {"images": frame.images}
+    if cameras is not None:
+        out["intrinsics"] = np.stack([c.intrinsics for c in cameras]).astype(np.float32)
+        out["cam2ego"] = np.stack([c.cam2ego for c in cameras]).astype(np.float32)
+        out["carla_command"] = int(frame.command)
+        out["speed"] = float(frame.ego.speed)
+        out["yaw_rate"] = float(frame.ego.yaw_rate)
+    return out
+
+
 def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False) -> list[Scene]:
     """Scenes of one world MCAP log (``bevad.logs.reader.LogReader``).
 
@@ -219,6 +236,8 @@ def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False)
     else:
         map_api = _builtin_map_api(reader.info.map_id)
     frames = list(reader.frames())
-    scenes = scenes_from_frames(frames, reader.info, map_api, Path(path).stem, stride=stride)
+    scenes = scenes_from_frames(
+        frames, reader.info, map_api, Path(path).stem, stride=stride, cameras=reader.cameras
+    )
     log.info("%s: %d frames -> %d scenes", path, len(frames), len(scenes))
     return scenes
