@@ -285,7 +285,15 @@ def metric_cache_from_scene(
                 toks.append(tok)
                 box = OrientedBox(StateSE2(*obs.xy[t, k], obs.heading[t, k]), *obs.size[k])
                 geoms.append(box.geometry)
+        if version == "v2":  # v2 inserts red on-route lane connectors as "red_light_<k>"
+            red = scene.traffic_light_red
+            for j, lid in enumerate(scene.traffic_light_ids):
+                if lid in scene.route_lane_ids and len(red) and red[min(t, len(red) - 1), j]:
+                    toks.append(f"red_light_{sum(x.startswith('red_light') for x in toks)}")
+                    geoms.append(scene.map_api.get_polygon(lid, "LANE_CONNECTOR"))
         maps.append(PDMOccupancyMap(toks, geoms))
+    if version == "v2":
+        maps = maps[:41]  # the v2 observation covers the 4 s proposal horizon only
     line = scene.centerline
     d = np.diff(line, axis=0)
     heads = np.r_[np.arctan2(d[:, 1], d[:, 0]), np.arctan2(d[-1, 1], d[-1, 0])]

@@ -85,6 +85,52 @@ def test_scores_from_cache_equal_direct_scoring(tmp_path, scene_and_ref, version
         np.testing.assert_allclose(conv.human_past, scene.human_past)
 
 
+def _red_light_scene():
+    from shapely.geometry import box
+
+    from navsim_adapter.map_api import MapAPI
+
+    m = MapAPI(
+        "junction",
+        {
+            "ROADBLOCK": {"rb_0": box(-60, -1.75, 20, 1.75), "rb_1": box(40, -1.75, 400, 1.75)},
+            "ROADBLOCK_CONNECTOR": {"rbc_0": box(20, -1.75, 40, 1.75)},
+            "INTERSECTION": {"int_0": box(20, -1.75, 40, 1.75)},
+            "LANE": {"lane_0": box(-60, -1.75, 20, 1.75), "lane_2": box(40, -1.75, 400, 1.75)},
+            "LANE_CONNECTOR": {"lc_0": box(20, -1.75, 40, 1.75)},
+        },
+        parents={"lane_0": "rb_0", "lane_2": "rb_1", "lc_0": "rbc_0"},
+    )
+    red = np.zeros((41, 1), dtype=bool)
+    red[:20] = True  # red for the first 2 s
+    scene = straight_scene(
+        10.0, [agent("car", x=70.0, vx=5.0)], token="junction_tok", map_api=m,
+        traffic_light_ids=["lc_0"], traffic_light_red=red,
+    )  # fmt: skip
+    scene.route_lane_ids = ["lane_0", "lc_0", "lane_2"]
+    return scene
+
+
+def test_v2_red_lights_from_the_cached_observation(tmp_path):
+    scene = _red_light_scene()
+    ref = plan_pdm_closed(scene)
+    _write(tmp_path, scene, ref, "v2")
+    conv = load_metric_cache_scenes(tmp_path, extra_modules=STANDINS, progress=False)[0][
+        scene.token
+    ]
+    assert conv.traffic_light_ids == ["red_light:0"]
+    assert conv.traffic_light_red[:, 0].tolist() == [True] * 20 + [False] * 21
+    cfg = ScorerConfig(version="v2", human_penalty_filter=False)
+    tlc = []
+    for name, plan in _plans(scene).items():
+        direct = score_batch([scene], {scene.token: plan}, cfg, references={scene.token: ref})[0]
+        cached = score_batch([conv], {scene.token: plan}, cfg)[0]
+        for k in cfg.keys:
+            assert cached[k] == pytest.approx(direct[k], abs=1e-9, nan_ok=True), (name, k)
+        tlc.append(direct["tlc"])
+    assert 0.0 in tlc and 1.0 in tlc  # running the red light and stopping before it
+
+
 def test_conversion_reads_observation_exactly(tmp_path, scene_and_ref):
     scene, ref = scene_and_ref
     conv = cache_to_scene(dk.metric_cache_from_scene(scene, ref), scene.token, "log")
