@@ -85,6 +85,9 @@ _EXTRA_ALLOWED[("shapely.io", "from_wkb")] = shapely.from_wkb
 _EXTRA_ALLOWED[("shapely.wkb", "loads")] = shapely.from_wkb
 
 
+_MAX_STEPS = 1000  # observation steps probed when the object has no __len__
+
+
 class MetricCacheError(ValueError):
     """A metric cache that cannot be found, read or converted; names the file and the field."""
 
@@ -342,10 +345,10 @@ def _observation(obs, where: str) -> tuple[Observation, list[list[Polygon]]]:
     n_steps = len(obs) if hasattr(type(obs), "__len__") else None
     maps = []
     i = 0
-    while n_steps is None or i < n_steps:
+    while (n_steps is None or i < n_steps) and i < _MAX_STEPS:
         try:
             maps.append(obs[i])
-        except IndexError:
+        except (IndexError, AssertionError):  # the devkit asserts the index is in range
             break
         i += 1
     red_prefix = str(getattr(obs, "red_light_token", "red_light"))
@@ -451,10 +454,15 @@ def cache_to_scene(cache, token: str, log_name: str | None = None) -> Scene:
         tp_cls = type(ego_state.time_point)
         ref_states = _states_at(cache.trajectory, tp_cls, [t0 + k * 100_000 for k in range(1, 41)])
         ref_world = np.stack([_pose(s) for s in ref_states])
-        centerline = np.array([_xy(s) for s in cache.centerline.discrete_path])
+        path = cache.centerline
+        if hasattr(path, "discrete_path"):
+            centerline = np.array([_xy(s) for s in path.discrete_path])
+        else:
+            centerline = np.asarray(path.linestring.coords)[:, :2]
         dm = cache.drivable_area_map
         dm_tokens, dm_geoms = _occupancy_polygons(dm)
-        dm_types = [_layer_name(t) for t in dm.map_types]
+        types = getattr(dm, "map_types", None)
+        dm_types = [_layer_name(t) for t in (dm._map_types if types is None else types)]
         observation, reds = _observation(cache.observation, where)
         route = [str(r) for r in cache.route_lane_ids]
     except AttributeError as err:

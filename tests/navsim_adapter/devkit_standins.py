@@ -202,6 +202,8 @@ class PDMObservation:
         self._red_light_token = "red_light"
 
     def __getitem__(self, time_idx: int) -> PDMOccupancyMap:
+        # like the devkit: an out-of-range step is an AssertionError, not an IndexError
+        assert 0 <= time_idx < len(self._occupancy_maps), f"index {time_idx} out of range!"
         return self._occupancy_maps[time_idx]
 
     @property
