@@ -336,3 +336,18 @@ def test_real_metric_cache_round_trip(tmp_path, scene_and_ref):  # pragma: no co
     plan = _plans(scene)["cv"]
     direct = score_batch([scene], {scene.token: plan}, references={scene.token: ref})[0]
     assert score_batch([conv], {scene.token: plan})[0]["score"] == pytest.approx(direct["score"])
+
+
+def test_cli_needs_scenes_or_a_cache_and_reports_a_missing_devkit(tmp_path, capsys):
+    from bevad.cli import main
+
+    assert main(["score", "--submission", "x.pkl", "--no-progress"]) == 2
+    assert "--scenes" in capsys.readouterr().err
+    if importlib.util.find_spec("navsim") is None:
+        payload = b"\x80\x04cnavsim.planning.metric_caching.metric_cache\nMetricCache\n)\x81."
+        _lzma(tmp_path, payload)
+        sub = tmp_path / "s.json"
+        sub.write_text("{}")
+        rc = main(["score", "--metric-cache", str(tmp_path), "--submission", str(sub)])
+        assert rc == 2
+        assert "nuplan-devkit" in capsys.readouterr().err
