@@ -653,6 +653,15 @@ def scenes_for_scoring(
         else []
     )
     if log_scenes is None:
+        no_human = [t for t, sc in cached.items() if not np.any(sc.human_future)]
+        if no_human:
+            notes.append(
+                f"{len(no_human)} cached tokens have no human future (v1.1 caches); v1.1 PDMS "
+                "does not need it, EPDMS's human filter does: give --scenes logs or "
+                "--no-human-filter for --version v2"
+            )
+        for note in notes:
+            log.warning("%s", note)
         return list(cached.values()), notes
     all_cached = set(find_cache_files(cache_dir))
     missing = [s.token for s in log_scenes if s.token not in all_cached]

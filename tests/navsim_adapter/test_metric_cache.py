@@ -16,6 +16,7 @@ from navsim_adapter.metric_cache import (
     load_cache_object,
     load_metric_cache_scenes,
     merge_log_scene,
+    scenes_for_scoring,
 )
 from navsim_adapter.pdm_closed import plan_pdm_closed
 from navsim_adapter.pdms import ScorerConfig, score_batch
@@ -173,6 +174,9 @@ def test_token_filter_and_previous_token_link(tmp_path, scene_and_ref):
         tmp_path, ["tok_b", "missing"], extra_modules=STANDINS, progress=False
     )
     assert list(only) == ["tok_b"]
+    listed, notes = scenes_for_scoring(tmp_path, None, STANDINS, progress=False)
+    assert [s.token for s in listed] == ["tok_a", "tok_b"]
+    assert len(notes) == 1 and "no human future" in notes[0] and "--no-human-filter" in notes[0]
 
 
 def test_merge_log_scene_takes_planner_input_from_the_log(scene_and_ref):
