@@ -321,6 +321,9 @@ def metric_cache_from_scene(
         cache.log_name = scene.log_name
         cache.timepoint = TimePoint(t0)
         cache.human_trajectory = Trajectory(np.asarray(scene.human_future, dtype=np.float32))
+        cache.map_parameters = MapParameters("maps", "nuplan-maps-v1.0", scene.map_api.name)
+        if scene.human_past is None:
+            return cache
         past_t = t0 + np.array([-1_500_000, -1_000_000, -500_000, 0])
         cache.past_human_trajectory = InterpolatedTrajectory(
             [
@@ -330,7 +333,6 @@ def metric_cache_from_scene(
                 )
             ]
         )
-        cache.map_parameters = MapParameters("maps", "nuplan-maps-v1.0", scene.map_api.name)
     return cache
 
 

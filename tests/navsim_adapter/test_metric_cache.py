@@ -132,6 +132,44 @@ def test_v2_red_lights_from_the_cached_observation(tmp_path):
     assert 0.0 in tlc and 1.0 in tlc  # running the red light and stopping before it
 
 
+@pytest.fixture(scope="module")
+def world_scenes():
+    from navsim_adapter.testing import world_episode
+    from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
+
+    info, frames, rm = world_episode("town01", num_frames=120, image_size=(8, 8))
+    scenes = scenes_from_frames(frames, info, map_api_from_roadmap(rm), "ep0", stride=10)
+    from navsim_adapter.pdm_closed import plan_pdm_closed_batch
+
+    return scenes, plan_pdm_closed_batch(scenes)
+
+
+@pytest.mark.parametrize("version", ["v1.1", "v2"])
+def test_world_episode_through_a_turn_scores_the_same(tmp_path, world_scenes, version):
+    """A built-in-world turn: lanes, lane connectors, an intersection and a carpark in the map."""
+    scenes, refs = world_scenes
+    for s, r in zip(scenes, refs, strict=True):
+        _write(tmp_path, s, r, version)
+    conv, errors = load_metric_cache_scenes(tmp_path, extra_modules=STANDINS, progress=False)
+    assert not errors and set(conv) == {s.token for s in scenes}
+    cfg = ScorerConfig(version=version)
+    t = np.arange(1, 9)[:, None] * np.array([[3.0, 0.0, 0.0]])
+    for name, plans in {
+        "human": {s.token: s.human_future for s in scenes},
+        "straight": {s.token: t for s in scenes},  # leaves the road in the turn
+        "left": {
+            s.token: t + np.array([[0.0, 0.4, 0.05]]) * np.arange(1, 9)[:, None] for s in scenes
+        },
+    }.items():
+        refd = {s.token: r for s, r in zip(scenes, refs, strict=True)}
+        direct = score_batch(scenes, plans, cfg, references=refd)
+        cached = score_batch([conv[s.token] for s in scenes], plans, cfg)
+        for a, b in zip(direct, cached, strict=True):
+            assert a["valid"] and b["valid"], (name, a["error"], b["error"])
+            for k in cfg.keys:
+                assert b[k] == pytest.approx(a[k], abs=1e-9, nan_ok=True), (name, a["token"], k)
+
+
 def test_conversion_reads_observation_exactly(tmp_path, scene_and_ref):
     scene, ref = scene_and_ref
     conv = cache_to_scene(dk.metric_cache_from_scene(scene, ref), scene.token, "log")
