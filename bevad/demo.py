@@ -49,6 +49,9 @@ class DemoConfig:
         max_ticks: closed-loop ticks per route at most (20 Hz).
         workers: processes for collection.
         seed: seed of everything.
+        threads: torch threads for training and planning (0: torch's default). The tiny model
+            is too small to gain from threads, and on a busy 2-core machine two OpenMP threads
+            made a training step 4-10x slower than one (docs/benchmarks.md).
     """
 
     out: Path = Path("runs/demo")
@@ -63,6 +66,7 @@ class DemoConfig:
     max_ticks: int = 400
     workers: int = 2
     seed: int = 0
+    threads: int = 1
 
     @classmethod
     def tiny(cls, out: Path) -> DemoConfig:
@@ -275,8 +279,8 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
     ]
     for name, r in score["results"].items():
         lines.append(
-            f"| {name} | {r['pdms']:.3f} | {r.get('no_at_fault_collisions', float('nan')):.3f} | "
-            f"{r.get('drivable_area_compliance', float('nan')):.3f} | {r.get('ego_progress', float('nan')):.3f} |"
+            f"| {name} | {r['pdms']:.3f} | {r.get('nc', float('nan')):.3f} | "
+            f"{r.get('dac', float('nan')):.3f} | {r.get('ep', float('nan')):.3f} |"
         )
     if score["panels"]:
         bev_plan_view(score["panels"], cfg.out / "plans.png")
@@ -316,7 +320,11 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
 
 def run_demo(cfg: DemoConfig) -> dict:
     """Run every stage; returns ``{"stages": ..., "timings": ..., "report": path}``."""
+    import torch
+
     cfg.out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     stages, timings = {}, {}
     for name, fn in (
         ("collect", _collect),

@@ -96,6 +96,8 @@ class BevADPlanner(Planner):
     """
 
     name = "bevad"
+    requires_cameras = True
+    plan_in_process = True  # torch models plan in the parent; forked scoring workers only score
 
     def __init__(self, policy, *, batch_size: int = 8, device: str = "cpu"):
         self.policy = policy.eval().to(device)

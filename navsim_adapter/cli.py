@@ -156,11 +156,16 @@ def run_score(args: argparse.Namespace) -> int:
         provider = nuplan_map_provider(args.maps_root)
     if not args.scenes and not args.metric_cache:
         raise ValueError("give --scenes (logs, scene files) and/or --metric-cache DIR")
+    planner = plans = None
+    if args.planner:
+        planner = load_planner(args.planner)
+    # Camera planners (a BevAD checkpoint) need the images and calibration of world logs.
+    cameras = bool(getattr(planner, "requires_cameras", False))
     if args.metric_cache:
         from navsim_adapter.metric_cache import scenes_for_scoring
 
         log_scenes = (
-            load_scenes(args.scenes, stride=args.stride, map_provider=provider)
+            load_scenes(args.scenes, stride=args.stride, map_provider=provider, cameras=cameras)
             if args.scenes
             else None
         )
@@ -174,15 +179,14 @@ def run_score(args: argparse.Namespace) -> int:
         for note in notes:
             print(f"metric cache: {note}", file=sys.stderr)
     else:
-        scenes = load_scenes(args.scenes, stride=args.stride, map_provider=provider)
+        scenes = load_scenes(
+            args.scenes, stride=args.stride, map_provider=provider, cameras=cameras
+        )
     if not scenes:
         raise ValueError(
             f"no scenes in {args.scenes}: logs too short (a scene needs 1.5 s history + 5 s future)?"
         )
-    planner = plans = None
-    if args.planner:
-        planner = load_planner(args.planner)
-    else:
+    if args.planner is None:
         plans = read_submission(args.submission)
         unknown = sorted(set(plans) - {s.token for s in scenes})
         if unknown and args.metric_cache:
@@ -198,6 +202,10 @@ def run_score(args: argparse.Namespace) -> int:
                 unknown[:3],
             )
     references = read_submission(args.references) if args.references else None
+    if planner is not None and getattr(planner, "plan_in_process", False):
+        # A torch planner plans here, once, in batches; worker processes only score.
+        plans = dict(zip([s.token for s in scenes], planner.plan_batch(scenes), strict=True))
+        planner = None
     rows = score_scenes(
         scenes,
         planner=planner,

@@ -99,6 +99,7 @@ def load_scenes(
     *,
     stride: int = 5,
     map_provider=None,
+    cameras: bool = False,
 ) -> list[Scene]:
     """Scenes from world logs (``.mcap``), scene files (``.scenes.pkl``) or OpenScene logs (``.pkl``).
 
@@ -107,6 +108,8 @@ def load_scenes(
         stride: world logs: frames between scene starts (5 = 0.5 s).
         map_provider: OpenScene logs: ``map_location -> MapAPI`` (see
             :func:`navsim_adapter.openscene.nuplan_map_provider`).
+        cameras: world logs: keep the decoded images and calibration in the agent input (for
+            camera planners, ``Planner.requires_cameras``).
 
     Returns:
         Every scene, in file order.
@@ -116,7 +119,7 @@ def load_scenes(
         if path.suffix == ".mcap":
             from navsim_adapter.world_scenes import scenes_from_log
 
-            scenes.extend(scenes_from_log(path, stride=stride))
+            scenes.extend(scenes_from_log(path, stride=stride, cameras=cameras))
         elif path.name.endswith(SCENE_FILE_SUFFIX):
             scenes.extend(_load_scene_file(path))
         else:
