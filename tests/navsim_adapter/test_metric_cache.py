@@ -359,7 +359,9 @@ def test_real_metric_cache_round_trip(tmp_path, scene_and_ref):  # pragma: no co
         return v.x, v.y
 
     states = [real_state(s) for s in stand.trajectory.states]
-    real = MetricCache(
+    import dataclasses
+
+    fields = dict(
         file_path=stand.file_path,
         trajectory=InterpolatedTrajectory(states),
         ego_state=states[0],
@@ -368,6 +370,9 @@ def test_real_metric_cache_round_trip(tmp_path, scene_and_ref):  # pragma: no co
         route_lane_ids=stand.route_lane_ids,
         drivable_area_map=stand.drivable_area_map,
     )
+    for f in dataclasses.fields(MetricCache):  # v2 adds fields the conversion may lack
+        fields.setdefault(f.name, None)
+    real = MetricCache(**fields)
     path = tmp_path / scene.log_name / "unknown" / scene.token / "metric_cache.pkl"
     path.parent.mkdir(parents=True)
     with lzma.open(path, "wb", preset=0) as f:
