@@ -69,7 +69,8 @@ CACHE_FILE_NAME = "metric_cache.pkl"
 INSTALL_HINT = (
     "install the NAVSIM devkit and nuplan-devkit in this environment: "
     "`pip install git+https://github.com/motional/nuplan-devkit.git@nuplan-devkit-v1.2` and "
-    "`pip install -e <navsim checkout>` (the same NAVSIM version that wrote the cache)"
+    "`pip install -e <autonomousvision/navsim checkout>` (the NAVSIM version that wrote the cache; "
+    "not `pip install navsim`, an unrelated PyPI project)"
 )
 _DEVKIT_PREFIXES = ("nuplan", "navsim")
 _EXTRA_ALLOWED = {
