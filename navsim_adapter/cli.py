@@ -182,6 +182,11 @@ def run_score(args: argparse.Namespace) -> int:
         scenes = load_scenes(
             args.scenes, stride=args.stride, map_provider=provider, cameras=cameras
         )
+    if not scenes and args.metric_cache:
+        raise ValueError(
+            f"nothing to score: no readable token of --metric-cache {args.metric_cache} is in "
+            f"--scenes {args.scenes} (see the notes above)"
+        )
     if not scenes:
         raise ValueError(
             f"no scenes in {args.scenes}: logs too short (a scene needs 1.5 s history + 5 s future)?"

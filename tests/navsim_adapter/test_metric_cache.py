@@ -325,6 +325,10 @@ def test_cli_planner_on_logs_scores_tokens_in_both(tmp_path, scene_and_ref, caps
     assert float(rows[0]["score"]) == pytest.approx(direct[0]["score"], abs=1e-9)
     text = "".join(capsys.readouterr())
     assert "log_only" in text and "cache_only" in text
+    only_log = save_scenes([_scene("log_only", 40_000_000)], tmp_path / "other.scenes.pkl")
+    args = ["score", "--metric-cache", str(cache), "--scenes", str(only_log), "--planner", "human"]
+    assert main([*args, "--no-progress", "--cache-module", STANDINS[0]]) == 2
+    assert "nothing to score" in capsys.readouterr().err
 
 
 _DEVKIT = importlib.util.find_spec("navsim") is not None and importlib.util.find_spec("nuplan")
