@@ -104,6 +104,8 @@ class TrainConfig:
         log_every: steps between logged scalars.
         val_every: steps between validations (0 disables).
         val_batches: batches per validation.
+        val_pdms_scenes: held-out scenes scored with PDMS at each validation (0 disables; needs
+            the validation episodes' world logs, which the dataset manifest names).
         save_every: steps between checkpoints (the last step is always saved).
         seed: seeds model init, sampler, augmentation and noise.
         device: ``auto``, ``cpu`` or ``cuda``.
@@ -129,6 +131,7 @@ class TrainConfig:
     log_every: int = 10
     val_every: int = 50
     val_batches: int = 2
+    val_pdms_scenes: int = 16
     save_every: int = 100
     seed: int = 0
     device: str = "auto"

@@ -38,7 +38,7 @@ from bevad.train import (
 )
 from bevad.train.checkpoint import CheckpointError, config_differences, set_rng_state
 from recipes.config import TrainConfig, load_train_config
-from recipes.validation import open_loop_metrics
+from recipes.validation import L2_METRICS, open_loop_metrics
 from tensordict_specs import keys as K
 
 log = logging.getLogger(__name__)
@@ -102,6 +102,7 @@ class ILRecipe:
             **common,
         )
         self.val_buffer = None
+        self.pdms = None
         if d.val_split and self.cfg.val_every > 0:
             try:
                 self.val_buffer = make_replay_buffer(
@@ -109,7 +110,22 @@ class ILRecipe:
                 )
             except ValueError as err:  # e.g. too few episodes for a val split
                 log.warning("validation disabled: %s", err)
+        if self.val_buffer is not None and self.cfg.val_pdms_scenes > 0 and self.dist.is_main:
+            self._setup_pdms()
         self._check_data_matches_policy()
+
+    def _setup_pdms(self) -> None:
+        from recipes.pdms_validation import PDMSValidator
+
+        dataset = self.val_buffer.dataset
+        ids = self.val_buffer.sampler.episodes
+        logs = [Path(e.source) for e in dataset.episodes if ids is None or e.episode in ids]
+        self.pdms = PDMSValidator(logs, self.cfg.val_pdms_scenes)
+        if not len(self.pdms):
+            log.warning("PDMS validation disabled: no scenes in the validation logs %s", logs)
+            self.pdms = None
+        else:
+            log.info("PDMS validation on %d held-out scenes", len(self.pdms))
 
     def _check_data_matches_policy(self) -> None:
         perception = self.cfg.policy.perception
@@ -309,10 +325,12 @@ class ILRecipe:
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Open-loop L2 (path @10 m / @20 m, trajectory @1 s / @2 s) on held-out snippets."""
+        """Open-loop L2 (path @10 m / @20 m, trajectory @1 s / @2 s) on held-out snippets, and
+        PDMS on held-out scenes (rank 0)."""
         self.policy.eval()
         self.val_buffer.sampler.load_state_dict(self._val_sampler_start)
-        totals: dict[str, float] = {}
+        sums = torch.zeros(len(L2_METRICS))
+        counts = torch.zeros(len(L2_METRICS))
         with (
             optimizer_mode(self.optimizer, "eval"),
             set_interaction_type(InteractionType.DETERMINISTIC),
@@ -321,13 +339,23 @@ class ILRecipe:
                 batch = self.val_buffer.sample().to(self.device)
                 with self._autocast():
                     out = self.policy(batch)
-                for k, v in open_loop_metrics(out).items():
-                    totals[k] = totals.get(k, 0.0) + v / self.cfg.val_batches
+                metrics = open_loop_metrics(out)
+                for i, name in enumerate(L2_METRICS):
+                    if name in metrics:  # absent where no target point is valid
+                        sums[i] += metrics[name]
+                        counts[i] += 1
+            # Rank 0 only, outside the all-reduce: every rank must reduce the same tensors.
+            pdms = self.pdms(self.policy) if self.pdms is not None else {}
         self.policy.train()
-        return {
-            f"eval/{k}": float(self.dist.all_reduce_mean(torch.tensor(v)))
-            for k, v in totals.items()
+        sums = self.dist.all_reduce_mean(sums)
+        counts = self.dist.all_reduce_mean(counts)
+        out = {
+            f"eval/{n}": float(sums[i] / counts[i])
+            for i, n in enumerate(L2_METRICS)
+            if counts[i] > 0
         }
+        out.update({f"eval/{k}": v for k, v in pdms.items()})
+        return out
 
     @property
     def _val_sampler_start(self) -> dict:

@@ -19,7 +19,10 @@ from tensordict import TensorDictBase
 
 from tensordict_specs import keys as K
 
-__all__ = ["open_loop_metrics"]
+__all__ = ["L2_METRICS", "open_loop_metrics"]
+
+#: every metric :func:`open_loop_metrics` can return, in a fixed order.
+L2_METRICS = ("l2_path_10m", "l2_path_20m", "l2_traj_1s", "l2_traj_2s")
 
 
 def _l2_at(td: TensorDictBase, plan_key, target_key, valid_key, index: int) -> float | None:
