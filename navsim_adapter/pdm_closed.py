@@ -171,7 +171,7 @@ def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.
     lo, hi = center.min(0) - 10.0, center.max(0) + 10.0
     xy = forecast.xy[:n_steps]
     near_box = np.all((xy >= lo) & (xy <= hi), axis=-1).any(0)
-    forecast = _select(forecast, np.nonzero(near_box)[0])
+    forecast = forecast.select(np.nonzero(near_box)[0])
     n_obj = len(forecast)
     paths, s0s, obj_s, obj_near, red_s = [], [], [], [], []
     boxes = _boxes_at(forecast, slice(0, n_steps)) if n_obj else None  # [K, N]
@@ -245,18 +245,6 @@ def _proposals(scene: Scene, forecast: Observation, cfg: PDMClosedConfig) -> np.
         out[rows, :, 2] = np.arctan2(d[:, 1], d[:, 0]).reshape(len(rows), -1)
     out[:, 0] = scene.ego.pose
     return out
-
-
-def _select(obs: Observation, idx: np.ndarray) -> Observation:
-    return Observation(
-        [obs.tokens[i] for i in idx],
-        [obs.types[i] for i in idx],
-        obs.size[idx],
-        obs.xy[:, idx],
-        obs.heading[:, idx],
-        obs.velocity[:, idx],
-        obs.present[:, idx],
-    )
 
 
 def _boxes_at(obs: Observation, k) -> np.ndarray:

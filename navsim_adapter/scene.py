@@ -124,6 +124,18 @@ class Observation:
     def num_steps(self) -> int:
         return int(self.present.shape[0])
 
+    def select(self, idx: np.ndarray) -> Observation:
+        """The tracks at indices ``idx``, every step kept."""
+        return Observation(
+            [self.tokens[i] for i in idx],
+            [self.types[i] for i in idx],
+            self.size[idx],
+            self.xy[:, idx],
+            self.heading[:, idx],
+            self.velocity[:, idx],
+            self.present[:, idx],
+        )
+
     def __len__(self) -> int:
         return len(self.tokens)
 

@@ -67,18 +67,6 @@ def _near_tracks(corners: np.ndarray, obs: Observation, steps: int, margin: floa
     return np.nonzero((inside & obs.present[:steps]).any(0))[0]
 
 
-def _subset(obs: Observation, idx: np.ndarray) -> Observation:
-    return Observation(
-        [obs.tokens[i] for i in idx],
-        [obs.types[i] for i in idx],
-        obs.size[idx],
-        obs.xy[:, idx],
-        obs.heading[:, idx],
-        obs.velocity[:, idx],
-        obs.present[:, idx],
-    )
-
-
 def no_at_fault_collision(
     states: np.ndarray,
     corners: np.ndarray,
@@ -109,7 +97,7 @@ def no_at_fault_collision(
     # First-seen speed is a property of the whole track: take it before subsetting the tracks.
     first_speed_all = obs.first_speed()
     near = _near_tracks(corners, obs, t, 0.0)
-    obs, first_speed_all = _subset(obs, near), first_speed_all[near]
+    obs, first_speed_all = obs.select(near), first_speed_all[near]
     if len(obs) == 0:
         return np.ones(p)
     hl, hw = vehicle.length / 2, vehicle.width / 2
@@ -190,7 +178,7 @@ def time_to_collision(
         np.hypot(states[:, :t, StateIndex.VELOCITY_X], states[:, :t, StateIndex.VELOCITY_Y]).max()
     )
     reach = max_speed * float(offsets.max()) * 0.1
-    obs = _subset(obs, _near_tracks(corners[:, :t], obs, t + int(offsets.max()), reach))
+    obs = obs.select(_near_tracks(corners[:, :t], obs, t + int(offsets.max()), reach))
     n = len(obs)
     if n == 0:
         return np.ones(p)
