@@ -46,11 +46,11 @@ TARGET_BOX_VELOCITY = (TARGET, "box_velocity")  # float32 [M, 2], ego frame
 TARGET_LABELS = (TARGET, "labels")  # int64 [M], index into DETECTION_CLASSES
 TARGET_BOX_MASK = (TARGET, "box_mask")  # bool [M], True for real (not padded) boxes
 
-# --- model outputs -----------------------------------------------------------------------------
 # --- augmentation ------------------------------------------------------------------------------
 AUG = "aug"
 AUG_BEV_FROM_EGO = (AUG, "bev_from_ego")  # float32 [4, 4], BEV camera augmentation applied
 
+# --- model outputs -----------------------------------------------------------------------------
 IMAGE_FEATURES = ("image", "features")  # float32 [N_cam, C, h, w]
 BEV_FEATURES = ("bev", "features")  # float32 [C, H_bev, W_bev]
 BEV_PREV_FEATURES = ("bev", "prev_features")  # float32 [C, H_bev, W_bev], aligned memory
