@@ -10,7 +10,8 @@ A recipe config is a :class:`TrainConfig`. Its ``policy`` block starts from the 
       planner: {kind: diffusion, num_inference_steps: 2}
 
 ``tiny=true`` swaps in the ``tiny`` preset while keeping the experiment's changes, so every paper
-config has a CPU variant without a second file.
+config has a CPU variant without a second file. It also shrinks the batch to CPU size
+(:data:`TINY_DEFAULTS`), and a config's own ``tiny_overrides`` apply after that.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ __all__ = [
 ]
 
 STAGES = ("perception", "planning", "joint")
+#: what ``tiny=true`` changes besides the policy preset (before the config's ``tiny_overrides``).
+TINY_DEFAULTS = ("data.batch_size=2", "data.snippet_length=4", "num_threads=1")
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
@@ -113,6 +116,8 @@ class TrainConfig:
         output_dir: run directory (config, checkpoints, logs).
         logger: ``csv``, ``tensorboard``, ``wandb``, ``mlflow`` or ``none``.
         progress: show a progress bar.
+        num_threads: torch CPU threads (0: torch's default, one per core). On a small, busy CPU
+            machine 1 is often fastest for the tiny model (docs/benchmarks.md).
         log_samples: each rank appends ``step episode frame`` of every snippet it trains on to
             ``logs/samples_rank<r>.txt`` (to check what the sampler feeds each rank).
     """
@@ -139,6 +144,7 @@ class TrainConfig:
     output_dir: str = "runs/train"
     logger: str = "csv"
     progress: bool = True
+    num_threads: int = 0
     log_samples: bool = False
 
     def __post_init__(self) -> None:
@@ -199,7 +205,7 @@ def _peek(path: Path | None, overrides: list[str]) -> tuple[str, list[str]]:
         if "=" in item:
             node = OmegaConf.merge(node, OmegaConf.from_dotlist([item]))
     if bool(node.get("tiny", False)):
-        return "tiny", [str(o) for o in node.get("tiny_overrides", [])]
+        return "tiny", [*TINY_DEFAULTS, *(str(o) for o in node.get("tiny_overrides", []))]
     preset = str(node.get("policy_preset", "tiny"))
     if preset not in PRESETS:
         raise ConfigError(f"policy_preset = {preset!r} is not one of {', '.join(sorted(PRESETS))}")

@@ -73,6 +73,8 @@ class ILRecipe:
     # --- setup -----------------------------------------------------------------------------------
     def setup(self) -> None:
         """Build, in dependency order: data, policy, loss, optimizer, logger; then resume."""
+        if self.cfg.num_threads > 0:
+            torch.set_num_threads(self.cfg.num_threads)
         torch.manual_seed(self.cfg.seed + self.dist.rank)
         self._setup_data()
         self._setup_policy()
@@ -145,18 +147,7 @@ class ILRecipe:
     def _setup_policy(self) -> None:
         policy = make_policy(self.cfg.policy)
         if self.cfg.init_from:
-            ck = load_checkpoint(self.cfg.init_from)
-            missing, unexpected = policy.load_state_dict(ck["model_state"], strict=False)
-            if len(missing) == len(policy.state_dict()):
-                raise CheckpointError(
-                    f"init_from={self.cfg.init_from}: none of its weights fit this policy"
-                )
-            log.info(
-                "initialised from %s (%d missing, %d unexpected keys)",
-                ck["dir"],
-                len(missing),
-                len(unexpected),
-            )
+            self._init_from(policy)
         if self.cfg.freeze_bev:
             for name in _PERCEPTION_STAGES:
                 if name in policy.module:
@@ -177,6 +168,29 @@ class ILRecipe:
             self.cfg.policy.name,
             n_all / 1e6,
             n_train / 1e6,
+        )
+
+    def _init_from(self, policy: BevADPolicy) -> None:
+        """Start from another run's weights where names and shapes agree (stage 2 after stage 1).
+
+        Stage 1 trains perception and detection only, so a stage-2 config may change the
+        tokenizer or planner sizes; those tensors keep their fresh init and are listed.
+        """
+        ck = load_checkpoint(self.cfg.init_from)
+        own = policy.state_dict()
+        fits = {k: v for k, v in ck["model_state"].items() if k in own and own[k].shape == v.shape}
+        if not fits:
+            raise CheckpointError(
+                f"init_from={self.cfg.init_from}: none of its weights fit this policy"
+            )
+        policy.load_state_dict(fits, strict=False)
+        skipped = sorted(set(own) - set(fits))
+        log.info(
+            "initialised %d of %d tensors from %s; kept fresh: %s",
+            len(fits),
+            len(own),
+            ck["dir"],
+            ", ".join(sorted({k.split(".")[1] for k in skipped})) or "none",
         )
 
     def _setup_loss(self) -> None:

@@ -139,3 +139,33 @@ def test_ddp_two_processes_see_different_snippets(tiny_dataset, tmp_path):
     episodes = [{line.split()[1] for line in s} for s in seen]
     assert not episodes[0] & episodes[1]
     assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000002"
+
+
+def test_init_from_keeps_mismatched_stages_fresh(tiny_dataset, tmp_path, caplog):
+    recipe_main(_cfg(tiny_dataset, tmp_path / "pre", "steps=1", "stage=perception"))
+    cfg = _cfg(
+        tiny_dataset, tmp_path / "traj", "steps=1", "stage=planning", "freeze_bev=true",
+        "policy.planner.representation=entangled", f"init_from={tmp_path / 'pre'}",
+    )  # fmt: skip
+    recipe = ILRecipe(cfg)
+    with caplog.at_level("INFO", logger="recipes.train_il"):
+        recipe.setup()
+    assert any("kept fresh: planner" in r.getMessage() for r in caplog.records)
+    pre = load_checkpoint_weights(tmp_path / "pre")
+    got = recipe.policy.state_dict()
+    perception = [k for k in pre if k.startswith("module.perception.")]
+    assert perception and all(torch.equal(pre[k], got[k]) for k in perception)
+
+
+def test_tiny_shrinks_the_batch_unless_overridden():
+    cfg = load_train_config("bevad_m", ["tiny=true"])
+    assert (cfg.data.batch_size, cfg.data.snippet_length, cfg.num_threads) == (2, 4, 1)
+    cfg = load_train_config("bevad_m", ["tiny=true", "data.batch_size=3"])
+    assert cfg.data.batch_size == 3
+    assert load_train_config("bevad_m").data.batch_size == 16
+
+
+def load_checkpoint_weights(path):
+    from bevad.train.checkpoint import load_checkpoint
+
+    return load_checkpoint(path)["model_state"]
