@@ -220,7 +220,13 @@ def _drive(cfg: DemoConfig) -> dict:
             routes, spec, env_cfg, workers=1, num_envs=len(routes), seed=cfg.seed
         )
         s = summarize(records, num_routes=len(routes))
-        out[name] = {"DS": s.driving_score, "SR": s.success_rate, "RC": s.route_completion}
+        out[name] = {
+            "DS": s.driving_score,
+            "SR": 100.0 * s.success_rate,  # the summary's SR is a fraction; DS and RC are percent
+            "RC": s.route_completion,
+            "IR_s": s.ir_s,
+            "IR_d": s.ir_d,
+        }
     return out
 
 
@@ -294,11 +300,11 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
         "",
         f"## Closed loop ({cfg.routes} held-out routes, at most {cfg.max_ticks} ticks)",
         "",
-        "| agent | DS | SR | RC |",
-        "|---|---|---|---|",
+        "| agent | DS | SR % | RC | IR_s | IR_d |",
+        "|---|---|---|---|---|---|",
     ]
     lines += [
-        f"| {n} | {r['DS']:.1f} | {r['SR']:.1f} | {r['RC']:.1f} |"
+        f"| {n} | {r['DS']:.1f} | {r['SR']:.1f} | {r['RC']:.1f} | {r['IR_s']:.2f} | {r['IR_d']:.2f} |"
         for n, r in stages["drive"].items()
     ]
     path = cfg.out / "report.md"
