@@ -133,6 +133,10 @@ def main() -> None:
     p.add_argument("--paper-batch", type=int, default=None, help="default: 1 on CPU, 16 on CUDA")
     p.add_argument("--paper-snippet", type=int, default=2, help="frames per paper snippet")
     p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument(
+        "--threads", type=int, nargs="+", default=[0],
+        help="torch threads to compare side by side on the tiny run (0: torch's default)",
+    )  # fmt: skip
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
@@ -145,12 +149,17 @@ def main() -> None:
             data = make_dataset(tmp / "tiny", 128, 256, episodes=4, frames=30)
             cfg = load_train_config(
                 "bevad_m",
-                ["tiny=true", f"data.dataset={data}", f"output_dir={tmp / 'run_tiny'}",
+                ["tiny=true", "num_threads=0", f"data.dataset={data}", f"output_dir={tmp / 'run_tiny'}",
                  f"data.batch_size={args.tiny_batch}", f"data.snippet_length={args.tiny_snippet}",
                  "data.val_fraction=0", *common],
             )  # fmt: skip
-            results["tiny"] = measure(cfg, args.steps, args.warmup)
-            print("tiny:", json.dumps(results["tiny"], indent=1))
+            default_threads = torch.get_num_threads()
+            for threads in args.threads:
+                torch.set_num_threads(threads or default_threads)
+                name = "tiny" if threads == 0 else f"tiny_{threads}_threads"
+                results[name] = measure(cfg, args.steps, args.warmup)
+                print(f"{name}:", json.dumps(results[name], indent=1))
+            torch.set_num_threads(default_threads)
         if args.only in (None, "paper"):
             batch = args.paper_batch or (16 if cuda else 1)
             steps = args.paper_steps or (5 if cuda else 1)

@@ -186,7 +186,7 @@ def _score(cfg: DemoConfig) -> dict:
             "scenes": len(rows),
             **{
                 k: float(np.mean([r[k] for r in valid]))
-                for k in ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress")
+                for k in ("nc", "dac", "ep")
                 if valid and k in valid[0]
             },
         }
@@ -256,9 +256,13 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
     lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
     lines += [
         "",
-        "## Collection (expert success per scenario)",
+        "## Collection",
         "",
-        "| scenario | episodes | frames | success |",
+        f"Expert success counts routes finished without infraction within {cfg.max_frames} "
+        "frames: episodes are cut there to keep the demo small, so longer routes count as not "
+        "finished.",
+        "",
+        "| scenario | episodes | frames | expert success |",
         "|---|---|---|---|",
     ]
     lines += [
