@@ -118,24 +118,23 @@ class BevADPlanner(Planner):
                 f"scene {scene.token}: the agent input has no {', '.join(missing)}; BevAD needs "
                 "camera images with calibration (build world scenes with cameras=True)"
             )
-        images = np.asarray(sensors["images"])
+        images = np.asarray(sensors["images"])  # [N_cam, H, W, 3] RGB
         intrinsics = np.asarray(sensors["intrinsics"], np.float64)
         if self.image_size is not None and images.shape[1:3] != self.image_size:
             h0, w0 = images.shape[1:3]
-            images = resize_images(images, *self.image_size)
-            intrinsics = np.stack(
-                [
-                    scale_intrinsics(k, self.image_size[1] / w0, self.image_size[0] / h0)
-                    for k in intrinsics
-                ]
+            chw = resize_images(images, *self.image_size)  # -> [N_cam, 3, h, w]
+            intrinsics = scale_intrinsics(
+                intrinsics, self.image_size[1] / w0, self.image_size[0] / h0
             )
+        else:
+            chw = images.transpose(0, 3, 1, 2)
         velocity = np.asarray(agent.current_velocity, np.float32)
         command = sensors.get("carla_command")
         if command is None:
             command = _NAVSIM_TO_CARLA[int(np.argmax(agent.current_command))]
         f32 = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
         td = TensorDict(batch_size=[])
-        td[K.OBS_IMAGES] = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2)))
+        td[K.OBS_IMAGES] = torch.from_numpy(np.ascontiguousarray(chw))
         td[K.OBS_INTRINSICS] = f32(intrinsics)
         td[K.OBS_CAM2EGO] = f32(sensors["cam2ego"])
         td[K.OBS_EGO_SPEED] = f32([sensors.get("speed", float(velocity[0]))])
