@@ -25,6 +25,7 @@ Examples:
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Iterator, Sequence
 
@@ -41,7 +42,7 @@ __all__ = [
 ]
 
 
-class _LoRABase(nn.Module):
+class _LoRABase(nn.Module, abc.ABC):
     """Shared bookkeeping: frozen base, scaling, merged flag."""
 
     base: nn.Module
@@ -64,9 +65,10 @@ class _LoRABase(nn.Module):
         nn.init.kaiming_uniform_(self.lora_A.weight, a=math.sqrt(5))
         nn.init.zeros_(self.lora_B.weight)
 
+    @abc.abstractmethod
     def delta_weight(self) -> torch.Tensor:
         """The low-rank update ``scaling * B @ A`` shaped like the base weight."""
-        raise NotImplementedError
+        ...
 
     @torch.no_grad()
     def merge(self) -> None:

@@ -25,6 +25,7 @@ invalid exactly when its distance runs past the path's end (the reference: Bezie
 
 from __future__ import annotations
 
+import abc
 import math
 
 import torch
@@ -141,7 +142,7 @@ def _check_trailing(name: str, value: torch.Tensor, trailing: tuple[int, ...]) -
         )
 
 
-class PlanRepresentation:
+class PlanRepresentation(abc.ABC):
     """Base: the groups a planner predicts (normalised) and how they become plan keys.
 
     Subclasses set ``groups`` (name -> ``(num_points, num_channels)``) and implement
@@ -186,9 +187,10 @@ class PlanRepresentation:
         """The group whose queries the deformable BEV attention decodes to a path."""
         return next(iter(self.groups))
 
+    @abc.abstractmethod
     def encode(self, targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Metric targets (by contract key) -> normalised groups ``{name: [..., N, c]}``."""
-        raise NotImplementedError
+        ...
 
     def valid(self, targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Per-point validity ``{name: bool [..., N]}`` (all True where a target has no mask)."""
@@ -204,9 +206,10 @@ class PlanRepresentation:
                 out[group] = torch.ones(*lead, n, dtype=torch.bool, device=value.device)
         return out
 
+    @abc.abstractmethod
     def decode(self, groups: dict[str, torch.Tensor]) -> dict[tuple[str, ...], torch.Tensor]:
         """Normalised groups -> plan keys (metric)."""
-        raise NotImplementedError
+        ...
 
     def _speed_from_distance(self, distance: torch.Tensor) -> torch.Tensor:
         # backward difference with d(0) = 0: the mean speed over the step ending at t_i.

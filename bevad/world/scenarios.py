@@ -16,6 +16,7 @@ Examples:
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -412,13 +413,13 @@ class LeadVehicleHardBrake(Scenario):
                 lead.forced_decel = None
 
 
-class _Blocked(Scenario):
+class _Blocked(Scenario, abc.ABC):
     """Static objects on the ego lane around the trigger point."""
 
     after = (45.0, 70.0)
 
-    def layout(self, world, lane, s, p) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def layout(self, world, lane, s, p) -> None: ...
 
     def setup(self, world):
         lane = world.map.lanes[world.instance.trigger_lane]
