@@ -110,6 +110,8 @@ class ILRecipe:
                 self.val_buffer = make_replay_buffer(
                     d.dataset, seed=self.cfg.seed + 1, split=d.val_split, **common
                 )
+                # Every validation replays these snippets: the curve measures the model, not the draw.
+                self._val_start = self.val_buffer.sampler.state_dict()
             except ValueError as err:  # e.g. too few episodes for a val split
                 log.warning("validation disabled: %s", err)
         if self.val_buffer is not None and self.cfg.val_pdms_scenes > 0 and self.dist.is_main:
@@ -197,6 +199,7 @@ class ILRecipe:
         self.loss_module = self.policy.loss_module().to(self.device)
 
     def _setup_optimizer(self) -> None:
+        self.trainable = [p for p in self.policy.parameters() if p.requires_grad]
         o = self.cfg.optim
         self.optimizer = build_optimizer(
             self.policy,
@@ -276,9 +279,8 @@ class ILRecipe:
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        params = [p for p in self.policy.parameters() if p.requires_grad]
         clip = self.cfg.optim.grad_clip
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else math.inf)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.trainable, clip if clip > 0 else math.inf)
         self.optimizer.step()
         scalars = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
         scalars["train/loss"] = float(loss.detach())
@@ -342,7 +344,7 @@ class ILRecipe:
         """Open-loop L2 (path @10 m / @20 m, trajectory @1 s / @2 s) on held-out snippets, and
         PDMS on held-out scenes (rank 0)."""
         self.policy.eval()
-        self.val_buffer.sampler.load_state_dict(self._val_sampler_start)
+        self.val_buffer.sampler.load_state_dict(self._val_start)
         sums = torch.zeros(len(L2_METRICS))
         counts = torch.zeros(len(L2_METRICS))
         with (
@@ -370,13 +372,6 @@ class ILRecipe:
         }
         out.update({f"eval/{k}": v for k, v in pdms.items()})
         return out
-
-    @property
-    def _val_sampler_start(self) -> dict:
-        # Every validation sees the same snippets, so the curve measures the model, not the draw.
-        if not hasattr(self, "_val_state"):
-            self._val_state = self.val_buffer.sampler.state_dict()
-        return self._val_state
 
     def save_checkpoint(self) -> Path | None:
         """Write ``checkpoints/<step>`` (rank 0 only) with everything ``--resume`` needs."""
