@@ -77,6 +77,13 @@ def _unit_interval(obj: Any, name: str, *, closed: bool = True) -> None:
         raise PolicyConfigError(f"{type(obj).__name__}.{name} = {value!r} must lie in {bound}")
 
 
+def _heads_divide_width(obj: Any) -> None:
+    if obj.d_model % obj.num_heads:
+        raise PolicyConfigError(
+            f"{type(obj).__name__}.num_heads = {obj.num_heads} must divide d_model = {obj.d_model}"
+        )
+
+
 def _choice(obj: Any, name: str, choices: Sequence[str]) -> None:
     value = getattr(obj, name)
     if value not in choices:
@@ -139,10 +146,7 @@ class PlanningHeadConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "num_layers", "d_model", "num_heads", "ffn_dim", "bev_heads", "bev_points")
-        if self.d_model % self.num_heads:
-            raise PolicyConfigError(
-                f"PlanningHeadConfig.num_heads = {self.num_heads} must divide d_model = {self.d_model}"
-            )
+        _heads_divide_width(self)
         _unit_interval(self, "dropout", closed=False)
         _unit_interval(self, "ego_dropout")
 
@@ -262,10 +266,7 @@ class DetectionConfig:
         _positive(
             self, "num_queries", "num_layers", "d_model", "num_heads", "ffn_dim", "num_points"
         )
-        if self.d_model % self.num_heads:
-            raise PolicyConfigError(
-                f"DetectionConfig.num_heads = {self.num_heads} must divide d_model = {self.d_model}"
-            )
+        _heads_divide_width(self)
         _unit_interval(self, "dropout", closed=False)
         _unit_interval(self, "focal_alpha")
 
