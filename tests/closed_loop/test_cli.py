@@ -20,7 +20,7 @@ def main(argv):
 def test_drive_is_registered_in_bevad_cli():
     from bevad.cli import SUBCOMMANDS
 
-    assert SUBCOMMANDS["drive"] == "bevad.closed_loop.cli"
+    assert SUBCOMMANDS["drive"][0] == "bevad.closed_loop.cli"
 
 
 def test_score_results_prints_the_table(tmp_path, capsys):
