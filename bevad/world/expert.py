@@ -26,6 +26,7 @@ import numpy as np
 from bevad.geometry import world_to_local_poses
 from bevad.world.actors import MERGE_SETBACK, idm
 from bevad.world.dynamics import controls_from_targets
+from bevad.world.lane_graph import MapError
 from bevad.world.path import CHANGE_LENGTH, RoutePath
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -86,6 +87,7 @@ class Expert:
         self.wait_since: float | None = None
         self._last_t = self._last_t_prev = 0.0
         self.merging = False
+        self.change_hold: float | None = None  # route s where a route lane change waits for a gap
 
     # --- helpers -------------------------------------------------------------------------------
     def offset(self, s: np.ndarray | float) -> np.ndarray:
@@ -356,7 +358,10 @@ class Expert:
                 return
 
     def _route_change_gap(self, rows, s: float, v: float) -> None:
-        """Postpone a route lane change whose target lane is occupied."""
+        """Postpone a route lane change whose target lane is occupied; where it cannot be
+        postponed (its lane or the route ends too soon), wait before its start
+        (``change_hold``)."""
+        self.change_hold = None
         for k, seg in enumerate(self.path.segments):
             if not seg.change or not (0.0 <= seg.s1 - s <= 6.0):
                 continue
@@ -365,15 +370,40 @@ class Expert:
             if self._lane_clear(rows, s - 18.0 - 1.5 * v, s + 20.0, lo, hi):
                 return
             lane_s = seg.lane_s0 + (s - seg.s0)
-            if lane_s + 8.0 < lane.length - CHANGE_LENGTH - 1.0:
+            w = self.world
+            later = None
+            # a later change must still leave the lane before a parked car or obstacle in it
+            clear_until = lane_s + 8.0 + CHANGE_LENGTH + w.params.front_overhang + 2.0
+            if lane_s + 8.0 < lane.length - CHANGE_LENGTH - 1.0 and not self._static_in_lane(
+                rows, lane, lane_s, clear_until
+            ):
                 change_at = dict(self.path.change_at)
                 change_at[k] = lane_s + 8.0
-                w = self.world
-                self.path = RoutePath(
-                    w.map, self.path.lane_ids, self.path.start_s, w.route_end_s, change_at
-                )
-                self.s, _ = self.path.project(w.ego.pose[:2], self.s)
+                try:
+                    later = RoutePath(
+                        w.map, self.path.lane_ids, self.path.start_s, w.route_end_s, change_at
+                    )
+                except MapError:  # the change would land past the route's end
+                    later = None
+            if later is None:
+                self.change_hold = seg.s1
+                return
+            self.path = later
+            self.s, _ = self.path.project(w.ego.pose[:2], self.s)
             return
+
+    @staticmethod
+    def _static_in_lane(rows, lane, lane_s0: float, lane_s1: float) -> bool:
+        """Whether a static object overlaps ``lane`` between its arc lengths ``lane_s0..lane_s1``."""
+        for r in rows:
+            o = r["obj"]
+            if not o.is_static:
+                continue
+            ls, d = lane.project(o.center[:2])
+            half_l, half_w = 0.5 * float(o.size[0]), 0.5 * float(o.size[1])
+            if lane_s0 - half_l < ls < lane_s1 + half_l and abs(d) < lane.width / 2 + half_w:
+                return True
+        return False
 
     def _stop_constraints(self, s: float, v: float) -> float:
         """Distance from the front bumper to the nearest line the ego may not cross."""
@@ -462,6 +492,8 @@ class Expert:
                 )
                 min_gap = cfg.static_gap if o.is_static else cfg.min_gap
         line = self._stop_constraints(s, v)
+        if self.change_hold is not None:  # rear axle stops where the postponed change starts
+            line = min(line, max(self.change_hold - s, 0.05))
         if line < gap:
             gap, lead_v, min_gap = line, 0.0, 0.5
         v_des = self._target_speed(s)

@@ -78,6 +78,13 @@ class RoutePath:
             nxt = self.lane_ids[k + 1] if k + 1 < len(self.lane_ids) else None
             last = nxt is None
             stop = min(end_s, lane.length) if last and end_s is not None else lane.length
+            if stop < cursor - 1e-6:
+                # a lane change that lands past the route's end would make the last segment run
+                # backwards (and projections onto the path jump past its end)
+                raise MapError(
+                    f"route {self.lane_ids}: the lane change into lane {lid} ends at s={cursor:.1f}"
+                    f" on that lane, past the route's end there (s={stop:.1f})"
+                )
             change = 0
             if nxt is not None and nxt not in lane.successors:
                 if nxt == lane.left_id:
@@ -156,8 +163,7 @@ class RoutePath:
         """
         lo, hi = 0, len(self.points) - 1
         if hint is not None:
-            lo = max(0, int(np.searchsorted(self.s, hint + window[0])) - 1)
-            hi = min(len(self.points) - 1, int(np.searchsorted(self.s, hint + window[1])) + 1)
+            lo, hi = _window(self.s, hint + window[0], hint + window[1])
         a, b = self.points[lo:hi], self.points[lo + 1 : hi + 1]
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
@@ -181,8 +187,7 @@ class RoutePath:
         """
         # every other vertex (2 m apart) is plenty for obstacles and halves the work
         pts, cum = self._coarse
-        lo = max(0, int(np.searchsorted(cum, s_lo)) - 1)
-        hi = min(len(pts) - 1, int(np.searchsorted(cum, s_hi)) + 1)
+        lo, hi = _window(cum, s_lo, s_hi)
         a, b = pts[lo:hi], pts[lo + 1 : hi + 1]
         ab = b - a
         denom = np.maximum((ab**2).sum(1), 1e-12)
@@ -242,6 +247,17 @@ class RoutePath:
     def navsim_command(self, pose: np.ndarray, s: float) -> int:
         """Index into ``NAVSIM_COMMANDS`` (``pdms.md`` 4.1) for the ego at ``pose`` and progress ``s``."""
         return navsim_command_from_route(self.sample(s + 20.0)[None, :2], pose)
+
+
+def _window(cum: np.ndarray, s_lo: float, s_hi: float) -> tuple[int, int]:
+    """Vertex range ``[lo, hi]`` covering the arc-length stretch ``[s_lo, s_hi]`` of a polyline
+    with cumulative lengths ``cum``; at least one segment, also for a stretch beyond either end
+    (the end segment then stands for the path's straight continuation).
+    """
+    n = len(cum)
+    lo = min(max(0, int(np.searchsorted(cum, s_lo)) - 1), n - 2)
+    hi = max(min(n - 1, int(np.searchsorted(cum, s_hi)) + 1), lo + 1)
+    return lo, hi
 
 
 def navsim_command_from_route(route_xy: np.ndarray | None, pose: np.ndarray) -> int:

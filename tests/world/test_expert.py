@@ -5,7 +5,7 @@ from collections import defaultdict
 import pytest
 
 from bevad.world.routes import sample_instances
-from bevad.world.scenarios import scenario_names
+from bevad.world.scenarios import ScenarioInstance, scenario_names
 from bevad.world.sim import World
 
 
@@ -46,3 +46,33 @@ def test_expert_succeeds_on_one_instance_per_scenario():
 @pytest.mark.slow
 def test_expert_succeeds_on_95_percent_of_a_bigger_batch():
     assert _report(_batch(6, seed=2026)) >= 0.95
+
+
+@pytest.mark.slow
+def test_parking_exit_waits_for_a_gap_instead_of_postponing_past_the_parked_car():
+    # regression (issue 12): episode 17 of `bevad collect --episodes 18 --seed 0`. Traffic in the
+    # target lane made the expert postpone its change out of the parking lane again and again,
+    # until the change landed past the route's end (IndexError in RoutePath.project_many) or
+    # its blend ran into the parked car ahead. Now it waits at the change start for a gap.
+    inst = ScenarioInstance(
+        "ParkingExit",
+        "town06",
+        [11, 10],
+        32.0,
+        69.0,
+        11,
+        32.0,
+        {"front_gap": 19.05, "rear_gap": 1.13, "flow": 1, "flow_gap": 21.45},
+        739400049,
+        {0: 34.0},
+    )
+    world = World(inst)
+    world.reset()
+    held = False
+    while not world.done:
+        world.step()
+        held |= world.expert.change_hold is not None and world.ego.speed < 0.1
+        assert world.expert.s <= world.expert.path.length + 1.0
+    outcome = world.info.outcome
+    assert held, "the expert should have stopped to wait for the gap"
+    assert outcome["success"], outcome

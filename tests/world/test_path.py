@@ -83,3 +83,45 @@ def test_navsim_command_follows_a_left_turn(m):
     path = RoutePath(m, lanes)
     s = max(0.0, path.segments[1].s0 - 5.0)
     assert NAVSIM_COMMANDS[path.navsim_command(path.sample(s), s)] == "left"
+
+
+def _lane_with_left_neighbour(m, min_length=70.0):
+    return next(
+        ln
+        for ln in m.lanes.values()
+        if ln.left_id is not None
+        and ln.kind == "driving"
+        and not ln.is_connector
+        and ln.length > min_length
+    )
+
+
+def test_lane_change_that_lands_past_the_route_end_is_refused(m):
+    # regression (issue 12): a change starting at 20 m lands at ~42 m on the next lane; a route
+    # ending at 30 m there used to come back 12 m in its last segment, so progress projected
+    # onto that segment's continuation jumped past the route's end
+    lane = _lane_with_left_neighbour(m)
+    with pytest.raises(MapError, match=rf"lane change into lane {lane.left_id} ends at s=4\d\.\d"):
+        RoutePath(m, [lane.id, lane.left_id], end_s=30.0, change_at={0: 20.0})
+    ok = RoutePath(m, [lane.id, lane.left_id], end_s=50.0, change_at={0: 20.0})
+    assert np.all(np.diff(ok.s) > 0) and abs(ok.length - (20.0 + CHANGE_LENGTH + 8.0)) < 1.0
+
+
+def test_projection_onto_a_stretch_beyond_the_route_end_uses_its_continuation(m):
+    lanes, _ = _turn_route(m, "straight")
+    path = RoutePath(m, lanes)
+    end = path.sample(path.length)
+    ahead = end[:2] + 50.0 * np.array([np.cos(end[2]), np.sin(end[2])])
+    left = 2.0 * np.array([-np.sin(end[2]), np.cos(end[2])])
+    # the stretch lies wholly past the end (it used to index an empty segment list)
+    s, d, inside = path.project_many(
+        np.array([ahead + left]), path.length + 20.0, path.length + 120.0
+    )
+    assert abs(s[0] - (path.length + 50.0)) < 0.5 and abs(d[0] - 2.0) < 0.1 and not inside[0]
+    s1, d1 = path.project(ahead + left, hint=path.length + 40.0)
+    assert abs(s1 - (path.length + 50.0)) < 0.5 and abs(d1 - 2.0) < 0.1
+    # and wholly before the start
+    start = path.sample(0.0)
+    behind = start[:2] - 30.0 * np.array([np.cos(start[2]), np.sin(start[2])])
+    s2, _, inside2 = path.project_many(np.array([behind]), -80.0, -20.0)
+    assert abs(s2[0] + 30.0) < 0.5 and not inside2[0]
