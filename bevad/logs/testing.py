@@ -165,12 +165,15 @@ class SyntheticSource:
 
     Args:
         num_frames: frames per episode.
+        raise_in: indices of episodes whose simulation raises ``RuntimeError`` after two frames
+            were written (a crashing scenario, for the collector's failure isolation).
     """
 
     scenarios = ("SyntheticStraight", "SyntheticJunction")
 
-    def __init__(self, num_frames: int = 5) -> None:
+    def __init__(self, num_frames: int = 5, raise_in: tuple[int, ...] = ()) -> None:
         self.num_frames = num_frames
+        self.raise_in = tuple(raise_in)
 
     def plan(self, episodes, split, seed, scenarios):
         from bevad.world.collect import CollectError, EpisodeTask, episode_seed
@@ -191,4 +194,11 @@ class SyntheticSource:
         info, frames = synthetic_episode(self.num_frames, w, h, seed=task.seed, render=False)
         info.scenario = task.scenario
         info.outcome = {"success": task.index % 5 != 4, "route_completion": 1.0}
+        if task.index in self.raise_in:
+            frames = _crash_after(frames, 2, f"synthetic crash in episode {task.index}")
         return Episode(info, {"synthetic": True}, synthetic_scene(), frames)
+
+
+def _crash_after(frames, n: int, message: str):
+    yield from frames[:n]
+    raise RuntimeError(message)

@@ -11,6 +11,11 @@ byte those of an uninterrupted run. Episodes run in a process pool (``--workers`
 (``--backend ray``, ``pip install 'bevad[ray]'``). At the end a table gives episodes, frames and
 expert success per scenario.
 
+An episode that raises does not end the run: its partial log is removed, the failure (scenario,
+map, seed, error and traceback) goes to ``failures.jsonl`` in the output directory and to the
+summary, the other episodes still run, and the command exits with status 1 naming the failed
+episodes. Running the same command again retries exactly those (they have no log yet).
+
 Where the episodes come from is an :class:`EpisodeSource`: :class:`WorldSource` runs the built-in
 world (scenario sampler, traffic, expert); tests and benchmarks use a synthetic source.
 """
@@ -18,11 +23,13 @@ world (scenario sampler, traffic, expert); tests and benchmarks use a synthetic 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import multiprocessing as mp
 import os
 import re
 import time
+import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -42,6 +49,7 @@ __all__ = [
     "CollectResult",
     "Episode",
     "EpisodeSource",
+    "EpisodeFailure",
     "EpisodeTask",
     "WorldSource",
     "add_parser",
@@ -55,6 +63,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 BACKENDS = ("process", "ray")
+FAILURES_FILE = "failures.jsonl"  # one JSON line per failed episode of the latest run
 
 
 class CollectError(ValueError):
@@ -167,10 +176,37 @@ class EpisodeResult:
 
 
 @dataclass
+class EpisodeFailure:
+    """An episode that raised: what it was and the error (its log was not written)."""
+
+    index: int
+    seed: int
+    scenario: str
+    map_id: str
+    error: str  # "ExceptionType: message"
+    traceback: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "index": self.index,
+            "scenario": self.scenario,
+            "map_id": self.map_id,
+            "seed": self.seed,
+            "error": self.error,
+            "traceback": self.traceback,
+        }
+
+    def describe(self) -> str:
+        where = f"{self.scenario}, {self.map_id}" if self.map_id else self.scenario
+        return f"episode {self.index} ({where}, seed {self.seed}): {self.error}"
+
+
+@dataclass
 class CollectResult:
-    """All episodes of a run, in index order."""
+    """All episodes of a run, in index order, and the ones that failed."""
 
     episodes: list[EpisodeResult] = field(default_factory=list)
+    failures: list[EpisodeFailure] = field(default_factory=list)
 
     def table(self) -> list[dict[str, Any]]:
         """Rows per scenario: episodes, frames, expert successes and success rate; then a total."""
@@ -210,8 +246,11 @@ def episode_path(out: Path, index: int) -> Path:
 
 
 def format_summary(result: CollectResult) -> str:
-    """The per-scenario table as aligned text."""
+    """The per-scenario table as aligned text, then the failed episodes (if any)."""
     rows = result.table()
+    failed = [f"FAILED {f.describe()}" for f in result.failures]
+    if not rows[:-1]:
+        return "\n".join(["no episode completed", *failed])
     width = max([len("scenario"), *(len(r["scenario"]) for r in rows)])
     lines = [f"{'scenario':<{width}}  episodes   frames  expert success"]
     for r in rows:
@@ -221,7 +260,7 @@ def format_summary(result: CollectResult) -> str:
             f"{r['scenario']:<{width}}  {r['episodes']:>8} {r['frames']:>8}  "
             f"{r['success']:>4}/{r['episodes']:<4} ({100 * r['success_rate']:5.1f} %)"
         )
-    return "\n".join(lines)
+    return "\n".join([*lines, *failed])
 
 
 # --- one episode (runs in a worker) ------------------------------------------------------------
@@ -274,6 +313,33 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
         writer.num_frames,
         success,
         cpu_seconds=time.process_time() - cpu0,
+    )
+
+
+def run_isolated(
+    task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig
+) -> EpisodeResult | EpisodeFailure:
+    """:func:`run_episode`, with an exception returned as an :class:`EpisodeFailure` (and no
+    partial log left behind) so that one bad episode does not end the run."""
+    try:
+        return run_episode(task, source, cfg)
+    except Exception as err:
+        path = episode_path(cfg.out, task.index)
+        path.with_name(path.name + ".partial").unlink(missing_ok=True)
+        log.error(
+            "episode %d (%s) failed: %s: %s", task.index, task.scenario, type(err).__name__, err
+        )
+        return _failure(task, err, traceback.format_exc())
+
+
+def _failure(task: EpisodeTask, err: BaseException, tb: str) -> EpisodeFailure:
+    return EpisodeFailure(
+        task.index,
+        int(task.seed),
+        task.scenario,
+        str(getattr(task.spec, "map_id", "") or ""),
+        f"{type(err).__name__}: {err}",
+        tb,
     )
 
 
@@ -353,7 +419,10 @@ def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectR
         raise CollectError(
             f"no episodes to collect for split={cfg.split!r} scenarios={cfg.scenarios!r}"
         )
+    failures_path = cfg.out / FAILURES_FILE
+    failures_path.unlink(missing_ok=True)  # failed episodes have no log: this run retries them
     results: dict[int, EpisodeResult] = {}
+    failures: list[EpisodeFailure] = []
     todo = []
     for task in tasks:
         path = episode_path(cfg.out, task.index)
@@ -368,12 +437,22 @@ def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectR
     )
     try:
         for res in _execute(todo, source, cfg):
-            results[res.index] = res
             bar.update(1)
-            bar.set_postfix(frames=sum(r.frames for r in results.values()))
+            if isinstance(res, EpisodeFailure):
+                failures.append(res)
+                with open(
+                    failures_path, "a"
+                ) as f:  # written as they happen: a killed run keeps them
+                    f.write(json.dumps(res.to_json(), sort_keys=True) + "\n")
+                bar.set_postfix(failed=len(failures))
+                continue
+            results[res.index] = res
+            bar.set_postfix(frames=sum(r.frames for r in results.values()), failed=len(failures))
     finally:
         bar.close()
-    return CollectResult([results[i] for i in sorted(results)])
+    return CollectResult(
+        [results[i] for i in sorted(results)], sorted(failures, key=lambda f: f.index)
+    )
 
 
 def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
@@ -384,14 +463,19 @@ def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig
         return
     if cfg.workers == 1:
         for task in tasks:
-            yield run_episode(task, source, cfg)
+            yield run_isolated(task, source, cfg)
         return
     ctx = _mp_context()
     with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init) as pool:
-        futures = [pool.submit(run_episode, task, source, cfg) for task in tasks]
+        futures = {pool.submit(run_isolated, task, source, cfg): task for task in tasks}
         try:
             for fut in as_completed(futures):
-                yield fut.result()
+                try:
+                    yield fut.result()
+                except (
+                    Exception
+                ) as err:  # the worker itself died (e.g. killed): not its episode's log
+                    yield _failure(futures[fut], err, traceback.format_exc())
         except BaseException:
             for fut in futures:
                 fut.cancel()
@@ -408,11 +492,15 @@ def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectCo
         ) from err
     if not ray.is_initialized():
         ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(run_episode)
-    pending = [remote.remote(task, source, cfg) for task in tasks]
+    remote = ray.remote(num_cpus=1)(run_isolated)
+    pending = {remote.remote(task, source, cfg): task for task in tasks}
     while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(done[0])
+        done, _ = ray.wait(list(pending), num_returns=1)
+        task = pending.pop(done[0])
+        try:
+            yield ray.get(done[0])
+        except Exception as err:  # the worker died
+            yield _failure(task, err, traceback.format_exc())
 
 
 # --- the built-in world ------------------------------------------------------------------------
@@ -525,4 +613,11 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(result))
     skipped = sum(e.skipped for e in result.episodes)
     print(f"{len(result.episodes)} logs in {cfg.out} ({skipped} already complete)")
+    if result.failures:
+        names = ", ".join(str(f.index) for f in result.failures)
+        print(
+            f"{len(result.failures)} episode(s) failed: {names}; errors and tracebacks in "
+            f"{cfg.out / FAILURES_FILE}; run the same command again to retry only those"
+        )
+        return 1
     return 0

@@ -205,3 +205,59 @@ def test_resume_refuses_logs_of_another_run(reference, tmp_path):
         collect(_cfg(tmp_path, width=32, height=16), SyntheticSource(num_frames=3))
     with pytest.raises(CollectError, match=r"another --seed or --split"):
         collect(_cfg(tmp_path, seed=8), SyntheticSource(num_frames=3))
+
+
+def _failure_lines(out):
+    import json
+
+    path = out / C.FAILURES_FILE
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_failing_episode_is_recorded_and_the_others_still_run(reference, tmp_path, workers):
+    ref_dir, _ = reference
+    result = collect(_cfg(tmp_path, workers=workers), SyntheticSource(num_frames=3, raise_in=(2,)))
+    assert [e.index for e in result.episodes] == [0, 1, 3, 4]
+    assert [(f.index, f.scenario, f.seed) for f in result.failures] == [
+        (2, "SyntheticStraight", C.episode_seed(7, 2))
+    ]
+    assert result.failures[0].error == "RuntimeError: synthetic crash in episode 2"
+    assert "_crash_after" in result.failures[0].traceback  # where it raised, not only what
+    # its partial log (two frames were written) is gone; the other logs equal the clean run's
+    assert not list(tmp_path.glob("*.partial"))
+    ref = _files(ref_dir)
+    assert _files(tmp_path) == {k: v for k, v in ref.items() if k != "episode_000002.mcap"}
+    [line] = _failure_lines(tmp_path)
+    assert line["index"] == 2 and line["error"].startswith("RuntimeError") and line["traceback"]
+    assert "FAILED episode 2 (SyntheticStraight, seed" in format_summary(result)
+    rows = {r["scenario"]: r for r in result.table()}
+    assert rows["total"]["episodes"] == 4
+
+
+def test_a_rerun_retries_only_the_failed_episodes(reference, tmp_path):
+    ref_dir, _ = reference
+    collect(_cfg(tmp_path), SyntheticSource(num_frames=3, raise_in=(1, 3)))
+    assert [f["index"] for f in _failure_lines(tmp_path)] == [1, 3]
+    kept = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.mcap")}
+    # still failing: only 1 and 3 run again (the others are skipped), 3 now succeeds
+    again = collect(_cfg(tmp_path), SyntheticSource(num_frames=3, raise_in=(1,)))
+    assert [e.index for e in again.episodes if not e.skipped] == [3]
+    assert [f.index for f in again.failures] == [1]
+    assert [f["index"] for f in _failure_lines(tmp_path)] == [1]
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept
+    final = collect(_cfg(tmp_path), SyntheticSource(num_frames=3))
+    assert [e.index for e in final.episodes if not e.skipped] == [1] and not final.failures
+    assert not (tmp_path / C.FAILURES_FILE).exists()
+    assert _files(tmp_path) == _files(ref_dir)
+
+
+def test_cli_exits_non_zero_naming_the_failed_episodes(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(C, "WorldSource", lambda: SyntheticSource(num_frames=2, raise_in=(0, 2)))
+    from bevad.cli import main
+
+    argv = ["collect", "--out", str(tmp_path), "--episodes", "3", "--width", "64"]
+    assert main([*argv, "--height", "32", "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "2 episode(s) failed: 0, 2" in out and C.FAILURES_FILE in out
+    assert "1 logs in" in out
