@@ -10,6 +10,11 @@ Routes come from the world's held-out split (maps never used for training):
 ``heldout_split(--routes, seed=--route-seed)``. The results table shows DS, SR, RC, the penalty,
 IR_s, IR_d and the Bench2Drive abilities; ``--out`` also gets ``results.json`` in the CARLA
 Leaderboard 2.0 format.
+
+A route whose simulation (or agent) raises is scored as crashed and the others drive on; its
+scenario, map, seed, error and traceback go to ``failures.jsonl`` in ``--out`` and the command
+exits with status 1 naming it. ``--resume`` with the same ``--out`` keeps that run's completed
+routes and drives only the failed and missing ones.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ from pathlib import Path
 from bevad.closed_loop.metrics import ClosedLoopSummary
 
 log = logging.getLogger(__name__)
+
+FAILURES_FILE = "failures.jsonl"  # one JSON line per route that raised in the latest run
 
 
 def _summary_dict(s: ClosedLoopSummary) -> dict:
@@ -69,6 +76,43 @@ def _score(args: argparse.Namespace) -> int:
     return 0
 
 
+def _completed_records(out: Path, routes: list) -> dict:
+    """Records of ``out``'s earlier run to keep on ``--resume``: every route it finished that
+    did not raise (those are in its ``failures.jsonl``), checked to be this run's routes."""
+    from bevad.closed_loop.results import load_records
+
+    results = out / "results.json"
+    if not results.is_file():
+        log.info("--resume: %s has no results.json yet; driving every route", out)
+        return {}
+    failed_path = out / FAILURES_FILE
+    failed = set()
+    if failed_path.is_file():
+        failed = {json.loads(line)["index"] for line in failed_path.read_text().splitlines()}
+    records, _ = load_records(results)
+    keep = {}
+    for r in records:
+        if not 0 <= r.index < len(routes) or r.scenario_name != routes[r.index].scenario:
+            raise ValueError(
+                f"--resume: {results} record {r.route_id} ({r.scenario_name}) is not route "
+                f"{r.index} of this run; use the --routes/--route-seed of that run or a new --out"
+            )
+        if r.index not in failed:
+            keep[r.index] = r
+    return keep
+
+
+def _contiguous(indices: list[int]) -> list[tuple[int, int]]:
+    """``[a, b)`` stretches of sorted ``indices``: ``[0, 1, 2, 5]`` -> ``[(0, 3), (5, 6)]``."""
+    runs: list[tuple[int, int]] = []
+    for i in indices:
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
+
+
 def _drive(args: argparse.Namespace) -> int:
     from bevad.closed_loop.criteria import CriteriaConfig
     from bevad.closed_loop.driver import AgentSpec, drive_parallel
@@ -83,6 +127,8 @@ def _drive(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers and --batch must be >= 1, got {args.workers} and {args.batch}")
     if args.record_mcap and not args.out:
         raise ValueError("--record-mcap needs --out DIR for the logs")
+    if args.resume and not args.out:
+        raise ValueError("--resume needs --out DIR (the run to resume)")
     kind = "policy" if args.policy else args.agent
     spec = AgentSpec(
         kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device
@@ -101,15 +147,39 @@ def _drive(args: argparse.Namespace) -> int:
         wrong_lane_angle=None if args.no_wrong_lane else 120.0,
     )
     routes = heldout_split(args.routes, seed=args.route_seed)
+    kept = _completed_records(out, routes) if args.resume else {}
+    todo = [i for i in range(len(routes)) if i not in kept]
     start = time.perf_counter()
-    records = drive_parallel(
-        routes, spec, config, workers=args.workers, num_envs=args.batch, seed=args.seed
-    )
+    records, failures = list(kept.values()), []
+    for a, b in _contiguous(todo):
+        records += drive_parallel(
+            routes[a:b],
+            spec,
+            config,
+            workers=args.workers,
+            num_envs=args.batch,
+            seed=args.seed,
+            index_offset=a,
+            failures=failures,
+        )
+    records.sort(key=lambda r: r.index)
     elapsed = time.perf_counter() - start
     summary = summarize(records, num_routes=len(routes))
-    print(f"{kind}: {len(records)} routes in {elapsed:.1f} s")
+    resumed = f" ({len(kept)} kept from the earlier run)" if kept else ""
+    print(f"{kind}: {len(todo)} routes in {elapsed:.1f} s{resumed}")
     print(summary.table())
+    for f in failures:
+        print(
+            f"FAILED {f['route_id']} ({f['scenario']}, {f['map_id']}, seed {f['seed']}): {f['error']}"
+        )
     if out:
+        out.mkdir(parents=True, exist_ok=True)
+        failures_path = out / FAILURES_FILE
+        failures_path.unlink(missing_ok=True)
+        if failures:
+            failures_path.write_text(
+                "".join(json.dumps(f, sort_keys=True) + "\n" for f in failures)
+            )
         path = write_results_json(
             out / "results.json",
             records,
@@ -123,8 +193,16 @@ def _drive(args: argparse.Namespace) -> int:
                 "CAM_BACK_RIGHT",
             ],
         )
-        (out / "summary.json").write_text(json.dumps(_summary_dict(summary), indent=2))
+        doc = _summary_dict(summary)
+        doc["route_failures"] = [{k: v for k, v in f.items() if k != "traceback"} for f in failures]
+        (out / "summary.json").write_text(json.dumps(doc, indent=2))
         print(f"wrote {path} and {out / 'summary.json'}")
+    if failures:
+        where = f"; tracebacks in {out / FAILURES_FILE}" if out else ""
+        again = "; rerun with --resume to drive only those" if out else ""
+        names = ", ".join(f["route_id"] for f in failures)
+        print(f"{len(failures)} route(s) raised: {names}{where}{again}")
+        return 1
     return 0
 
 
@@ -199,6 +277,11 @@ def add_parser(subparsers) -> None:
     )
     outp.add_argument(
         "--record-mcap", action="store_true", help="write one MCAP log per route to OUT/logs"
+    )
+    outp.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the completed routes of the run in --out, drive only its failed and missing ones",
     )
     score = p.add_argument_group("score CARLA results instead of driving")
     score.add_argument(

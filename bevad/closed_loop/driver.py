@@ -301,8 +301,13 @@ def drive(
     seed: int = 0,
     index_offset: int = 0,
     progress: bool = True,
+    failures: list[dict[str, Any]] | None = None,
 ) -> list[RouteRecord]:
     """Drive every route once with ``agent``; returns the records in route order.
+
+    A route whose simulation or agent raises ends as ``Simulation crashed`` / ``Agent crashed``
+    (scored 0, the other routes drive on); given a list ``failures``, each such route's scenario,
+    map, seed, error and traceback are appended to it.
 
     Args:
         instances: the routes.
@@ -313,6 +318,8 @@ def drive(
         seed: world seed offset.
         index_offset: added to route indices in the records (for workers of a larger run).
         progress: show a tqdm bar over routes.
+        failures: if given, routes that raised are appended to it (dicts: index, route_id,
+            scenario, map_id, seed, tick, error, traceback).
     """
     cfg = replace(config or EnvConfig(), autopilot=bool(getattr(agent, "autopilot", False)))
     if getattr(agent, "autopilot", False) or isinstance(agent, LaneFollowerAgent):
@@ -336,7 +343,7 @@ def drive(
             td = agent(td, tick)
         except Exception as err:  # an agent that fails ends its routes as "Agent crashed"
             log.exception("agent failed at tick %d", tick)
-            env.crash_active(f"Agent crashed ({type(err).__name__}: {err})")
+            env.crash_active(f"Agent crashed ({type(err).__name__}: {err})", err)
             td = td.clone()
             _set_actions(td, torch.zeros(env.batch_size[0], 3))
         td = env.step(td)
@@ -355,17 +362,28 @@ def drive(
         if not td.get(INFO_ACTIVE).any() and env.exhausted:
             break
     bar.close()
+    if failures is not None:
+        failures.extend(env.failures[i] for i in sorted(env.failures))
     return [env.records[i] for i in sorted(env.records)]
 
 
-def _worker(args: tuple) -> list[RouteRecord]:
+def _worker(args: tuple) -> tuple[list[RouteRecord], list[dict[str, Any]]]:
     instances, spec, config, num_envs, seed, offset = args
     torch.set_num_threads(1)
     agent, env_kwargs = make_agent(spec)
     cfg = replace(config, **{k: v for k, v in env_kwargs.items() if k != "autopilot"})
-    return drive(
-        instances, agent, cfg, num_envs=num_envs, seed=seed, index_offset=offset, progress=False
+    failures: list[dict[str, Any]] = []
+    records = drive(
+        instances,
+        agent,
+        cfg,
+        num_envs=num_envs,
+        seed=seed,
+        index_offset=offset,
+        progress=False,
+        failures=failures,
     )
+    return records, failures
 
 
 def drive_parallel(
@@ -377,21 +395,44 @@ def drive_parallel(
     num_envs: int = 4,
     seed: int = 0,
     progress: bool = True,
+    index_offset: int = 0,
+    failures: list[dict[str, Any]] | None = None,
 ) -> list[RouteRecord]:
     """:func:`drive` over ``workers`` processes (routes split in contiguous chunks).
 
+    Args:
+        instances: the routes.
+        spec: the agent (each worker builds its own).
+        config: env settings.
+        workers: processes (1: in this process).
+        num_envs: routes run side by side in one batched env per worker.
+        seed: world seed offset.
+        progress: show a tqdm bar over routes.
+        index_offset: added to route indices (``instances`` is a stretch of a larger route list).
+        failures: if given, routes that raised are appended to it (see :func:`drive`).
+
     Returns:
-        One record per route, in route order (indices are positions in ``instances``).
+        One record per route, in route order (indices: positions in ``instances`` plus
+        ``index_offset``).
     """
     config = config or EnvConfig()
     instances = list(instances)
     if workers <= 1 or len(instances) <= 1:
         agent, env_kwargs = make_agent(spec)
         cfg = replace(config, **{k: v for k, v in env_kwargs.items() if k != "autopilot"})
-        return drive(instances, agent, cfg, num_envs=num_envs, seed=seed, progress=progress)
+        return drive(
+            instances,
+            agent,
+            cfg,
+            num_envs=num_envs,
+            seed=seed,
+            index_offset=index_offset,
+            progress=progress,
+            failures=failures,
+        )
     chunks = np.array_split(np.arange(len(instances)), min(workers, len(instances)))
     jobs = [
-        ([instances[i] for i in c], spec, config, num_envs, seed, int(c[0]))
+        ([instances[i] for i in c], spec, config, num_envs, seed, index_offset + int(c[0]))
         for c in chunks
         if len(c)
     ]
@@ -400,8 +441,10 @@ def drive_parallel(
 
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=mp.get_context("spawn")) as pool:
         bar = tqdm(total=len(instances), desc="routes", unit="route", disable=not progress)
-        for recs in pool.map(_worker, jobs):
+        for recs, fails in pool.map(_worker, jobs):
             records += recs
+            if failures is not None:
+                failures.extend(fails)
             bar.update(len(recs))
         bar.close()
     return sorted(records, key=lambda r: r.index)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
+import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -190,6 +191,8 @@ class ClosedLoopEnv(EnvBase):
         self._map_dicts: dict[str, dict] = {}
         self.slots = [_Slot() for _ in range(num_envs)]
         self.records: dict[int, RouteRecord] = {}
+        # routes that raised (simulator or agent): scenario, map, seed, error and traceback
+        self.failures: dict[int, dict[str, Any]] = {}
         self._make_specs()
 
     # --- specs ---------------------------------------------------------------------------------
@@ -309,7 +312,7 @@ class ClosedLoopEnv(EnvBase):
                     index=gid,
                     town_name=inst.map_id,
                 )
-            self._crash(slot, f"Simulation crashed ({type(err).__name__}: {err})")
+            self._crash(slot, f"Simulation crashed ({type(err).__name__}: {err})", err)
             slot.frame = None
             return False
 
@@ -320,15 +323,33 @@ class ClosedLoopEnv(EnvBase):
     def _render(self, slot: _Slot) -> np.ndarray:
         return self._renderer(slot.world).render_frame(slot.frame)
 
-    def _crash(self, slot: _Slot, message: str) -> None:
+    def _crash(self, slot: _Slot, message: str, err: BaseException | None = None) -> None:
         slot.monitor.crash(message)
+        if err is not None:  # called from an except block: keep the traceback
+            inst = self.instances[slot.route_index]
+            self.failures[slot.route_index] = {
+                "index": slot.route_index + self.index_offset,
+                "route_id": route_id_for(slot.route_index + self.index_offset),
+                "scenario": inst.scenario,
+                "map_id": inst.map_id,
+                "seed": self.world_seed + int(inst.seed),
+                "tick": slot.ticks,
+                "error": f"{type(err).__name__}: {err}",
+                "traceback": traceback.format_exc(),
+            }
+            if slot.writer is not None:  # no partial log of a crashed route
+                slot.writer.abort()
+                slot.writer = None
         self._finish(slot)
 
-    def crash_active(self, message: str = "Agent crashed") -> None:
-        """End every running route as crashed (e.g. the agent raised); they are recorded as failed."""
+    def crash_active(
+        self, message: str = "Agent crashed", err: BaseException | None = None
+    ) -> None:
+        """End every running route as crashed (e.g. the agent raised); they are recorded as failed
+        (and, given the exception ``err``, as failures with its traceback)."""
         for slot in self.slots:
             if slot.active and not slot.done:
-                self._crash(slot, message)
+                self._crash(slot, message, err)
 
     def _finish(self, slot: _Slot) -> None:
         slot.done = True
@@ -415,7 +436,7 @@ class ClosedLoopEnv(EnvBase):
                 self.instances[slot.route_index].scenario,
                 slot.ticks,
             )
-            self._crash(slot, f"Simulation crashed ({type(err).__name__}: {err})")
+            self._crash(slot, f"Simulation crashed ({type(err).__name__}: {err})", err)
             return
         if mon.done or world.done:
             if world.done and not mon.done:

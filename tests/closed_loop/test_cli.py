@@ -93,3 +93,43 @@ def test_drive_lane_follower_writes_leaderboard_results(tmp_path, capsys):
         "RouteScenario_0_rep0",
         "RouteScenario_1_rep0",
     ]
+
+
+def test_drive_exits_non_zero_naming_a_route_that_raised_and_resume_drives_only_it(
+    tmp_path, capsys, monkeypatch
+):
+    pytest.importorskip("bevad.world.sim")
+    from bevad.world.routes import heldout_split
+    from bevad.world.sim import World
+
+    bad_seed = heldout_split(3, seed=10_000)[1].seed
+    step = World.step
+
+    def flaky(self, control=None):
+        if self.instance.seed == bad_seed and self._frame_index >= 3:
+            raise FloatingPointError("deliberate crash")
+        return step(self, control)
+
+    monkeypatch.setattr(World, "step", flaky)
+    argv = ["drive", "--routes", "3", "--max-ticks", "20", "--height", "16", "--width", "32"]
+    argv += ["--batch", "2", "--out", str(tmp_path)]
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "FAILED RouteScenario_1_rep0" in out and "1 route(s) raised: RouteScenario_1_rep0" in out
+    [line] = (tmp_path / "failures.jsonl").read_text().splitlines()
+    assert json.loads(line)["error"] == "FloatingPointError: deliberate crash"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [f["route_id"] for f in summary["route_failures"]] == ["RouteScenario_1_rep0"]
+    first = json.loads((tmp_path / "results.json").read_text())["_checkpoint"]["records"]
+
+    monkeypatch.setattr(World, "step", step)  # fixed: --resume drives route 1 alone
+    assert main([*argv, "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "expert: 1 routes in" in out and "(2 kept from the earlier run)" in out
+    assert not (tmp_path / "failures.jsonl").exists()
+    again = json.loads((tmp_path / "results.json").read_text())["_checkpoint"]["records"]
+    assert [r["route_id"] for r in again] == [f"RouteScenario_{i}_rep0" for i in range(3)]
+    assert again[0] == first[0] and again[2] == first[2]  # kept as they were
+    assert not again[1]["status"].startswith("Failed - Simulation crashed")
+    with pytest.raises(ValueError, match="--resume needs --out"):
+        main(["drive", "--resume"])

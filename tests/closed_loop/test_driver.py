@@ -139,3 +139,81 @@ def test_saved_policy_drives_through_the_loader(tmp_path):
     recs = drive(heldout_split(2, seed=10_000), agent, cfg, num_envs=2, progress=False)
     assert [r.status for r in recs] == ["Failed - TickRuntime"] * 2
     assert len(calls) == 3  # ticks 0, 4, 8 at 20 Hz: the 5 Hz model rate
+
+
+def _broken_routes(n=3, broken=1):
+    """Held-out routes where route ``broken`` ends in a lane that does not follow (its world
+    raises when it is built: a picklable crash for worker processes too)."""
+    import dataclasses
+
+    from bevad.world.routes import heldout_split
+
+    routes = heldout_split(n, seed=10_000)
+    bad = routes[broken]
+    routes[broken] = dataclasses.replace(bad, route_lanes=[bad.route_lanes[0], 987_654])
+    return routes
+
+
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_route_that_raises_is_a_failure_and_the_others_drive_on(workers):
+    pytest.importorskip("bevad.world.sim")
+    from bevad.closed_loop.criteria import CriteriaConfig
+    from bevad.closed_loop.driver import drive_parallel
+    from bevad.closed_loop.env import EnvConfig
+
+    routes = _broken_routes()
+    cfg = EnvConfig(render=False, criteria=CriteriaConfig(max_ticks=30))
+    failures = []
+    recs = drive_parallel(
+        routes,
+        AgentSpec("lane_follower"),
+        cfg,
+        workers=workers,
+        num_envs=2,
+        progress=False,
+        index_offset=10,
+        failures=failures,
+    )
+    assert [r.index for r in recs] == [10, 11, 12]
+    assert recs[1].status.startswith("Failed - Simulation crashed (MapError: route lanes")
+    assert recs[0].route_completion > 0 and recs[2].route_completion > 0  # they drove
+    [f] = failures
+    assert (f["index"], f["route_id"], f["scenario"], f["map_id"]) == (
+        11,
+        "RouteScenario_11_rep0",
+        routes[1].scenario,
+        routes[1].map_id,
+    )
+    assert f["seed"] == int(routes[1].seed) and "987654 are neither successors" in f["error"]
+    assert "RoutePath" in f["traceback"]
+
+
+def test_a_route_that_raises_mid_drive_leaves_no_log(tmp_path, monkeypatch):
+    pytest.importorskip("bevad.world.sim")
+    from bevad.closed_loop.criteria import CriteriaConfig
+    from bevad.closed_loop.driver import ExpertAgent, drive
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.world.routes import heldout_split
+    from bevad.world.sim import World
+
+    routes = heldout_split(2, seed=10_000)
+    step = World.step
+
+    def flaky(self, control=None):
+        if self.instance.seed == routes[0].seed and self._frame_index >= 5:
+            raise FloatingPointError("deliberate crash at frame 5")
+        return step(self, control)
+
+    monkeypatch.setattr(World, "step", flaky)
+    cfg = EnvConfig(
+        image_height=16,
+        image_width=32,
+        criteria=CriteriaConfig(max_ticks=12),
+        record_dir=str(tmp_path),
+    )
+    failures = []
+    recs = drive(routes, ExpertAgent(), cfg, num_envs=2, progress=False, failures=failures)
+    assert [f["index"] for f in failures] == [0] and failures[0]["tick"] == 5
+    assert "deliberate crash" in failures[0]["error"] and "flaky" in failures[0]["traceback"]
+    assert recs[0].status.startswith("Failed - Simulation crashed") and recs[1].index == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["route_00001.mcap"]
