@@ -453,7 +453,8 @@ def cache_to_scene(cache, token: str, log_name: str | None = None) -> Scene:
         dyn = _dynamics(ego_state)
         t0 = _time_us(ego_state)
         tp_cls = type(ego_state.time_point)
-        ref_states = _states_at(cache.trajectory, tp_cls, [t0 + k * 100_000 for k in range(1, 41)])
+        # t0 too: NAVSIM interpolates the reference from its own first state (pdms.md 1.1)
+        ref_states = _states_at(cache.trajectory, tp_cls, [t0 + k * 100_000 for k in range(41)])
         ref_world = np.stack([_pose(s) for s in ref_states])
         path = cache.centerline
         if hasattr(path, "discrete_path"):
@@ -484,12 +485,18 @@ def cache_to_scene(cache, token: str, log_name: str | None = None) -> Scene:
     human_traj = getattr(cache, "human_trajectory", None)
     if human_traj is not None:
         human = np.asarray(human_traj.poses, dtype=np.float64)[:8]
-    past = past_dyn = None
+    past = past_dyn = past_t = None
     past_traj = getattr(cache, "past_human_trajectory", None)
     if past_traj is not None:
-        past_states = _states_at(past_traj, tp_cls, [t0 + k * 500_000 for k in (-3, -2, -1, 0)])
+        sampled = getattr(past_traj, "get_sampled_trajectory", None)
+        past_states = list(sampled()) if sampled is not None else []
+        if len(past_states) != 4:  # not the 4 logged frames: sample where they should be
+            past_states = _states_at(past_traj, tp_cls, [t0 + k * 500_000 for k in (-3, -2, -1, 0)])
         past = np.stack([_pose(s) for s in past_states])
         past_dyn = np.stack([_dynamics(s) for s in past_states])
+        past_t = np.array([_time_us(s) for s in past_states], dtype=np.int64)
+        if np.any(np.diff(past_t) <= 0):
+            past_t = None
     if log_name is None:
         log_name = str(getattr(cache, "log_name", None) or Path(str(cache.file_path)).parts[-4])
     return Scene(
@@ -506,9 +513,11 @@ def cache_to_scene(cache, token: str, log_name: str | None = None) -> Scene:
         traffic_light_red=light_status if light_ids else np.zeros((41, 0), dtype=bool),
         human_past=past,
         human_past_dynamics=past_dyn,
+        human_past_times_us=past_t,
         timestamp_us=t0,
-        reference_poses=world_to_local_poses(ref_world, origin),
+        reference_poses=world_to_local_poses(ref_world[1:], origin),
         reference_interval=0.1,
+        reference_start=world_to_local_poses(ref_world[:1], origin)[0],
     )
 
 
@@ -622,6 +631,11 @@ def merge_log_scene(cache_scene: Scene, log_scene: Scene) -> Scene:
             cache_scene.human_past_dynamics
             if cache_scene.human_past is not None
             else log_scene.human_past_dynamics
+        ),
+        human_past_times_us=(
+            cache_scene.human_past_times_us
+            if cache_scene.human_past is not None
+            else log_scene.human_past_times_us
         ),
         previous_token=cache_scene.previous_token or log_scene.previous_token,
     )

@@ -275,6 +275,7 @@ def scenes_from_openscene_log(
             traffic_light_red=red,
             human_past=poses[:NUM_HISTORY],
             human_past_dynamics=dyn[:NUM_HISTORY],
+            human_past_times_us=_past_times(window[:NUM_HISTORY]),
             agent_input=AgentInput(
                 rel[:NUM_HISTORY], dyn[:NUM_HISTORY, :2], dyn[:NUM_HISTORY, 2:], commands
             ),
@@ -285,6 +286,12 @@ def scenes_from_openscene_log(
         kept.add(token)
     log.info("%s: %d frames -> %d scenes", path.name, len(frames), len(scenes))
     return scenes
+
+
+def _past_times(frames) -> np.ndarray | None:
+    """The history frames' timestamps (EPDMS HC samples between them), if they increase."""
+    t = np.array([int(f.get("timestamp", 0)) for f in frames], dtype=np.int64)
+    return t if np.all(np.diff(t) > 0) else None
 
 
 def _relative(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:

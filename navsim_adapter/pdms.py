@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from shapely.geometry import LineString
 
+from bevad.geometry import local_to_world_poses
 from navsim_adapter.map_api import DrivableMap
 from navsim_adapter.metrics.areas import dac, ddc, ego_areas
 from navsim_adapter.metrics.boxes import ego_corners
@@ -32,7 +33,7 @@ from navsim_adapter.metrics.comfort import (
     comfort_checks,
     extended_comfort,
     history_states,
-    shift_acceleration_to_center,
+    history_times_us,
 )
 from navsim_adapter.metrics.progress import (
     normalize_progress_v1,
@@ -295,8 +296,13 @@ def _simulate_rows(
     poses: Sequence[np.ndarray],
     intervals: Sequence[float],
     cfg: ScorerConfig,
+    starts: Sequence[np.ndarray | None] | None = None,
 ) -> np.ndarray:
-    """Interpolate + simulate one proposal per scene, grouped by pose interval."""
+    """Interpolate + simulate one proposal per scene, grouped by pose interval.
+
+    ``starts[i]``: the row's own ego-frame pose at t = 0 (a cached reference's first state);
+    None puts the ego pose first. The simulation always starts from the ego state.
+    """
     out = np.zeros((len(scenes), 41, StateIndex.SIZE))
     origin = np.stack([s.ego.pose for s in scenes]) if scenes else np.zeros((0, 3))
     init = initial_state_array(
@@ -304,11 +310,17 @@ def _simulate_rows(
         np.stack([s.ego.velocity for s in scenes]) if scenes else np.zeros((0, 2)),
         np.stack([s.ego.acceleration for s in scenes]) if scenes else np.zeros((0, 2)),
     )
+    first = origin.copy()
+    for i, start in enumerate(starts or ()):
+        if start is not None:
+            first[i] = local_to_world_poses(np.asarray(start, dtype=np.float64)[None], origin[i])[0]
     groups: dict[tuple[float, int], list[int]] = {}
     for i, (p, dt) in enumerate(zip(poses, intervals, strict=True)):
         groups.setdefault((dt, len(p)), []).append(i)
     for (dt, _), idx in groups.items():
-        ref = interpolate_poses(np.stack([poses[i] for i in idx]), origin[idx], interval=dt)
+        ref = interpolate_poses(
+            np.stack([poses[i] for i in idx]), origin[idx], interval=dt, first_pose=first[idx]
+        )
         out[idx] = simulate(ref, init[idx], cfg.lqr)
     return out
 
@@ -361,13 +373,21 @@ def score_batch(
     ref_poses = [refs_all[k] for k in keep]
     good = [scenes[i] for i in ok]
     v2 = cfg.version == "v2"
+    # A scene's own reference starts at its own first state where it has one (pdms.md 1.1).
+    ref_starts = [
+        s.reference_start
+        if s.reference_poses is not None and (references is None or s.token not in references)
+        else None
+        for s in good
+    ]
     # Rows: references, agents, and (v2 filter) the logged human future.
     all_scenes = good + good + (good if v2 else [])
     all_poses = (
         [r[0] for r in ref_poses] + agent_poses + ([s.human_future for s in good] if v2 else [])
     )
     all_dt = [r[1] for r in ref_poses] + [0.5] * len(good) + ([0.5] * len(good) if v2 else [])
-    states = _simulate_rows(all_scenes, all_poses, all_dt, cfg)
+    all_starts = ref_starts + [None] * (len(all_scenes) - len(good))
+    states = _simulate_rows(all_scenes, all_poses, all_dt, cfg, all_starts)
     n = len(good)
     ref_states, agent_states = states[:n], states[n : 2 * n]
     human_states = states[2 * n :] if v2 else None
@@ -381,14 +401,15 @@ def score_batch(
             if not v2:
                 rows[i] = _score_v1(scene, ref_states[k], agent_states[k], comfort[k], cfg)
             else:
-                prev = token_row.get(scene.previous_token) if scene.previous_token else None
-                ec = (
-                    float(
-                        extended_comfort(agent_states[k : k + 1], agent_states[prev : prev + 1])[0]
+                prev = _previous_row(scene, good, token_row)
+                ec = None
+                if prev is not None:
+                    overlap = round((scene.timestamp_us - good[prev].timestamp_us) / 100_000)
+                    ec = float(
+                        extended_comfort(
+                            agent_states[k : k + 1], agent_states[prev : prev + 1], overlap=overlap
+                        )[0]
                     )
-                    if prev is not None
-                    else None
-                )
                 rows[i] = _score_v2(
                     scene, ref_states[k], agent_states[k], human_states[k], hc[k], ec, cfg
                 )
@@ -398,10 +419,41 @@ def score_batch(
     return [rows[i] for i in range(len(scenes))]
 
 
+def _previous_row(scene: Scene, good: Sequence[Scene], token_row: Mapping[str, int]) -> int | None:
+    """Row of the scene EC compares with: ``previous_token``, if scored and 0 < gap < 0.55 s.
+
+    NAVSIM's one-stage script pairs a frame with the previous scored frame of its log only
+    when they are under 0.55 s apart (``infer_start_adjacent_mapping``, the aggregator's
+    assert); a farther previous frame drops EC and its weight.
+    """
+    prev = token_row.get(scene.previous_token) if scene.previous_token else None
+    if prev is None:
+        return None
+    gap = scene.timestamp_us - good[prev].timestamp_us
+    if not 0 < gap < 550_000 or round(gap / 100_000) < 1:
+        return None
+    return prev
+
+
+def _scoring_observation(scene: Scene, cfg: ScorerConfig) -> Observation:
+    """v1.1: the 51-step GT observation. v2: 41 steps, without the tracks touching the ego at t = 0.
+
+    v2's default traffic policy (log replay) drops every track whose box intersects the
+    initial ego box from all frames, for the agent and for the human filter (``pdms.md`` 2.3).
+    """
+    if cfg.version == "v1.1":
+        return scene.observation
+    return scene.observation.truncated(41).without_initial_overlap(scene.ego.pose)
+
+
 def _pair_metrics(scene: Scene, pair: np.ndarray, cfg: ScorerConfig) -> dict[str, np.ndarray]:
-    obs = scene.observation if cfg.version == "v1.1" else scene.observation.truncated(41)
     return proposal_metrics(
-        scene, pair, obs, version=cfg.version, map_radius=cfg.map_radius, with_comfort=False
+        scene,
+        pair,
+        _scoring_observation(scene, cfg),
+        version=cfg.version,
+        map_radius=cfg.map_radius,
+        with_comfort=False,
     )
 
 
@@ -418,39 +470,58 @@ def _score_v1(scene, ref, agent, comfort, cfg: ScorerConfig) -> dict:
 
 
 def _history_comfort(scenes: Sequence[Scene], agent_states: np.ndarray) -> np.ndarray:
-    """HC per scene: the 14 logged past states + 41 simulated ones, v2 windows, at the centre."""
+    """HC per scene: the logged past samples + the 41 simulated states, v2 windows.
+
+    The past is sampled at 0.1 s over the real frame times (14 samples for frames exactly
+    0.5 s apart), so scenes are grouped by their sample times. Treated as uniform 0.1 s
+    although the last past sample -> t = 0 gap is 0.2 s (a quirk of the official code).
+    """
     out = np.ones(len(scenes))
-    idx = [k for k, s in enumerate(scenes) if s.human_past is not None]
-    if idx:
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for k, s in enumerate(scenes):
+        if s.human_past is not None:
+            key = tuple(history_times_us(_past_times(s)).tolist())
+            groups.setdefault(key, []).append(k)
+    for idx in groups.values():
         past = history_states(
             np.stack([scenes[k].human_past for k in idx]),
             np.stack([scenes[k].human_past_dynamics for k in idx]),
+            _past_times(scenes[idx[0]]),
         )
         full = np.concatenate([past, agent_states[idx]], axis=1)
-        full = shift_acceleration_to_center(full)
-        # Treated as uniform 0.1 s although -0.2 -> 0 is 0.2 s (a quirk of the official code).
-        out[idx] = comfort_checks(full, V2_WINDOWS).all(-1).astype(np.float64)
+        out[idx] = comfort_checks(full, V2_WINDOWS, at_center=True).all(-1).astype(np.float64)
     return out
 
 
+def _past_times(scene: Scene) -> np.ndarray | None:
+    """The past frames' times relative to the current frame (the last one), or None."""
+    t = scene.human_past_times_us
+    return None if t is None else t - t[-1]
+
+
 def _score_v2(scene, ref, agent, human, hc, ec, cfg: ScorerConfig) -> dict:
-    def group(second: np.ndarray, second_hc: float, second_ec) -> dict[str, float]:
-        m = _pair_metrics(scene, np.stack([ref, second]), cfg)
+    keys = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk")
+
+    def scored(rows: np.ndarray) -> dict[str, np.ndarray]:
+        m = _pair_metrics(scene, rows, cfg)
         mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
         m["ep"] = normalize_progress_v2(m["raw_progress"], mult, cfg.progress_distance_threshold)
-        vals = {k: float(m[k][1]) for k in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk")}
-        vals["hc"] = second_hc
-        vals["ec"] = float("nan") if second_ec is None else second_ec
-        return vals
+        return m
 
-    agent_vals = group(agent, hc, ec)
+    m = scored(np.stack([ref, agent]))  # the agent's EP is normalised against the reference
+    agent_vals = {k: float(m[k][1]) for k in keys}
+    agent_vals["hc"] = hc
+    agent_vals["ec"] = float("nan") if ec is None else ec
     if cfg.human_penalty_filter:
-        human_vals = group(human, 1.0, 1.0)  # the human is scored without a past: HC = 1
-        shown = {k: (1.0 if human_vals[k] == 0.0 else v) for k, v in agent_vals.items()}
-        scored = shown if cfg.human_filter_recompute else agent_vals
+        # The human is scored alone (its EP against its own progress) and without a past (HC 1).
+        h = scored(human[None])
+        human_vals = {k: float(h[k][0]) for k in keys}
+        human_vals["hc"] = 1.0
+        shown = {k: (1.0 if human_vals.get(k) == 0.0 else v) for k, v in agent_vals.items()}
+        used = shown if cfg.human_filter_recompute else agent_vals
     else:
-        shown = scored = agent_vals
-    arr = {k: np.array([v]) for k, v in scored.items()}
+        shown = used = agent_vals
+    arr = {k: np.array([v]) for k, v in used.items()}
     score = float(aggregate_v2(arr, cfg.weights_v2, with_ec=ec is not None)[0])
     row = {"token": scene.token, "valid": True, "error": ""}
     row.update(shown)

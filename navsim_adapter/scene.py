@@ -11,6 +11,7 @@ Examples:
     >>> import numpy as np
     >>> from shapely.geometry import box
     >>> from navsim_adapter.map_api import MapAPI
+from navsim_adapter.simulation import PACIFICA
     >>> scene = Scene(
     ...     token="t0", log_name="log", map_api=MapAPI("m", {"ROADBLOCK": {"1": box(-10, -5, 90, 5)}}),
     ...     ego=EgoInit(pose=np.zeros(3), velocity=np.array([5.0, 0.0]), acceleration=np.zeros(2)),
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from navsim_adapter.map_api import MapAPI
+from navsim_adapter.simulation import PACIFICA
 
 __all__ = [
     "AGENT_TYPES",
@@ -153,6 +155,32 @@ class Observation:
         idx = self.first_index()
         return np.hypot(*self.velocity[idx, np.arange(len(self))].T)
 
+    def without_initial_overlap(self, ego_pose: np.ndarray) -> Observation:
+        """The tracks whose box at step 0 does not touch the ego box at ``ego_pose`` (rear axle).
+
+        NAVSIM v2's log-replay traffic policy removes such tracks from every frame, for the
+        agent's score and for the human filter's (``pdms.md`` 2.3).
+        """
+        # Imported here: the metrics package imports this module.
+        from navsim_adapter.metrics.boxes import boxes_intersect, ego_corners
+
+        if len(self) == 0:
+            return self
+        center = ego_corners(np.asarray(ego_pose, dtype=np.float64))[4]
+        touching = self.present[0] & boxes_intersect(
+            center,
+            float(ego_pose[2]),
+            PACIFICA.length / 2,
+            PACIFICA.width / 2,
+            self.xy[0],
+            self.heading[0],
+            self.size[:, 0] / 2,
+            self.size[:, 1] / 2,
+        )
+        if not touching.any():
+            return self
+        return self.select(np.nonzero(~touching)[0])
+
     def truncated(self, num_steps: int) -> Observation:
         """The first ``num_steps`` steps (v2 uses 41)."""
         return Observation(
@@ -214,11 +242,17 @@ class Scene:
         traffic_light_red: ``[T_tl, L]`` bool red status at 0.1 s from t = 0.
         human_past: ``[4, 3]`` map-frame logged poses at -1.5, -1.0, -0.5, 0 s (EPDMS HC);
             also their ``[4, 2]`` velocities and accelerations in ``human_past_dynamics``.
+        human_past_times_us: ``[4]`` the logged frames' real timestamps (HC samples the past
+            at 0.1 s between the first and the last of them, as NAVSIM does); None assumes
+            exactly -1.5, -1.0, -0.5, 0 s.
         agent_input: planner input; built from the ego state when missing.
         timestamp_us: time of the current frame.
         previous_token: the token 0.5 s earlier in the same log (EPDMS EC), if any.
         reference_poses: optional explicit EP reference, ``[M, 3]`` ego-frame poses at
             ``reference_interval`` s from t = interval (for a metric cache); PDM-Closed otherwise.
+        reference_start: the reference's own ego-frame pose at t = 0 (a cached PDM-Closed
+            trajectory's first state, which NAVSIM interpolates from); None puts the ego pose
+            first, which is what a reference planned from the ego state starts at.
     """
 
     token: str
@@ -234,11 +268,13 @@ class Scene:
     traffic_light_red: np.ndarray = field(default_factory=lambda: np.zeros((41, 0), dtype=bool))
     human_past: np.ndarray | None = None
     human_past_dynamics: np.ndarray | None = None  # [4, 4] vx, vy, ax, ay
+    human_past_times_us: np.ndarray | None = None
     agent_input: AgentInput | None = None
     timestamp_us: int = 0
     previous_token: str | None = None
     reference_poses: np.ndarray | None = None
     reference_interval: float = 0.1
+    reference_start: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.route_lane_ids = [str(i) for i in self.route_lane_ids]
@@ -247,6 +283,10 @@ class Scene:
         self.centerline = _arr(self.centerline)
         self.command = _arr(self.command, np.int64)
         self.traffic_light_red = np.asarray(self.traffic_light_red, dtype=bool)
+        if self.human_past_times_us is not None:
+            self.human_past_times_us = _arr(self.human_past_times_us, np.int64)
+        if self.reference_start is not None:
+            self.reference_start = _arr(self.reference_start)
         if self.agent_input is None:
             self.agent_input = AgentInput(
                 ego_poses=np.zeros((1, 3)),
@@ -272,6 +312,18 @@ class Scene:
                 raise self._fail(f"{name} has shape {value.shape}, expected {shape}")
             if not np.all(np.isfinite(value)):
                 raise self._fail(f"{name} contains NaN/inf")
+        if self.reference_start is not None and (
+            self.reference_start.shape != (3,) or not np.all(np.isfinite(self.reference_start))
+        ):
+            raise self._fail(
+                f"reference_start has shape {self.reference_start.shape} or NaN/inf, "
+                "expected a finite (x, y, heading)"
+            )
+        past_t = self.human_past_times_us
+        if past_t is not None and (past_t.shape != (4,) or np.any(np.diff(past_t) <= 0)):
+            raise self._fail(
+                f"human_past_times_us is {past_t.tolist()}, expected 4 increasing timestamps"
+            )
         if self.centerline.ndim != 2 or self.centerline.shape[1] < 2 or len(self.centerline) < 2:
             raise self._fail(
                 f"centerline has shape {self.centerline.shape}, expected [K>=2, 2]; "

@@ -111,7 +111,11 @@ def initial_state_array(pose, velocity, acceleration) -> np.ndarray:
 
 
 def interpolate_poses(
-    local_poses: np.ndarray, origin: np.ndarray, interval: float = 0.5, num_states: int = 41
+    local_poses: np.ndarray,
+    origin: np.ndarray,
+    interval: float = 0.5,
+    num_states: int = 41,
+    first_pose: np.ndarray | None = None,
 ) -> np.ndarray:
     """Ego-frame poses -> ``[B, num_states, 3]`` map-frame poses at 0.1 s (``pdms.md`` 1.1).
 
@@ -120,16 +124,19 @@ def interpolate_poses(
 
     Args:
         local_poses: ``[B, M, 3]`` poses at ``interval``, 2 * interval, ... in the ego frame.
-        origin: ``[B, 3]`` map-frame initial rear-axle poses.
+        origin: ``[B, 3]`` map-frame initial rear-axle poses (the ego frame's origin).
         interval: spacing of ``local_poses`` in seconds.
         num_states: number of 0.1 s samples starting at t = 0.
+        first_pose: ``[B, 3]`` map-frame poses at t = 0 where they are not ``origin`` (a cached
+            reference trajectory's own first state); default ``origin``.
 
     Returns:
         ``[B, num_states, 3]`` map-frame poses.
     """
     local_poses = np.asarray(local_poses, dtype=np.float64)
     world = local_to_world_poses(local_poses, origin)
-    poses = np.concatenate([origin[:, None], world], axis=1)  # [B, M+1, 3]
+    start = origin if first_pose is None else np.asarray(first_pose, dtype=np.float64)
+    poses = np.concatenate([start[:, None], world], axis=1)  # [B, M+1, 3]
     poses[..., 2] = np.unwrap(poses[..., 2], axis=-1)
     t_src = np.arange(poses.shape[1]) * interval
     t_dst = np.clip(np.arange(num_states) * 0.1, 0.0, t_src[-1])

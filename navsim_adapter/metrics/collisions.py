@@ -25,11 +25,11 @@ __all__ = ["CollisionConfig", "first_true", "no_at_fault_collision", "time_to_co
 class CollisionConfig:
     """Thresholds of the collision checks (nuPlan / NAVSIM defaults)."""
 
-    stopped_ego_speed = 5e-2  # get_collision_type
-    stopped_track_speed = 5e-3  # is_track_stopped
-    stopped_speed_threshold = 5e-3  # TTC skips slower ego states
-    behind_deg = 150.0
-    ahead_deg = 20.0
+    stopped_ego_speed = 5e-2  # get_collision_type's ego test (nuPlan default 5e-02)
+    stopped_track_speed = 5e-2  # nuPlan is_track_stopped default stopped_speed_threshhold
+    stopped_speed_threshold = 5e-3  # TTC skips slower ego states (the scorer config's value)
+    behind_deg = 150.0  # nuPlan is_agent_behind default angle_tolerance
+    ahead_deg = 30.0  # nuPlan is_agent_ahead default angle_tolerance
     ttc_offsets = (0, 3, 6, 9)  # np.arange(0, 10, 3) steps of 0.1 s
 
 

@@ -82,6 +82,9 @@ class InterpolatedTrajectory:
     def end_time(self) -> TimePoint:
         return self.states[-1].time_point
 
+    def get_sampled_trajectory(self) -> list[EgoState]:
+        return list(self.states)
+
     def get_state_at_times(self, times: list[TimePoint]) -> list[EgoState]:
         t = np.array([s.time_us for s in self.states], dtype=np.float64)
         arr = np.array(

@@ -86,6 +86,32 @@ def test_scores_from_cache_equal_direct_scoring(tmp_path, scene_and_ref, version
         np.testing.assert_allclose(conv.human_past, scene.human_past)
 
 
+def test_reference_keeps_its_own_first_state_and_past_frame_times(scene_and_ref):
+    # A cached PDM-Closed trajectory whose first state is not the ego pose: the scene keeps it
+    # as reference_start (ego frame); the reference poses from 0.1 s on are unchanged. The
+    # logged past frames bring their real timestamps for HC.
+    scene, ref = scene_and_ref
+    cache = dk.metric_cache_from_scene(scene, ref, version="v2")
+    first = cache.trajectory.states[0]
+    cache.trajectory.states[0] = dk.ego_state([0.3, -0.2, 0.01], np.zeros(4), first.time_us)
+    past = cache.past_human_trajectory.states
+    past[1] = dk.ego_state(
+        [past[1].rear_axle.x, past[1].rear_axle.y, 0.0], np.zeros(4), past[1].time_us + 40
+    )
+    conv = cache_to_scene(cache, scene.token, scene.log_name)
+    np.testing.assert_allclose(conv.reference_start, [0.3, -0.2, 0.01], atol=1e-12)
+    np.testing.assert_allclose(conv.reference_poses, ref, atol=1e-9)
+    t0 = scene.timestamp_us
+    assert conv.human_past_times_us.tolist() == [
+        t0 - 1_500_000,
+        t0 - 1_000_000 + 40,
+        t0 - 500_000,
+        t0,
+    ]
+    default = cache_to_scene(dk.metric_cache_from_scene(scene, ref), scene.token, scene.log_name)
+    np.testing.assert_allclose(default.reference_start, np.zeros(3), atol=1e-12)
+
+
 def _red_light_scene():
     from shapely.geometry import box
 

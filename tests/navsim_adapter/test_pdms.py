@@ -122,17 +122,49 @@ def test_v2_human_filter_sets_columns_to_one_where_the_human_fails():
     assert legacy["nc"] == 1.0 and legacy["score"] == 0.0
 
 
-def test_v2_extended_comfort_pairs_with_previous_frame():
+@pytest.mark.parametrize(("gap_us", "paired"), [(500_000, True), (549_999, True), (600_000, False)])
+def test_v2_extended_comfort_pairs_with_previous_frame_under_0_55_s(gap_us, paired):
+    # NAVSIM pairs a frame with the previous one of its log only when 0 < gap < 0.55 s; else EC
+    # and its weight are dropped (score / 14 instead of / 16; here every metric is 1 anyway).
     prev = straight_scene(10.0, token="p", reference_poses=cv_plan(10.0), reference_interval=0.5)
     cur = straight_scene(
-        10.0, token="c", previous_token="p", reference_poses=cv_plan(10.0), reference_interval=0.5
+        10.0,
+        token="c",
+        previous_token="p",
+        timestamp_us=gap_us,
+        reference_poses=cv_plan(10.0),
+        reference_interval=0.5,
     )
     rows = {
         r["token"]: r
         for r in score_batch([prev, cur], [cv_plan(10.0)] * 2, ScorerConfig(version="v2"))
     }
-    assert np.isnan(rows["p"]["ec"]) and rows["c"]["ec"] == 1.0
+    assert np.isnan(rows["p"]["ec"])
+    assert rows["c"]["ec"] == 1.0 if paired else np.isnan(rows["c"]["ec"])
     assert rows["c"]["score"] == pytest.approx(1.0)
+
+
+def test_v2_extended_comfort_failure_weighs_2_of_16():
+    # The previous plan stood still, the current one drives: acceleration RMS over the
+    # overlap is far above 0.7 -> EC 0, and with everything else 1 the score is 14 / 16.
+    prev = straight_scene(0.0, token="p", reference_poses=cv_plan(0.0), reference_interval=0.5)
+    cur = straight_scene(
+        0.0,
+        token="c",
+        previous_token="p",
+        timestamp_us=500_000,
+        reference_poses=cv_plan(8.0),
+        reference_interval=0.5,
+    )
+    rows = {
+        r["token"]: r
+        for r in score_batch([prev, cur], [cv_plan(0.0), cv_plan(8.0)], ScorerConfig(version="v2"))
+    }
+    c = rows["c"]
+    assert c["ec"] == 0.0
+    others = {k: c[k] for k in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")}
+    expected = (5 * c["ep"] + 5 * c["ttc"] + 2 * c["lk"] + 2 * c["hc"]) / 16
+    assert c["score"] == pytest.approx(others["nc"] * others["dac"] * others["ddc"] * expected)
 
 
 def test_failing_reference_invalidates_only_that_scene(monkeypatch):

@@ -90,19 +90,6 @@ def test_ttc_ignores_tracks_behind_and_stopped_ego():
     assert m["ttc"].tolist() == [1.0]
 
 
-def test_ttc_lateral_hit_counts_only_when_ego_straddles_lanes():
-    # Ego and car at 1 m/s, the car drifting in from the left at 1 m/s: relative position
-    # (3, 4.5 - t). The first hit is state 15 (1.5 s) + 0.9 s: y overlap once
-    # 4.5 - 2.4 - 1 <= 1.1485. The angle is measured from the *current* rear axle to the
-    # centroid at step 24, (3.9, 2.1): 28 deg, not "ahead" (< 20) -> ignored in one lane.
-    car = agent("car", x=3.0, y=4.5, vx=1.0, vy=-1.0)
-    assert metrics(kinematic_states(1.0), [car])["ttc"].tolist() == [1.0]
-    # The same with the ego straddling lane_0 / lane_1 (multiple lanes): not behind -> counts.
-    car_straddle = agent("car", x=3.0, y=6.25, vx=1.0, vy=-1.0)
-    m = metrics(kinematic_states(1.0, y=1.75), [car_straddle])
-    assert m["ttc"].tolist() == [0.0]
-
-
 @pytest.mark.parametrize(("num_states", "expected"), [(32, 1.0), (41, 0.0)])
 def test_ttc_respects_the_evaluated_state_count(num_states, expected):
     from navsim_adapter.map_api import DrivableMap
