@@ -78,6 +78,11 @@ def _add_score(subparsers) -> None:
     p.add_argument("--out", default="results.csv", help="per-scene CSV (default results.csv)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all CPUs)")
     p.add_argument("--backend", choices=("process", "ray"), default="process")
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="existing Ray cluster for --backend ray (default: RAY_ADDRESS, else a local one)",
+    )
     p.add_argument("--chunk-size", type=int, default=64, help="scenes per task")
     p.add_argument(
         "--stride", type=int, default=5, help="world logs: frames between scenes (5 = 0.5 s)"
@@ -219,6 +224,7 @@ def run_score(args: argparse.Namespace) -> int:
         references=references,
         workers=args.workers,
         backend=args.backend,
+        ray_address=args.ray_address,
         chunk_size=args.chunk_size,
         progress=not args.no_progress,
     )

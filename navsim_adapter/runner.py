@@ -73,6 +73,15 @@ def _score_chunk(idx: list[int]) -> list[dict]:
     return rows
 
 
+def _score_chunk_with(state: dict, idx: list[int]) -> list[dict]:
+    """A Ray task: the run's state (from the object store) into this worker, then one chunk.
+
+    Module level on purpose: Ray pickles it by reference, so ``_STATE`` here is the module's own
+    (a nested function would be pickled by value with a private copy of ``_STATE``)."""
+    _STATE.update(state)
+    return _score_chunk(idx)
+
+
 class _PlannerFailure:
     def __init__(self, message: str) -> None:
         self.message = message
@@ -91,6 +100,7 @@ def score_scenes(
     references: Mapping[str, np.ndarray] | None = None,
     workers: int | None = None,
     backend: str = "process",
+    ray_address: str | None = None,
     chunk_size: int = 64,
     progress: bool = True,
 ) -> list[dict]:
@@ -104,6 +114,9 @@ def score_scenes(
         references: explicit EP references by token (see :func:`score_batch`).
         workers: processes (default: CPU count); 1 runs in this process.
         backend: ``process`` or ``ray``.
+        ray_address: an existing Ray cluster for ``backend="ray"`` (default: ``RAY_ADDRESS``,
+            else a local instance with ``workers`` CPUs). The scenes, planner and settings are put
+            in the object store once; each task ships a list of scene indices.
         chunk_size: scenes per task.
         progress: show a tqdm bar.
 
@@ -122,7 +135,7 @@ def score_scenes(
     results: dict[int, dict] = {}
     try:
         if backend == "ray":
-            results = _run_ray(chunks, bar)
+            results = _run_ray(chunks, bar, ray_address, workers)
         elif workers == 1 or len(chunks) == 1:
             for idx in chunks:
                 for i, row in zip(idx, _score_chunk(idx), strict=True):
@@ -141,20 +154,21 @@ def score_scenes(
     return [results[i] for i in range(len(scenes))]
 
 
-def _run_ray(chunks: list[list[int]], bar) -> dict[int, dict]:
+def _run_ray(chunks: list[list[int]], bar, address: str | None, num_cpus: int) -> dict[int, dict]:
     try:
         import ray
     except ImportError:
         raise ValueError("--backend ray needs ray: pip install 'bevad[ray]'") from None
     if not ray.is_initialized():
-        ray.init(ignore_reinit_error=True, log_to_driver=False)
-    state = ray.put(dict(_STATE))
+        address = address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    state = ray.put(dict(_STATE))  # once; every task gets the same object-store copy
 
-    @ray.remote
-    def task(state, idx):
-        _STATE.update(state)
-        return _score_chunk(idx)
-
+    # Scoring is a pure function of the chunk: a task whose worker died is simply rerun.
+    task = ray.remote(max_retries=3)(_score_chunk_with)
     futures = {task.remote(state, idx): idx for idx in chunks}
     results: dict[int, dict] = {}
     pending = list(futures)

@@ -12,6 +12,9 @@ Examples:
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 import bevad
@@ -167,13 +170,22 @@ class SyntheticSource:
         num_frames: frames per episode.
         raise_in: indices of episodes whose simulation raises ``RuntimeError`` after two frames
             were written (a crashing scenario, for the collector's failure isolation).
+        die_once: ``(index, marker)``: the first worker to run episode ``index`` writes ``marker``
+            and kills its own process mid-episode (``os._exit``), as a crashed or preempted
+            machine would; a rerun finds the marker and runs normally (tests of retries).
     """
 
     scenarios = ("SyntheticStraight", "SyntheticJunction")
 
-    def __init__(self, num_frames: int = 5, raise_in: tuple[int, ...] = ()) -> None:
+    def __init__(
+        self,
+        num_frames: int = 5,
+        raise_in: tuple[int, ...] = (),
+        die_once: tuple[int, str] | None = None,
+    ) -> None:
         self.num_frames = num_frames
         self.raise_in = tuple(raise_in)
+        self.die_once = die_once
 
     def plan(self, episodes, split, seed, scenarios):
         from bevad.world.collect import CollectError, EpisodeTask, episode_seed
@@ -196,9 +208,19 @@ class SyntheticSource:
         info.outcome = {"success": task.index % 5 != 4, "route_completion": 1.0}
         if task.index in self.raise_in:
             frames = _crash_after(frames, 2, f"synthetic crash in episode {task.index}")
+        if self.die_once is not None and task.index == self.die_once[0]:
+            frames = _die_midway(frames, Path(self.die_once[1]))
         return Episode(info, {"synthetic": True}, synthetic_scene(), frames)
 
 
 def _crash_after(frames, n: int, message: str):
     yield from frames[:n]
     raise RuntimeError(message)
+
+
+def _die_midway(frames, marker: Path):
+    for i, frame in enumerate(frames):
+        if i == len(frames) // 2 and not marker.exists():
+            marker.write_text(str(os.getpid()))
+            os._exit(13)  # no cleanup, no exception: the process is simply gone
+        yield frame

@@ -8,7 +8,12 @@ Each episode ``i`` gets its own seed (from ``--seed`` and ``i``) and the fixed n
 ``episode_<i>.mcap``, so a run can be stopped and started again: complete logs are skipped (never
 overwritten), partial ``*.mcap.partial`` files are removed, and the files that result are byte for
 byte those of an uninterrupted run. Episodes run in a process pool (``--workers``), or on Ray
-(``--backend ray``, ``pip install 'bevad[ray]'``). At the end a table gives episodes, frames and
+(``--backend ray``, ``pip install 'bevad[ray]'``): a local Ray instance with ``--workers`` CPUs,
+or an existing cluster given by ``--ray-address`` or ``RAY_ADDRESS``. A Ray task ships only its
+episode's plan (the source and settings are put in the object store once) and writes its log
+under ``--out`` itself, so on a multi-node cluster ``--out`` must be a shared filesystem. A task
+whose worker dies is retried (``--ray-retries``); it rewrites its own ``.partial`` file, so the
+log is the same as if nothing had happened. At the end a table gives episodes, frames and
 expert success per scenario.
 
 An episode that raises does not end the run: its partial log is removed, the failure (scenario,
@@ -123,6 +128,9 @@ class CollectConfig:
         height: image height.
         workers: worker processes (1 runs in this process).
         backend: ``process`` (concurrent.futures) or ``ray``.
+        ray_address: an existing Ray cluster (``auto``, ``ray://host:10001``, ...); None starts
+            a local instance with ``workers`` CPUs unless ``RAY_ADDRESS`` is set.
+        ray_retries: how often Ray reruns an episode whose worker died.
         jpeg_quality: JPEG quality of the logged images.
         compression: MCAP chunk compression (``zstd``, ``lz4``, ``none``).
         randomize_lighting: draw lighting and colours per episode (seeded by the episode).
@@ -139,6 +147,8 @@ class CollectConfig:
     height: int = 128
     workers: int = 1
     backend: str = "process"
+    ray_address: str | None = None
+    ray_retries: int = 3
     jpeg_quality: int = 90
     compression: str = "zstd"
     randomize_lighting: bool = False
@@ -155,6 +165,8 @@ class CollectConfig:
             raise CollectError(f"--workers must be >= 1, got {self.workers!r}")
         if self.backend not in BACKENDS:
             raise CollectError(f"--backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
+        if not isinstance(self.ray_retries, int) or self.ray_retries < 0:
+            raise CollectError(f"--ray-retries must be >= 0, got {self.ray_retries!r}")
         if self.max_frames is not None and self.max_frames < 1:
             raise CollectError(f"--max-frames must be >= 1, got {self.max_frames}")
         if self.seed < 0:
@@ -484,23 +496,44 @@ def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig
 
 def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
     try:
-        import ray
+        ray = connect_ray(cfg.ray_address, cfg.workers)
     except ImportError as err:
         raise CollectError(
             "--backend ray needs Ray, which is not installed: pip install 'bevad[ray]' "
             "(or use the default --backend process)"
         ) from err
+    # max_retries reruns a task whose worker process died; run_isolated turns an episode that
+    # raised into a recorded failure, so only deaths that outlive the retries surface here.
+    remote = ray.remote(num_cpus=1, max_retries=cfg.ray_retries)(run_isolated)
+    source_ref, cfg_ref = ray.put(source), ray.put(cfg)  # once, not pickled into every task
+    pending = {remote.remote(task, source_ref, cfg_ref): task for task in tasks}
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            task = pending.pop(done[0])
+            try:
+                yield ray.get(done[0])
+            except Exception as err:  # the worker died more often than it was retried
+                yield _failure(task, err, traceback.format_exc())
+    finally:  # an interrupted run leaves no task writing behind the user's back
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        if pending:  # cancelling is asynchronous: let the killed tasks be gone before returning
+            ray.wait(list(pending), num_returns=len(pending), timeout=60)
+
+
+def connect_ray(address: str | None, num_cpus: int):
+    """Ray, connected: to ``address`` (or ``RAY_ADDRESS``) when given, else a new local instance
+    with ``num_cpus`` CPUs. A session that is already connected is used as it is."""
+    import ray
+
     if not ray.is_initialized():
-        ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(run_isolated)
-    pending = {remote.remote(task, source, cfg): task for task in tasks}
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        task = pending.pop(done[0])
-        try:
-            yield ray.get(done[0])
-        except Exception as err:  # the worker died
-            yield _failure(task, err, traceback.format_exc())
+        address = address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    return ray
 
 
 # --- the built-in world ------------------------------------------------------------------------
@@ -584,6 +617,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--height", type=int, default=128, help="camera image height (default 128)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--backend", choices=BACKENDS, default="process", help="process pool or Ray")
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="existing Ray cluster to run on (default: RAY_ADDRESS, else a local instance)",
+    )
+    p.add_argument(
+        "--ray-retries", type=int, default=3, help="reruns of an episode whose Ray worker died"
+    )
     p.add_argument("--jpeg-quality", type=int, default=90)
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--randomize-lighting", action="store_true", help="per-episode lighting/colours")
@@ -603,6 +644,8 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         workers=args.workers,
         backend=args.backend,
+        ray_address=args.ray_address,
+        ray_retries=args.ray_retries,
         jpeg_quality=args.jpeg_quality,
         compression=args.compression,
         randomize_lighting=args.randomize_lighting,

@@ -1,5 +1,5 @@
 import argparse
-import importlib.util
+import sys
 
 import pytest
 
@@ -106,8 +106,8 @@ def test_bad_settings_are_named(tmp_path):
         CollectConfig(out=tmp_path, episodes=1, width=2)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
-def test_ray_backend_without_ray_says_how_to_install(tmp_path):
+def test_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError, as when absent
     with pytest.raises(CollectError, match=r"pip install 'bevad\[ray\]'"):
         collect(_cfg(tmp_path, backend="ray"), SyntheticSource(num_frames=2))
 

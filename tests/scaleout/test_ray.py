@@ -1,0 +1,153 @@
+"""The Ray backends of ``bevad collect`` and ``bevad score`` on a real local Ray cluster.
+
+The fixture starts a head node with ``ray start --head`` on 127.0.0.1 (as a user's cluster
+would be) and the code under test connects to its address; nothing reaches beyond loopback.
+"""
+
+import dataclasses
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from bevad.logs.testing import SyntheticSource  # noqa: E402
+from bevad.world.collect import CollectConfig, collect  # noqa: E402
+from navsim_adapter.baselines import ConstantVelocityPlanner  # noqa: E402
+from navsim_adapter.runner import score_scenes  # noqa: E402
+from navsim_adapter.testing import agent, straight_scene  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A two-CPU Ray head on loopback; yields its address, stops it afterwards."""
+    ray_bin = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
+    env.pop("RAY_ADDRESS", None)
+    start = [str(ray_bin), "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
+    start += ["--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]
+    done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    address = f"127.0.0.1:{port}"
+    try:
+        yield address
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+
+
+def _cfg(out, **kw):
+    base = dict(out=out, episodes=5, seed=7, width=64, height=32, progress=False)
+    base.update(kw)
+    return CollectConfig(**base)
+
+
+def _files(d):
+    return {p.name: p.read_bytes() for p in sorted(Path(d).glob("*.mcap*"))}
+
+
+@pytest.fixture(scope="module")
+def pool_logs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pool")
+    collect(_cfg(out, workers=2), SyntheticSource(num_frames=3))
+    return out
+
+
+def test_ray_collect_gives_the_process_pools_bytes(cluster, pool_logs, tmp_path):
+    result = collect(_cfg(tmp_path, backend="ray", ray_address=cluster), SyntheticSource(3))
+    assert [e.index for e in result.episodes] == [0, 1, 2, 3, 4]
+    assert _files(tmp_path) == _files(pool_logs)
+    assert ray.is_initialized() and ray.get_runtime_context().gcs_address == cluster
+
+
+def test_a_ray_worker_killed_midway_is_retried_nothing_lost_or_doubled(
+    cluster, pool_logs, tmp_path
+):
+    marker = tmp_path / "died.pid"
+    out = tmp_path / "logs"
+    source = SyntheticSource(3, die_once=(2, str(marker)))
+    result = collect(_cfg(out, backend="ray", ray_address=cluster), source)
+    assert marker.exists(), "the worker was supposed to die once"
+    assert [e.index for e in result.episodes] == [0, 1, 2, 3, 4]  # each once
+    assert _files(out) == _files(pool_logs)  # no .partial left, every log as without the crash
+
+
+def test_a_worker_dead_beyond_its_retries_is_a_recorded_failure_and_rerun_completes_it(
+    cluster, pool_logs, tmp_path
+):
+    marker = tmp_path / "died.pid"
+    source = SyntheticSource(3, die_once=(1, str(marker)))
+    cfg = _cfg(tmp_path, backend="ray", ray_address=cluster, ray_retries=0)
+    first = collect(cfg, source)
+    assert marker.exists()
+    assert [f.index for f in first.failures] == [1]
+    assert [e.index for e in first.episodes] == [0, 2, 3, 4]
+    assert not (tmp_path / "episode_000001.mcap").exists()
+    # the rerun collects exactly the failed episode; the files end as an undisturbed run's
+    second = collect(_cfg(tmp_path, backend="ray", ray_address=cluster), source)
+    assert [e.skipped for e in second.episodes] == [True, False, True, True, True]
+    assert not second.failures
+    assert {k: v for k, v in _files(tmp_path).items() if k.endswith(".mcap")} == _files(pool_logs)
+
+
+def test_ray_resume_skips_complete_logs(cluster, pool_logs, tmp_path):
+    for name in ("episode_000000.mcap", "episode_000003.mcap"):
+        shutil.copy(pool_logs / name, tmp_path / name)
+    result = collect(_cfg(tmp_path, backend="ray", ray_address=cluster), SyntheticSource(3))
+    assert [e.skipped for e in result.episodes] == [True, False, False, True, False]
+    assert _files(tmp_path) == _files(pool_logs)
+
+
+def _scenes():
+    out = []
+    for i in range(12):
+        speed = 2.0 + i
+        agents = [agent("car", x=12.0 + 2 * i)] if i % 3 == 0 else []
+        scene = straight_scene(speed, agents, token=f"s{i:02d}")
+        out.append(dataclasses.replace(scene, log_name=f"log{i % 4}"))
+    return out
+
+
+def test_ray_scoring_equals_the_process_pool(cluster):
+    scenes = _scenes()
+    kw = dict(planner=ConstantVelocityPlanner(), chunk_size=2, progress=False)
+    local = score_scenes(scenes, workers=1, **kw)
+    pool = score_scenes(scenes, workers=2, **kw)
+    on_ray = score_scenes(scenes, backend="ray", ray_address=cluster, **kw)
+    assert [r["token"] for r in on_ray] == [s.token for s in scenes]
+    for a, b, c in zip(local, pool, on_ray, strict=True):
+        assert a.keys() == c.keys()
+        for k in a:
+            if isinstance(a[k], float):
+                np.testing.assert_equal(a[k], c[k])
+                np.testing.assert_equal(a[k], b[k])
+            else:
+                assert a[k] == b[k] == c[k], k
+
+
+def test_bevad_score_cli_on_ray(cluster, tmp_path, capsys):
+    from bevad.cli import main
+    from navsim_adapter.scene_io import save_scenes
+
+    path = save_scenes(_scenes(), tmp_path / "s.scenes.pkl")
+    args = ["score", "--scenes", str(path), "--planner", "constant_velocity", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "p.csv"), "--workers", "2"]) == 0
+    ray_args = ["--backend", "ray", "--ray-address", cluster, "--out", str(tmp_path / "r.csv")]
+    assert main([*args, *ray_args]) == 0
+    assert (tmp_path / "p.csv").read_text() == (tmp_path / "r.csv").read_text()
