@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.interpolate import PchipInterpolator
 
 __all__ = [
@@ -113,9 +114,7 @@ def trajectory_to_speed(trajectory: np.ndarray, dt: float = 0.2) -> np.ndarray:
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     points = np.concatenate([np.zeros((1, 2)), traj[:, :2]], axis=0)
-    s = _arc_length(points)
-    edge = 2 if len(s) >= 3 else 1
-    return np.maximum(np.gradient(s, dt, edge_order=edge)[1:], 0.0)
+    return distance_to_speed(_arc_length(points)[1:], dt)
 
 
 def speed_to_distance(
@@ -137,11 +136,46 @@ def speed_to_distance(
     return np.cumsum(0.5 * (full[1:] + full[:-1]) * dt)
 
 
-def distance_to_speed(distance: np.ndarray, dt: float = 0.2) -> np.ndarray:
-    """Speed profile from cumulative distances (second-order difference quotient, s = 0 at t = 0)."""
-    d = np.concatenate([[0.0], np.asarray(distance, dtype=np.float64).reshape(-1)])
-    edge = 2 if len(d) >= 3 else 1
-    return np.maximum(np.gradient(d, dt, edge_order=edge)[1:], 0.0)
+def distance_to_speed(distance, dt: float = 0.2):
+    """Speed profile from cumulative distances (second-order difference quotient, s = 0 at t = 0).
+
+    The one implementation of the planned speed: the controller's conversions and the plan
+    representations' ``decode`` (``plan.speed``) both call it. With the origin ``d_0 = 0``
+    prepended, step i gets the central difference ``(d_{i+1} - d_{i-1}) / (2 dt)`` and the last
+    step the second-order one-sided ``(3 d_N - 4 d_{N-1} + d_{N-2}) / (2 dt)`` (NumPy's
+    ``gradient(..., edge_order=2)``; a single step falls back to ``d_1 / dt``); speeds are clipped
+    at 0. A backward difference ``(d_i - d_{i-1}) / dt`` is the mean speed over the step *ending*
+    at t_i, half a step late, and follows every jag of a predicted profile.
+
+    Args:
+        distance: ``[..., N_t]`` travelled distances (m) at ``dt, 2 dt, ...``; a NumPy array or
+            a torch tensor (batched over the leading dims; torch keeps dtype and device).
+        dt: seconds between steps.
+
+    Returns:
+        ``[..., N_t]`` speeds (m/s), the same type as ``distance``.
+
+    Examples:
+        >>> distance_to_speed(np.array([1.0, 2.5, 3.0]), dt=0.5).tolist()
+        [2.5, 2.0, 0.0]
+    """
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    if isinstance(distance, torch.Tensor):
+        return _central_speed(distance, dt)
+    d = torch.from_numpy(np.asarray(distance, dtype=np.float64))
+    return _central_speed(d, dt).numpy()
+
+
+def _central_speed(distance: torch.Tensor, dt: float) -> torch.Tensor:
+    if distance.dim() == 0 or distance.shape[-1] == 0:
+        raise ValueError(f"distance must be [..., N_t >= 1], got shape {list(distance.shape)}")
+    d = torch.cat([torch.zeros_like(distance[..., :1]), distance], -1)  # [..., N_t + 1]
+    if d.shape[-1] == 2:
+        return ((d[..., 1:] - d[..., :1]) / dt).clamp(min=0.0)
+    inner = (d[..., 2:] - d[..., :-2]) / (2 * dt)
+    last = (3 * d[..., -1:] - 4 * d[..., -2:-1] + d[..., -3:-2]) / (2 * dt)
+    return torch.cat([inner, last], -1).clamp(min=0.0)
 
 
 def path_speed_to_trajectory(

@@ -30,6 +30,7 @@ import math
 
 import torch
 
+from bevad.control.conversions import distance_to_speed
 from tensordict_specs import keys as K
 
 __all__ = [
@@ -212,9 +213,8 @@ class PlanRepresentation(abc.ABC):
         ...
 
     def _speed_from_distance(self, distance: torch.Tensor) -> torch.Tensor:
-        # backward difference with d(0) = 0: the mean speed over the step ending at t_i.
-        prev = torch.cat([torch.zeros_like(distance[..., :1]), distance[..., :-1]], -1)
-        return (distance - prev) / self.trajectory_dt
+        # central differences, the reference's and the controller's (one implementation)
+        return distance_to_speed(distance, self.trajectory_dt)
 
     def _path_from_points(self, points: torch.Tensor) -> torch.Tensor:
         s = self.path_spacing * torch.arange(

@@ -91,3 +91,33 @@ def test_bad_inputs_are_named():
         path_speed_to_trajectory(np.full((3, 2), np.inf), np.ones(3))
     with pytest.raises(ValueError, match="dt must be > 0"):
         trajectory_to_speed(np.zeros((3, 2)), dt=0.0)
+
+
+def test_distance_to_speed_central_differences_by_hand():
+    # the jagged prediction: backward differences give 1.1 m/s at 0.4 s, central 3.625
+    dist = np.array([2.15, 2.37, 3.6, 5.0])
+    # v1 = (2.37 - 0) / 0.4, v2 = (3.6 - 2.15) / 0.4, v3 = (5.0 - 2.37) / 0.4,
+    # v4 = (3 * 5.0 - 4 * 3.6 + 2.37) / 0.4 (second-order one-sided at the end)
+    expected = [5.925, 3.625, 6.575, 7.425]
+    np.testing.assert_allclose(distance_to_speed(dist, DT), expected, atol=1e-12)
+    # one step: forward difference from the origin; negative speeds clip to 0
+    assert distance_to_speed(np.array([1.0]), 0.5).tolist() == [2.0]
+    assert distance_to_speed(np.array([1.0, 0.0, 0.0]), 1.0).tolist() == [0.0, 0.0, 0.5]
+
+
+def test_distance_to_speed_torch_batched_matches_numpy():
+    import torch
+
+    rng = np.random.default_rng(0)
+    dist = np.cumsum(rng.uniform(0.0, 2.0, (3, 4, 15)), -1)
+    got = distance_to_speed(torch.tensor(dist, dtype=torch.float32), DT)
+    assert got.dtype == torch.float32 and got.shape == (3, 4, 15)
+    for idx in np.ndindex(3, 4):
+        np.testing.assert_allclose(got[idx].numpy(), distance_to_speed(dist[idx], DT), atol=1e-5)
+
+
+def test_distance_to_speed_rejects_bad_input():
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        distance_to_speed(np.ones(3), 0.0)
+    with pytest.raises(ValueError, match=r"N_t >= 1"):
+        distance_to_speed(np.ones(0), 0.2)

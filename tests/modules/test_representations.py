@@ -135,3 +135,21 @@ def test_valid_defaults_to_all_true_without_masks():
     valid = rep.valid({K.TARGET_PATH: torch.zeros(3, 30, 2), K.TARGET_DISTANCE: torch.zeros(3, 15)})
     assert valid["path"].shape == (3, 30) and valid["distance"].shape == (3, 15)
     assert bool(valid["path"].all() and valid["distance"].all())
+
+
+def test_decoded_speed_is_the_central_difference_of_the_distance_profile():
+    """plan.speed follows the reference: central differences, not the backward difference."""
+    rep = DisentangledRepresentation()
+    path = torch.stack([torch.arange(1.0, 31.0), torch.zeros(30)], -1)
+    dist = torch.tensor([2.15, 2.37] + [2.37 + 1.4 * i for i in range(1, 14)])
+    plan = rep.decode(rep.encode({K.TARGET_PATH: path, K.TARGET_DISTANCE: dist}))
+    speed = plan[K.PLAN_SPEED]
+    # by hand: 0.2 s -> (2.37 - 0) / 0.4; 0.4 s -> (3.77 - 2.15) / 0.4 (backward would be 1.1)
+    assert speed[0].item() == pytest.approx(5.925, abs=1e-4)
+    assert speed[1].item() == pytest.approx(4.05, abs=1e-4)
+    assert torch.allclose(speed[2:], torch.full((13,), 7.0), atol=1e-4)  # 1.4 m per 0.2 s
+    ent = EntangledRepresentation()
+    traj = torch.stack([dist, torch.zeros(15), torch.zeros(15)], -1)
+    assert torch.allclose(
+        ent.decode(ent.encode({K.TARGET_TRAJECTORY: traj}))[K.PLAN_SPEED], speed, atol=1e-4
+    )
