@@ -1,6 +1,7 @@
 """Closed-loop driving: leaderboard metrics, route criteria, and (with the world) the TorchRL env.
 
-``metrics`` scores per-route records (DS, SR, IR_s, IR_d, Bench2Drive abilities); ``results``
+``metrics`` scores per-route records (DS, SR, IR_s, IR_d; ``abilities``: Bench2Drive's
+multi-ability scores); ``results``
 reads and writes the CARLA Leaderboard 2.0 results JSON; ``criteria`` turns per-tick world facts
 into a leaderboard record.
 """

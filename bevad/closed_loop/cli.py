@@ -5,6 +5,7 @@
     bevad drive --policy runs/bevad_s/checkpoint --routes 220 --out runs/drive
     bevad drive --agent expert --routes 4 --record-mcap --out runs/drive   # MCAP log per route
     bevad drive --score-results results/*.json --num-routes 220 # real CARLA / Bench2Drive JSONs
+    bevad drive --score-results lb2.json --min-speed-penalty drop   # an LB 2.0 run by B2D's rule
 
 Routes come from the world's held-out split (maps never used for training):
 ``heldout_split(--routes, seed=--route-seed)``. The results table shows DS, SR, RC, the penalty,
@@ -48,6 +49,10 @@ def _summary_dict(s: ClosedLoopSummary) -> dict:
         "efficiency": s.efficiency,
         "missing": s.missing,
         "failed": [list(f) for f in s.failed],
+        "started": s.started,
+        "duplicates": s.duplicates,
+        "score_disagreements": [list(d) for d in s.score_disagreements],
+        "denominator": s.denominator,
     }
 
 
@@ -66,6 +71,7 @@ def _score(args: argparse.Namespace) -> int:
         routes_xml=args.routes_xml,
         junction_thresholds=thresholds,
         ability_version=args.ability_version,
+        min_speed_penalty={"stored": None, "keep": True, "drop": False}[args.min_speed_penalty],
     )
     print(summary.table())
     if args.out:
@@ -291,7 +297,10 @@ def add_parser(subparsers) -> None:
         help="CARLA Leaderboard 2.0 / Bench2Drive results JSONs (merged)",
     )
     score.add_argument(
-        "--num-routes", type=int, help="planned routes N (Bench2Drive: 220); missing routes count 0"
+        "--num-routes",
+        type=int,
+        help="planned routes N; missing routes count 0 (default: the routes XML's, else 220 for "
+        "Bench2Drive records as merge_route_json.py, else the files' progress; printed)",
     )
     score.add_argument(
         "--routes-xml", metavar="XML", help="the routes XML: N and the scenario type of each route"
@@ -306,5 +315,13 @@ def add_parser(subparsers) -> None:
         choices=["0.0.3", "0.0.4"],
         default="0.0.3",
         help="Bench2Drive multi-ability rule (default 0.0.3, as published)",
+    )
+    score.add_argument(
+        "--min-speed-penalty",
+        choices=["stored", "keep", "drop"],
+        default="stored",
+        help="stored: each record's stored DS, as the official tools (Bench2Drive leaves min speed "
+        "out, LB 2.0 keeps it); keep / drop: recompute every DS with / without LB 2.0's min-speed "
+        "factor",
     )
     p.set_defaults(func=run)

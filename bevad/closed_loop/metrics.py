@@ -15,8 +15,13 @@ infraction messages, route completion). Everything else derives from records:
   #pedestrian collisions + #red lights + #stop signs) / N (paper supplementary, "Metrics").
 * **Multi-ability** (Bench2Drive ``ability_benchmark.py``): each route's scenario type adds to
   every ability that lists it; Traffic_Signs also checks the junction was passed (v0.0.3 by
-  default, as in the published tables and BevAD's code). Routes without a record are left out of
-  the ability denominators, as Bench2Drive does.
+  default, as in the published tables and BevAD's code). Each route counts once (its first
+  record), and routes without a record are left out of the ability denominators, as Bench2Drive
+  does. Bench2Drive records name the scenario instance (``Accident_1``); its type is the name
+  without the ``_<n>`` suffix (:func:`scenario_type`).
+* **Stored scores**: a record read from a results file keeps its stored ``score_penalty`` and
+  ``score_composed`` (what the official tools sum); they are recomputed from the messages only
+  when absent, and :meth:`RouteRecord.score_disagreement` compares the two.
 
 Numbers and rules: ``shared/specs/closed-loop-metrics.md`` (from the leaderboard-2.0 and
 Bench2Drive code).
@@ -36,12 +41,22 @@ from __future__ import annotations
 import logging
 import math
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from bevad.closed_loop.abilities import (
+    ABILITIES,
+    abilities_for_scenario,
+    ability_scores,
+    route_key,
+    scenario_type,
+)
+
 __all__ = [
     "ABILITIES",
+    "BENCH2DRIVE_NUM_ROUTES",
     "INFRACTION_KEYS",
     "PENALTY_FACTORS",
     "ClosedLoopSummary",
@@ -50,6 +65,8 @@ __all__ = [
     "ability_scores",
     "infraction_penalty",
     "parse_outside_lanes",
+    "route_key",
+    "scenario_type",
     "summarize",
 ]
 
@@ -86,39 +103,13 @@ MIN_SPEED_FACTOR = 0.7
 #: Events that end a route without a penalty.
 ROUTE_ENDING = ("route_dev", "vehicle_blocked", "route_timeout")
 
-#: Bench2Drive abilities -> scenario types (``ability_benchmark.py``).
-ABILITIES: dict[str, tuple[str, ...]] = {
-    "Overtaking": (
-        "Accident", "AccidentTwoWays", "ConstructionObstacle", "ConstructionObstacleTwoWays",
-        "HazardAtSideLane", "HazardAtSideLaneTwoWays", "ParkedObstacle", "ParkedObstacleTwoWays",
-        "VehicleOpensDoorTwoWays",
-    ),
-    "Merging": (
-        "CrossingBicycleFlow", "EnterActorFlow", "HighwayExit", "HighwayCutIn",
-        "InterurbanActorFlow", "InterurbanAdvancedActorFlow", "MergerIntoSlowTraffic",
-        "MergerIntoSlowTrafficV2", "NonSignalizedJunctionLeftTurn",
-        "NonSignalizedJunctionRightTurn", "NonSignalizedJunctionLeftTurnEnterFlow", "ParkingExit",
-        "SequentialLaneChange", "SignalizedJunctionLeftTurn", "SignalizedJunctionRightTurn",
-        "SignalizedJunctionLeftTurnEnterFlow",
-    ),
-    "Emergency_Brake": (
-        "BlockedIntersection", "DynamicObjectCrossing", "HardBreakRoute",
-        "OppositeVehicleTakingPriority", "OppositeVehicleRunningRedLight", "ParkingCutIn",
-        "PedestrianCrossing", "ParkingCrossingPedestrian", "StaticCutIn", "VehicleTurningRoute",
-        "VehicleTurningRoutePedestrian", "ControlLoss",
-    ),
-    "Give_Way": ("InvadingTurn", "YieldToEmergencyVehicle"),
-    "Traffic_Signs": (
-        "BlockedIntersection", "OppositeVehicleTakingPriority", "OppositeVehicleRunningRedLight",
-        "PedestrianCrossing", "VehicleTurningRoute", "VehicleTurningRoutePedestrian",
-        "EnterActorFlow", "CrossingBicycleFlow", "NonSignalizedJunctionLeftTurn",
-        "NonSignalizedJunctionRightTurn", "NonSignalizedJunctionLeftTurnEnterFlow",
-        "SignalizedJunctionLeftTurn", "SignalizedJunctionRightTurn",
-        "SignalizedJunctionLeftTurnEnterFlow", "T_Junction", "VanillaNonSignalizedTurn",
-        "VanillaSignalizedTurnEncounterGreenLight", "VanillaSignalizedTurnEncounterRedLight",
-        "VanillaNonSignalizedTurnEncounterStopsign",
-    ),
-}  # fmt: skip
+#: Bench2Drive's planned routes: ``merge_route_json.py`` always divides DS and SR by 220.
+BENCH2DRIVE_NUM_ROUTES = 220
+#: Stored vs recomputed scores differing by less than this are rounding, not a disagreement: the
+#: off-lane percentage in the message has 2 decimals, so the factor is off by <= 5e-5 and the DS
+#: (RC <= 100) by <= 0.005.
+PENALTY_TOLERANCE = 1e-4
+DS_TOLERANCE = 0.01
 
 _OUTSIDE_RE = re.compile(
     r"for about ([-+0-9.eE]+) meters \(([-+0-9.eE]+)% of the completed route\)"
@@ -192,11 +183,6 @@ def infraction_penalty(
     return round(max(penalty, 0.0), 6)
 
 
-def abilities_for_scenario(scenario_type: str) -> list[str]:
-    """Bench2Drive abilities that list ``scenario_type`` (possibly none)."""
-    return [name for name, types in ABILITIES.items() if scenario_type in types]
-
-
 @dataclass
 class RouteRecord:
     """One route's result, as a leaderboard record plus what the ability scores need.
@@ -210,7 +196,7 @@ class RouteRecord:
             got blocked``, ``Agent timed out``, ``Simulation crashed``, ``Agent crashed``, ...);
             only used when ``status`` is None.
         index: position in the route list.
-        scenario_name: the route's scenario type (Bench2Drive adds it to records).
+        scenario_name: the route's scenario type, or a Bench2Drive scenario name ``<Type>_<n>``.
         abilities: abilities the route tests; from ``scenario_name`` when None.
         junction_threshold: Bench2Drive's (c + 8) / #waypoints for the Traffic_Signs junction
             check (None: unknown; the check then counts as not passed).
@@ -220,7 +206,11 @@ class RouteRecord:
         town_name: map name.
         weather_id: weather index (Bench2Drive).
         save_name: per-route log folder (Bench2Drive).
-        min_speed_penalty: score with LB 2.0's min-speed factor (off: Bench2Drive / BevAD).
+        min_speed_penalty: recompute with LB 2.0's min-speed factor (off: Bench2Drive / BevAD).
+        other_infractions: keys outside the leaderboard's 12, kept from a results file as the
+            official tools keep them: an entry blocks success, but has no known penalty factor.
+        stored_penalty: ``score_penalty`` as stored in a results file (None: recompute).
+        stored_driving_score: ``score_composed`` as stored in a results file (None: recompute).
     """
 
     route_id: str
@@ -239,6 +229,9 @@ class RouteRecord:
     weather_id: int | None = None
     save_name: str | None = None
     min_speed_penalty: bool = False
+    other_infractions: dict[str, list[str]] = field(default_factory=dict)
+    stored_penalty: float | None = None
+    stored_driving_score: float | None = None
 
     def __post_init__(self) -> None:
         if not (
@@ -274,21 +267,56 @@ class RouteRecord:
 
     @property
     def num_infractions(self) -> int:
-        return sum(len(v) for v in self.infractions.values())
+        every = (*self.infractions.values(), *self.other_infractions.values())
+        return sum(len(v) for v in every)
 
     @property
     def penalty(self) -> float:
+        """``score_penalty``: the stored one when read from a file, else recomputed."""
+        return self.stored_penalty if self.stored_penalty is not None else self.recomputed_penalty
+
+    @property
+    def recomputed_penalty(self) -> float:
+        """The penalty recomputed from the infraction messages.
+
+        A ``Started`` record (the route began but was never scored) keeps the leaderboard's
+        initial ``score_penalty`` of 0 (``statistics_manager.RouteRecord.__init__``).
+        """
+        if self.status == "Started":
+            return 0.0
+        unknown = sorted(k for k, v in self.other_infractions.items() if v)
+        if unknown:
+            raise ValueError(
+                f"route {self.route_id}: cannot recompute the penalty, infraction keys {unknown} "
+                f"have no leaderboard factor (known: {list(INFRACTION_KEYS)})"
+            )
         return infraction_penalty(self.infractions, min_speed_penalty=self.min_speed_penalty)
 
     @property
     def driving_score(self) -> float:
-        """``score_composed`` = max(RC x penalty, 0), rounded to 6 dp."""
+        """``score_composed``: the stored one when read from a file, else max(RC x penalty, 0)."""
+        if self.stored_driving_score is not None:
+            return self.stored_driving_score
         return round(max(self.route_completion * self.penalty, 0.0), 6)
+
+    def score_disagreement(self) -> tuple[float, float] | None:
+        """``(stored DS, recomputed DS)`` when the stored scores differ from the recomputed ones
+        by more than rounding (``PENALTY_TOLERANCE``, ``DS_TOLERANCE``); None otherwise or when
+        nothing is stored."""
+        if self.stored_penalty is None and self.stored_driving_score is None:
+            return None
+        penalty = self.recomputed_penalty
+        ds = round(max(self.route_completion * penalty, 0.0), 6)
+        off_penalty = abs(self.penalty - penalty) > PENALTY_TOLERANCE
+        if off_penalty or abs(self.driving_score - ds) > DS_TOLERANCE:
+            return self.driving_score, ds
+        return None
 
     @property
     def success(self) -> bool:
         """Bench2Drive's rule: finished, and no infraction other than min speed."""
-        clean = all(not v for k, v in self.infractions.items() if k != "min_speed_infractions")
+        every = {**self.other_infractions, **self.infractions}
+        clean = all(not v for k, v in every.items() if k != "min_speed_infractions")
         return self.status in _SUCCESS_STATUSES and clean
 
     @property
@@ -309,7 +337,9 @@ class RouteRecord:
             "route_id": self.route_id,
             "status": self.status,
             "num_infractions": self.num_infractions,
-            "infractions": {k: list(v) for k, v in self.infractions.items()},
+            "infractions": {
+                k: list(v) for k, v in {**self.infractions, **self.other_infractions}.items()
+            },
             "scores": {
                 "score_route": self.route_completion,
                 "score_penalty": self.penalty,
@@ -331,77 +361,98 @@ class RouteRecord:
         return out
 
     @classmethod
-    def from_json(cls, record: Mapping[str, Any], *, source: str = "record") -> RouteRecord:
-        """Read a leaderboard / Bench2Drive record dict; the stored scores are cross-checked."""
-        try:
-            scores = record["scores"]
-            infractions = {
-                k: list(v) for k, v in record.get("infractions", {}).items() if k in INFRACTION_KEYS
-            }
-            unknown = sorted(set(record.get("infractions", {})) - set(INFRACTION_KEYS))
-            if unknown:
-                log.warning("%s: ignoring unknown infraction keys %s", source, unknown)
-            meta = record.get("meta", {})
-            return cls(
-                route_id=str(record["route_id"]),
-                route_completion=float(scores["score_route"]),
-                infractions=infractions,
-                status=str(record["status"]),
-                index=int(record.get("index", 0)),
-                scenario_name=record.get("scenario_name"),
-                abilities=record.get("abilities"),
-                junction_threshold=record.get("junction_threshold"),
-                route_length=float(meta.get("route_length", 0.0)),
-                duration_game=float(meta.get("duration_game", 0.0)),
-                duration_system=float(meta.get("duration_system", 0.0)),
-                town_name=record.get("town_name"),
-                weather_id=record.get("weather_id"),
-                save_name=record.get("save_name"),
-            )
-        except KeyError as err:
-            raise ValueError(
-                f"{source}: route record lacks field {err.args[0]!r} (need route_id, status, scores.score_route)"
-            ) from err
+    def from_json(cls, record: Any, *, source: str = "record") -> RouteRecord:
+        """Read a leaderboard / Bench2Drive record dict, keeping its stored scores.
 
+        The min-speed rule for recomputing is Bench2Drive's (none) for a record with
+        ``save_name`` (the fork's per-route log folder), LB 2.0's otherwise.
 
-def ability_scores(
-    records: Iterable[RouteRecord],
-    *,
-    version: str = "0.0.3",
-) -> dict[str, float]:
-    """Bench2Drive multi-ability success fractions and their mean (percent, 0-100).
-
-    Args:
-        records: the routes that ran (routes without a record are left out, as in Bench2Drive).
-        version: ``"0.0.3"`` (published tables, BevAD): every Traffic_Signs route adds the
-            junction check as a second sample; ``"0.0.4"``: only failed routes are checked and a
-            pass adds to the numerator only.
-
-    Returns:
-        ``{ability: percent}`` for abilities with at least one route, plus ``"mean"`` over the five
-        (an ability without routes counts 0 in the mean, as Bench2Drive's sum / 5 does).
-    """
-    if version not in ("0.0.3", "0.0.4"):
-        raise ValueError(f"ability version must be '0.0.3' or '0.0.4', got {version!r}")
-    num = dict.fromkeys(ABILITIES, 0.0)
-    den = dict.fromkeys(ABILITIES, 0)
-    for rec in records:
-        for ability in rec.abilities or []:
-            if ability not in ABILITIES:
+        Raises:
+            ValueError: naming ``source`` and the field, for a record that is not an object, lacks
+                ``route_id`` / ``status`` / ``infractions`` / ``scores.score_route``, or has a
+                value of the wrong type (an infraction that is not a list of messages, a null
+                number, ...).
+        """
+        if not isinstance(record, Mapping):
+            raise ValueError(f"{source} is a {type(record).__name__}, not a route record object")
+        for name in ("route_id", "status", "infractions", "scores"):
+            if name not in record:
                 raise ValueError(
-                    f"route {rec.route_id}: unknown ability {ability!r}; accepted: {list(ABILITIES)}"
+                    f"{source}: route record lacks field {name!r} (need route_id, status, "
+                    "infractions, scores.score_route)"
                 )
-            den[ability] += 1
-            num[ability] += float(rec.success)
-            if ability == "Traffic_Signs":
-                if version == "0.0.3":
-                    den[ability] += 1
-                    num[ability] += float(rec.junction_passed())
-                elif not rec.success:
-                    num[ability] += float(rec.junction_passed())
-    scores = {a: 100.0 * num[a] / den[a] for a in ABILITIES if den[a]}
-    scores["mean"] = sum(scores.get(a, 0.0) for a in ABILITIES) / len(ABILITIES)
-    return scores
+        route_id = str(record["route_id"])
+        where = f"{source} ({route_id})"
+        if not isinstance(record["status"], str):
+            raise ValueError(f"{where}: status must be a string, got {record['status']!r}")
+        scores = _object(record["scores"], f"{where}: scores")
+        meta = _object(record.get("meta", {}), f"{where}: meta")
+        infractions = _object(record["infractions"], f"{where}: infractions")
+        known, other = {}, {}
+        for key, messages in infractions.items():
+            if not isinstance(messages, list):
+                raise ValueError(
+                    f"{where}: infractions[{key!r}] is a {type(messages).__name__}, expected a "
+                    "list of message strings"
+                )
+            (known if key in INFRACTION_KEYS else other)[key] = [str(m) for m in messages]
+        if other:
+            log.warning(
+                "%s: infraction keys %s are not the leaderboard's; their entries block success "
+                "(as in Bench2Drive's tools) and the stored scores are used",
+                where,
+                sorted(other),
+            )
+        if "score_route" not in scores:
+            raise ValueError(f"{where}: route record lacks field 'scores.score_route'")
+        scenario_name = record.get("scenario_name")
+        if scenario_name is not None and not isinstance(scenario_name, str):
+            raise ValueError(f"{where}: scenario_name must be a string, got {scenario_name!r}")
+        index = record.get("index")
+        fields = dict(
+            route_id=route_id,
+            route_completion=_number(scores["score_route"], f"{where}: scores.score_route"),
+            infractions=known,
+            status=record["status"],
+            index=index if isinstance(index, int) and not isinstance(index, bool) else 0,
+            scenario_name=scenario_name,
+            abilities=record.get("abilities"),
+            junction_threshold=record.get("junction_threshold"),
+            town_name=record.get("town_name"),
+            weather_id=record.get("weather_id"),
+            save_name=record.get("save_name"),
+            min_speed_penalty=record.get("save_name") is None,
+            other_infractions=other,
+            stored_penalty=_number_or_none(
+                scores.get("score_penalty"), f"{where}: scores.score_penalty"
+            ),
+            stored_driving_score=_number_or_none(
+                scores.get("score_composed"), f"{where}: scores.score_composed"
+            ),
+        )
+        for name in ("route_length", "duration_game", "duration_system"):
+            fields[name] = _number(meta.get(name, 0.0), f"{where}: meta.{name}")
+        try:
+            return cls(**fields)
+        except ValueError as err:
+            raise ValueError(f"{source}: {err}") from err
+
+
+def _object(value: Any, what: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{what} is a {type(value).__name__}, expected an object")
+    return value
+
+
+def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _number_or_none(value: Any, what: str) -> float | None:
+    """A stored score, or None when it is absent or null (then it is recomputed)."""
+    return None if value is None else _number(value, what)
 
 
 @dataclass
@@ -410,7 +461,11 @@ class ClosedLoopSummary:
 
     ``driving_score``, ``route_completion``, ``abilities`` are in percent; ``success_rate`` is a
     fraction; ``ir_s`` / ``ir_d`` are expected infractions per route; ``infractions_per_km`` follows
-    the leaderboard's global record (``outside_route_lanes``: total km off-lane).
+    the leaderboard's global record (``outside_route_lanes``: total km off-lane). ``failed`` are the
+    leaderboard's ``exceptions`` (status containing ``Failed``), ``started`` the records that were
+    begun but never scored, ``duplicates`` the route ids with more than one record (all count in DS
+    and SR, the first in the abilities), ``score_disagreements`` ``(route id, stored DS,
+    recomputed DS)`` beyond rounding, and ``denominator`` says where N came from.
     """
 
     num_routes: int
@@ -427,9 +482,13 @@ class ClosedLoopSummary:
     efficiency: float | None
     missing: list[str] = field(default_factory=list)
     failed: list[tuple[str, int, str]] = field(default_factory=list)
+    started: list[str] = field(default_factory=list)
+    duplicates: list[str] = field(default_factory=list)
+    score_disagreements: list[tuple[str, float, float]] = field(default_factory=list)
+    denominator: str = ""
 
     def table(self) -> str:
-        """A small text table of the headline numbers."""
+        """A small text table of the headline numbers, then notes on the input."""
         rows = [
             ("routes (records / planned)", f"{self.num_records} / {self.num_routes}"),
             ("Driving Score (DS)", f"{self.driving_score:.2f}"),
@@ -447,7 +506,41 @@ class ClosedLoopSummary:
         if self.efficiency is not None:
             rows.append(("Efficiency", f"{self.efficiency:.2f}"))
         width = max(len(r[0]) for r in rows)
-        return "\n".join(f"{name.ljust(width)}  {value}" for name, value in rows)
+        lines = [f"{name.ljust(width)}  {value}" for name, value in rows]
+        if self.denominator:
+            lines.append(f"N = {self.num_routes}: {self.denominator}")
+        lines += self.notes()
+        return "\n".join(lines)
+
+    def notes(self) -> list[str]:
+        """One line per oddity of the input (missing, unscored, duplicated, disagreeing records)."""
+        out = []
+        if self.missing:
+            out.append(
+                f"{len(self.missing)} planned routes have no record (count 0): {_few(self.missing)}"
+            )
+        if self.started:
+            out.append(
+                f"{len(self.started)} records were started but never scored (status Started, penalty 0): {_few(self.started)}"
+            )
+        if self.duplicates:
+            out.append(
+                f"{len(self.duplicates)} routes have several records (all count in DS and SR, as "
+                f"merge_route_json.py; the first in the abilities, as ability_benchmark.py): {_few(self.duplicates)}"
+            )
+        if self.score_disagreements:
+            shown = ", ".join(
+                f"{rid} {a:.3f} vs {b:.3f}" for rid, a, b in self.score_disagreements[:5]
+            )
+            out.append(
+                f"{len(self.score_disagreements)} records' stored score_composed differs from the "
+                f"recomputed one (stored vs recomputed): {shown}{' ...' if len(self.score_disagreements) > 5 else ''}"
+            )
+        return out
+
+
+def _few(items: Sequence[str], n: int = 5) -> str:
+    return ", ".join(items[:n]) + (" ..." if len(items) > n else "")
 
 
 def summarize(
@@ -460,9 +553,10 @@ def summarize(
     """DS, SR, IR_s, IR_d, abilities and per-km infractions over the planned routes.
 
     Args:
-        records: one record per route that ran (duplicates are kept, as Bench2Drive's merge does).
+        records: the records, duplicates included: every record counts in DS and SR (Bench2Drive's
+            ``merge_route_json`` sums them all), the first of each route in the abilities.
         num_routes: N, the planned routes; defaults to ``len(planned_route_ids)`` or to the
-            number of records. Routes without a record count 0 in DS and SR.
+            number of distinct route ids. Routes without a record count 0 in DS and SR.
         planned_route_ids: the planned route ids, to list the missing ones.
         ability_version: Bench2Drive ability rule, ``"0.0.3"`` or ``"0.0.4"``.
 
@@ -470,19 +564,20 @@ def summarize(
         A :class:`ClosedLoopSummary`.
 
     Raises:
-        ValueError: if N is smaller than the number of records or not positive.
+        ValueError: if N is smaller than the number of distinct routes or not positive.
     """
     records = list(records)
+    counts = Counter(r.route_id for r in records)
     if num_routes is None:
-        num_routes = len(planned_route_ids) if planned_route_ids is not None else len(records)
+        num_routes = len(planned_route_ids) if planned_route_ids is not None else len(counts)
     if num_routes <= 0:
         raise ValueError(
             f"num_routes must be > 0, got {num_routes} (no routes were planned or scored)"
         )
-    if num_routes < len(records):
+    if num_routes < len(counts):
         raise ValueError(
-            f"num_routes={num_routes} is smaller than the {len(records)} records; pass the number "
-            "of planned routes (e.g. 220 for Bench2Drive)"
+            f"num_routes={num_routes} is smaller than the {len(counts)} distinct routes recorded; "
+            "pass the number of planned routes (e.g. 220 for Bench2Drive)"
         )
     n = float(num_routes)
     total = lambda key: sum(len(r.infractions[key]) for r in records)  # noqa: E731
@@ -504,8 +599,7 @@ def summarize(
         ]
         if ps:
             efficiency_values.append(sum(ps) / len(ps))
-    seen = {r.route_id for r in records}
-    missing = [rid for rid in planned_route_ids or [] if rid not in seen]
+    missing = [rid for rid in planned_route_ids or [] if rid not in counts]
     return ClosedLoopSummary(
         num_routes=num_routes,
         num_records=len(records),
@@ -526,9 +620,8 @@ def summarize(
         infractions_per_km=per_km,
         efficiency=sum(efficiency_values) / len(efficiency_values) if efficiency_values else None,
         missing=missing,
-        failed=[
-            (r.route_id, r.index, r.status)
-            for r in records
-            if not r.status.startswith(("Completed", "Perfect"))
-        ],
+        # the leaderboard's global exceptions: 'Failed' in the status (a Started record is not one)
+        failed=[(r.route_id, r.index, r.status) for r in records if "Failed" in r.status],
+        started=[r.route_id for r in records if r.status == "Started"],
+        duplicates=[rid for rid, c in counts.items() if c > 1],
     )

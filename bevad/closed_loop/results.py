@@ -4,8 +4,8 @@
 with ``global_record``, ``progress`` and ``records``; ``entry_status``, ``eligible``, ``sensors``,
 ``values`` and ``labels``), so our closed-loop runs and CARLA runs are read by the same tools.
 :func:`score_results` reads one or more such files (CARLA Leaderboard 2.0 or Bench2Drive), merges
-their records like Bench2Drive's ``merge_route_json.py`` (no de-duplication) and scores them with
-:func:`bevad.closed_loop.metrics.summarize`.
+their records like Bench2Drive's ``merge_route_json.py`` (no de-duplication), keeps their stored
+scores as the official tools do, and scores them with :func:`bevad.closed_loop.metrics.summarize`.
 
 Examples:
     >>> from bevad.closed_loop.metrics import RouteRecord
@@ -20,16 +20,18 @@ import json
 import logging
 import math
 import xml.etree.ElementTree as ET
-from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from bevad.closed_loop.metrics import (
+    BENCH2DRIVE_NUM_ROUTES,
     INFRACTION_KEYS,
     ClosedLoopSummary,
     RouteRecord,
     abilities_for_scenario,
+    route_key,
+    scenario_type,
     summarize,
 )
 
@@ -180,10 +182,12 @@ def load_records(path: str | Path) -> tuple[list[RouteRecord], int | None]:
     """Records and planned route count (``progress[1]``) of one results file.
 
     Accepts the leaderboard's results JSON (``_checkpoint.records``) and Bench2Drive's
-    ``merged.json`` (top-level ``_checkpoint.records`` too, or a bare ``records`` list).
+    ``merged.json`` (top-level ``_checkpoint.records`` too, or a bare ``records`` list). Records keep
+    their stored scores (:meth:`RouteRecord.from_json`).
 
     Raises:
-        ResultsFileError: on a missing file, bad JSON or a document without records.
+        ResultsFileError: on a missing file, bad JSON, a document without records, or a record
+            that is not a leaderboard record (the message names the file, record and field).
     """
     path = Path(path)
     doc = _read_json(path)
@@ -193,14 +197,18 @@ def load_records(path: str | Path) -> tuple[list[RouteRecord], int | None]:
             f"{path}: not a leaderboard results file (expected '_checkpoint.records', a list of route "
             "records, as written by CARLA Leaderboard 2.0 / Bench2Drive)"
         )
-    records = [
-        RouteRecord.from_json(r, source=f"{path} record {i}")
-        for i, r in enumerate(checkpoint["records"])
-    ]
+    try:
+        records = [
+            RouteRecord.from_json(r, source=f"{path} record {i}")
+            for i, r in enumerate(checkpoint["records"])
+        ]
+    except ValueError as err:
+        raise ResultsFileError(str(err)) from err
     progress = checkpoint.get("progress")
-    planned = (
-        int(progress[1]) if isinstance(progress, list | tuple) and len(progress) == 2 else None
-    )
+    planned = None
+    if isinstance(progress, list | tuple) and len(progress) == 2:
+        if isinstance(progress[1], int) and not isinstance(progress[1], bool):
+            planned = progress[1]
     return records, planned
 
 
@@ -222,12 +230,6 @@ def read_routes_xml(path: str | Path) -> dict[str, str | None]:
     return routes
 
 
-def _xml_id(route_id: str) -> str:
-    """Bench2Drive's match: the second ``_`` token of ``RouteScenario_<id>_rep<k>``."""
-    parts = str(route_id).split("_")
-    return parts[1] if len(parts) > 1 else str(route_id)
-
-
 def score_results(
     files: Sequence[str | Path],
     *,
@@ -235,25 +237,38 @@ def score_results(
     routes_xml: str | Path | None = None,
     junction_thresholds: dict[str, float] | None = None,
     ability_version: str = "0.0.3",
+    min_speed_penalty: bool | None = None,
 ) -> ClosedLoopSummary:
     """Score real CARLA Leaderboard / Bench2Drive results, merged across ``files``.
 
-    N (the planned routes) is, in order: ``num_routes``; the routes in ``routes_xml``; the
-    largest ``progress[1]`` of the files; the number of records. Routes without a record count 0
-    in DS and SR (Bench2Drive divides by 220), and are left out of the ability denominators.
+    The records of all files are merged as Bench2Drive's ``merge_route_json.py`` merges them:
+    concatenated in the order given, nothing dropped, sorted by ``route_id`` descending (stable).
+    Every record counts in DS and SR; the abilities take each route's first record in that order,
+    as ``ability_benchmark.py`` does on ``merged.json``.
+
+    N (the planned routes) is, in order: ``num_routes``; the routes in ``routes_xml``; 220 for
+    Bench2Drive records (those with ``save_name``), as ``merge_route_json.py`` always divides by
+    220; the largest ``progress[1]`` of the files; the number of distinct routes.
+    ``summary.denominator`` says which. Routes without a record count 0 in DS and SR, and are left
+    out of the ability denominators.
 
     Args:
-        files: results JSON files (records are concatenated without de-duplication, as in
-            Bench2Drive's ``merge_route_json.py``; duplicates are logged).
+        files: results JSON files.
         num_routes: planned routes (Bench2Drive: 220).
-        routes_xml: the routes XML; gives N, and the scenario type of records without
-            ``scenario_name``.
+        routes_xml: the routes XML: gives N and each route's scenario type (the XML's type is what
+            the official ability tool uses; records of routes not in it test no ability).
         junction_thresholds: XML route id -> (c + 8) / #waypoints for the Traffic_Signs
             junction check (precomputed once with CARLA); without it the check counts as not passed.
         ability_version: ``"0.0.3"`` or ``"0.0.4"``.
+        min_speed_penalty: None (default): the stored ``score_penalty`` / ``score_composed`` of
+            each record, as the official tools sum them (Bench2Drive's fork leaves min speed out,
+            LB 2.0 keeps it); a record without stored scores is recomputed with its file's rule.
+            True / False: recompute every record's penalty and DS with / without LB 2.0's min-speed
+            factor (False scores plain LB 2.0 runs by Bench2Drive's rule).
 
     Returns:
-        A :class:`ClosedLoopSummary`.
+        A :class:`ClosedLoopSummary`; ``score_disagreements`` lists records whose stored DS differs
+        from the recomputed one (with the file's own rule) by more than rounding.
 
     Raises:
         ResultsFileError: if no file is given, or a file is missing or malformed.
@@ -267,26 +282,81 @@ def score_results(
         records += recs
         if total is not None:
             planned.append(total)
+    records.sort(key=lambda r: r.route_id, reverse=True)  # merge_route_json's order
     routes = read_routes_xml(routes_xml) if routes_xml is not None else None
-    dupes = [rid for rid, c in Counter(r.route_id for r in records).items() if c > 1]
-    if dupes:
-        log.warning("route ids recorded more than once (kept, as Bench2Drive does): %s", dupes[:10])
+    _apply_routes(records, routes, junction_thresholds)
+    disagreements = []
     for rec in records:
-        xml_id = _xml_id(rec.route_id)
-        if routes is not None and not rec.scenario_name and routes.get(xml_id):
-            rec.scenario_name = routes[xml_id]
-            rec.abilities = abilities_for_scenario(rec.scenario_name)
-        if junction_thresholds is not None and xml_id in junction_thresholds:
-            rec.junction_threshold = float(junction_thresholds[xml_id])
-    if num_routes is None:
-        num_routes = len(routes) if routes is not None else max([len(records), *planned])
-    if routes is not None:
-        seen = {_xml_id(r.route_id) for r in records}
-        missing = [rid for rid in routes if rid not in seen]
-    else:
-        missing = []
+        try:
+            diff = rec.score_disagreement()
+        except ValueError as err:  # unknown keys or malformed messages: no recomputation possible
+            log.warning("%s: stored scores not checked (%s)", rec.route_id, err)
+            continue
+        if diff is not None:
+            disagreements.append((rec.route_id, *diff))
+    if min_speed_penalty is not None:
+        for rec in records:
+            rec.min_speed_penalty = min_speed_penalty
+            rec.stored_penalty = rec.stored_driving_score = None
+    num_routes, denominator = _denominator(num_routes, routes, records, planned)
     summary = summarize(records, num_routes, ability_version=ability_version)
-    summary.missing = missing
-    if missing:
-        log.info("%d planned routes have no record and count 0: %s", len(missing), missing[:10])
+    summary.denominator = denominator
+    summary.score_disagreements = disagreements
+    if routes is not None:
+        seen = {route_key(r.route_id) for r in records}
+        summary.missing = [rid for rid in routes if rid not in seen]
+    for line in summary.notes():
+        log.info(line)
     return summary
+
+
+def _apply_routes(
+    records: list[RouteRecord],
+    routes: dict[str, str | None] | None,
+    junction_thresholds: dict[str, float] | None,
+) -> None:
+    """Scenario types from the routes XML and junction thresholds onto the records."""
+    outside, mismatched = [], []
+    for rec in records:
+        key = route_key(rec.route_id)
+        if routes is not None:
+            if key not in routes:
+                outside.append(rec.route_id)
+                rec.abilities = []
+            else:
+                xml_type = routes[key]
+                if rec.scenario_name and xml_type and scenario_type(rec.scenario_name) != xml_type:
+                    mismatched.append(f"{rec.route_id} ({rec.scenario_name} vs {xml_type})")
+                rec.abilities = abilities_for_scenario(xml_type) if xml_type else []
+        if junction_thresholds is not None and key in junction_thresholds:
+            rec.junction_threshold = float(junction_thresholds[key])
+    if outside:
+        log.warning("records of routes not in the routes XML test no ability: %s", outside[:10])
+    if mismatched:
+        log.warning(
+            "scenario_name disagrees with the routes XML (the XML's type is used): %s",
+            mismatched[:10],
+        )
+
+
+def _denominator(
+    num_routes: int | None,
+    routes: dict[str, str | None] | None,
+    records: list[RouteRecord],
+    planned: list[int],
+) -> tuple[int, str]:
+    """N and where it came from (see :func:`score_results`)."""
+    if num_routes is not None:
+        return num_routes, "num_routes given"
+    if routes is not None:
+        return len(routes), "the routes in the routes XML"
+    if any(r.save_name is not None for r in records):
+        return BENCH2DRIVE_NUM_ROUTES, (
+            "Bench2Drive default (merge_route_json.py always divides by 220); "
+            "set num_routes / --num-routes or pass the routes XML for another route set"
+        )
+    if planned:
+        return max(planned), "the files' progress[1] (planned routes)"
+    return len(
+        {r.route_id for r in records}
+    ), "the distinct routes recorded (no planned count known)"

@@ -57,6 +57,35 @@ def test_score_results_prints_the_table(tmp_path, capsys):
     assert summary["ir_d"] == 0.25 and summary["num_routes"] == 4
 
 
+def test_score_bench2drive_results_states_n_and_min_speed_rule(tmp_path, capsys):
+    from tests.closed_loop import b2d_cases
+
+    cases = b2d_cases.write_cases(tmp_path)
+    assert main(["drive", "--score-results", str(cases["partial"] / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert "N = 220: Bench2Drive default" in out and "routes (records / planned)  217 / 220" in out
+    lb2 = str(cases["lb2"] / "results.json")
+    main(["drive", "--score-results", lb2, "--out", str(tmp_path / "o")])
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["driving_score"] == pytest.approx(83.5741) and summary["num_routes"] == 3
+    main(
+        [
+            "drive",
+            "--score-results",
+            lb2,
+            "--min-speed-penalty",
+            "drop",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["driving_score"] == pytest.approx(90.0)  # 70, 100, 100 without the factor
+    bad = str(cases["bad_not_an_object"] / "results.json")
+    with pytest.raises(ResultsFileError, match="record 0 is a str, not a route record object"):
+        main(["drive", "--score-results", bad])
+
+
 def test_score_results_bad_file_is_a_clear_error(tmp_path):
     with pytest.raises(ResultsFileError, match="does not exist"):
         main(["drive", "--score-results", str(tmp_path / "missing.json")])

@@ -4,8 +4,11 @@ from bevad.closed_loop.metrics import (
     ABILITIES,
     INFRACTION_KEYS,
     RouteRecord,
+    abilities_for_scenario,
     ability_scores,
     infraction_penalty,
+    route_key,
+    scenario_type,
     summarize,
 )
 
@@ -164,7 +167,90 @@ def test_missing_routes_count_zero_and_bad_n():
     assert summarize(recs, num_routes=220).driving_score == pytest.approx(
         100 / 220, abs=1e-6
     )  # rounded to 6 dp like LB
-    with pytest.raises(ValueError, match="smaller than the 4 records"):
+    with pytest.raises(ValueError, match="smaller than the 4 distinct routes"):
         summarize(_records(), num_routes=3)
+    # a re-run of a route is a second record, not a second route: N = 4 still fits
+    assert summarize([*_records(), _records()[0]], num_routes=4).num_records == 5
     with pytest.raises(ValueError, match="num_routes must be > 0"):
         summarize([], num_routes=0)
+
+
+def test_bench2drive_scenario_names_map_to_their_type():
+    # Bench2Drive's records carry the XML scenario *name* (<Type>_1); ability_benchmark.py looks up
+    # the XML *type*, which is the name without the instance suffix
+    assert scenario_type("Accident_1") == "Accident"
+    assert scenario_type("T_Junction_1") == "T_Junction"  # a type with an underscore of its own
+    assert scenario_type("MergerIntoSlowTrafficV2_3") == "MergerIntoSlowTrafficV2"
+    assert scenario_type("Accident") == "Accident"
+    assert scenario_type("NotAType_1") == "NotAType_1"  # unknown: returned as is
+    assert abilities_for_scenario("PedestrianCrossing_1") == ["Emergency_Brake", "Traffic_Signs"]
+    assert abilities_for_scenario("NotAType_1") == []
+    assert RouteRecord("RouteScenario_7_rep0", 100.0, scenario_name="Accident_1").abilities == [
+        "Overtaking"
+    ]
+    assert route_key("RouteScenario_1711_rep0") == "1711"
+
+
+def test_ability_counts_each_route_once_with_its_first_record():
+    # ability_benchmark.get_route_result returns the first record whose id matches the XML route
+    first = RouteRecord("RouteScenario_5_rep0", 100.0, scenario_name="Accident_1")
+    rerun = RouteRecord("RouteScenario_5_rep0", 30.0, scenario_name="Accident_1", failure="x")
+    other = RouteRecord("RouteScenario_6_rep0", 30.0, scenario_name="Accident_1", failure="x")
+    assert ability_scores([first, rerun, other])["Overtaking"] == pytest.approx(50.0)  # 1 / 2
+    assert ability_scores([rerun, first, other])["Overtaking"] == 0.0  # 0 / 2
+    s = summarize([first, rerun, other], num_routes=2)
+    # merge_route_json sums every record: (100 + 30 + 30) / 2, one success of 2
+    assert s.driving_score == pytest.approx(80.0) and s.success_rate == pytest.approx(0.5)
+    assert s.duplicates == ["RouteScenario_5_rep0"]
+
+
+def test_started_record_keeps_penalty_zero_and_is_not_an_exception():
+    # statistics_manager.RouteRecord.__init__: status 'Started', every score 0; the global record's
+    # exceptions (compute_global_statistics) take only statuses containing 'Failed'
+    started = RouteRecord("RouteScenario_1_rep0", 0.0, status="Started")
+    assert started.penalty == 0.0 and started.driving_score == 0.0 and not started.success
+    failed = RouteRecord("RouteScenario_2_rep0", 20.0, failure="Agent crashed")
+    s = summarize([started, failed, RouteRecord("RouteScenario_3_rep0", 100.0)], num_routes=3)
+    assert s.penalty == pytest.approx(2 / 3)  # (0 + 1 + 1) / 3
+    assert s.failed == [("RouteScenario_2_rep0", 0, "Failed - Agent crashed")]
+    assert s.started == ["RouteScenario_1_rep0"]
+    assert "started but never scored" in s.table()
+
+
+def test_stored_scores_win_and_disagreements_are_reported():
+    off = OFF_LANE.format(m=0.02, p=0.0)  # the message rounds 0.002 % to 0.0
+    rec = RouteRecord(
+        "RouteScenario_1_rep0",
+        100.0,
+        infractions={"outside_route_lanes": [off]},
+        stored_penalty=0.99998,
+        stored_driving_score=99.998,
+    )
+    assert rec.penalty == 0.99998 and rec.driving_score == 99.998
+    assert rec.recomputed_penalty == 1.0
+    assert rec.score_disagreement() is None  # 0.002 is the message's rounding
+    edited = RouteRecord(
+        "RouteScenario_2_rep0", 100.0, stored_penalty=0.5, stored_driving_score=50.0
+    )
+    assert edited.score_disagreement() == (50.0, 100.0)
+    # only the penalty stored: DS = RC x stored penalty
+    assert RouteRecord("r_3", 80.0, stored_penalty=0.5).driving_score == 40.0
+    assert RouteRecord("r_4", 80.0).score_disagreement() is None  # nothing stored
+
+
+def test_unknown_infraction_keys_block_success_but_cannot_be_recomputed():
+    # merge_route_json / ability_benchmark.get_infraction_status: any non-empty list other than
+    # min_speed_infractions makes the route unsuccessful, whatever its key
+    rec = RouteRecord(
+        "RouteScenario_1_rep0",
+        100.0,
+        status="Completed",
+        other_infractions={"collisions_bicycle": ["hit"]},
+        stored_penalty=1.0,
+        stored_driving_score=100.0,
+    )
+    assert not rec.success and rec.num_infractions == 1 and rec.driving_score == 100.0
+    assert rec.to_json()["infractions"]["collisions_bicycle"] == ["hit"]
+    rec.stored_penalty = rec.stored_driving_score = None
+    with pytest.raises(ValueError, match=r"cannot recompute the penalty.*'collisions_bicycle'"):
+        _ = rec.penalty
