@@ -222,11 +222,48 @@ def _drive(cfg: DemoConfig) -> dict:
         s = summarize(records, num_routes=len(routes))
         out[name] = {
             "DS": s.driving_score,
-            "SR": 100.0 * s.success_rate,  # the summary's SR is a fraction; DS and RC are percent
             "RC": s.route_completion,
             "IR_s": s.ir_s,
             "IR_d": s.ir_d,
+            **cut_routes(records),
         }
+    return out
+
+
+def cut_routes(records) -> dict:
+    """SR over the routes that ended on their own, and the routes the tick cap cut.
+
+    A route cut at ``max_ticks`` (failure ``TickRuntime``) was neither finished nor failed: it
+    counts in neither the numerator nor the denominator of SR, and is reported with its route
+    completion (issue 12.6: the demo showed the expert at SR 33 % on routes it was only cut on).
+
+    Returns:
+        ``{"SR": percent or None, "ended": n, "cut": n, "cut_RC": mean RC percent or None}``.
+    """
+    cut = [r for r in records if r.failure == "TickRuntime"]
+    ended = [r for r in records if r.failure != "TickRuntime"]
+    return {
+        "SR": 100.0 * float(np.mean([r.success for r in ended])) if ended else None,
+        "ended": len(ended),
+        "cut": len(cut),
+        "cut_RC": float(np.mean([r.route_completion for r in cut])) if cut else None,
+    }
+
+
+def _pct(value, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _collection_rows(table: list[dict]) -> list[str]:
+    """Markdown rows: expert success among the finished episodes, the cut ones apart."""
+    out = []
+    for r in table:
+        rate = "-" if r["success_rate"] is None else f"{r['success_rate']:.0%}"
+        cut = f"{r['cut']} (RC {r['cut_rc']:.0%})" if r["cut_rc"] is not None else str(r["cut"])
+        out.append(
+            f"| {r['scenario']} | {r['episodes']} | {r['frames']} | {r['success']}/{r['finished']}"
+            f" ({rate}) | {cut} |"
+        )
     return out
 
 
@@ -258,17 +295,15 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
         "",
         "## Collection",
         "",
-        f"Expert success counts routes finished without infraction within {cfg.max_frames} "
-        "frames: episodes are cut there to keep the demo small, so longer routes count as not "
-        "finished.",
+        f"Episodes are cut at {cfg.max_frames} frames to keep the demo small. Expert success "
+        "counts only the episodes that reached their route's end (or failed) before that; the "
+        "cut ones are neither, and are listed with their mean route completion.",
         "",
-        "| scenario | episodes | frames | expert success |",
-        "|---|---|---|---|",
+        f"| scenario | episodes | frames | expert success (finished) | cut at {cfg.max_frames} "
+        "frames (RC) |",
+        "|---|---|---|---|---|",
     ]
-    lines += [
-        f"| {r['scenario']} | {r['episodes']} | {r['frames']} | {r['success_rate']:.0%} |"
-        for r in stages["collect"]["table"]
-    ]
+    lines += _collection_rows(stages["collect"]["table"])
     steps, losses = _loss_curve(cfg)
     if steps:
         line_chart(
@@ -304,11 +339,16 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
         "",
         f"## Closed loop ({cfg.routes} held-out routes, at most {cfg.max_ticks} ticks)",
         "",
-        "| agent | DS | SR % | RC | IR_s | IR_d |",
-        "|---|---|---|---|---|---|",
+        f"Routes still running at {cfg.max_ticks} ticks are cut: SR counts only the routes that "
+        "ended on their own; DS and RC count every route.",
+        "",
+        f"| agent | DS | SR % (ended) | RC | IR_s | IR_d | cut at {cfg.max_ticks} ticks (RC) |",
+        "|---|---|---|---|---|---|---|",
     ]
     lines += [
-        f"| {n} | {r['DS']:.1f} | {r['SR']:.1f} | {r['RC']:.1f} | {r['IR_s']:.2f} | {r['IR_d']:.2f} |"
+        f"| {n} | {r['DS']:.1f} | {_pct(r['SR'])} ({r['ended']}) | {r['RC']:.1f} | "
+        f"{r['IR_s']:.2f} | {r['IR_d']:.2f} | "
+        + (f"{r['cut']} (RC {r['cut_RC']:.0f} %) |" if r["cut"] else "0 |")
         for n, r in stages["drive"].items()
     ]
     path = cfg.out / "report.md"
@@ -357,7 +397,11 @@ def _print_summary(result: dict) -> None:
         print(f"  {name:20s} {r['pdms']:.3f}")
     print("closed loop (held-out routes)")
     for name, r in drive.items():
-        print(f"  {name:20s} DS {r['DS']:6.1f}  SR {r['SR']:5.1f}  RC {r['RC']:5.1f}")
+        cut = f"  cut at the tick cap: {r['cut']} (RC {r['cut_RC']:.0f})" if r["cut"] else ""
+        print(
+            f"  {name:20s} DS {r['DS']:6.1f}  SR {_pct(r['SR']):>5} of {r['ended']} ended  "
+            f"RC {r['RC']:5.1f}{cut}"
+        )
     print("time: " + ", ".join(f"{k} {v:.0f}s" for k, v in result["timings"].items()))
     print(f"report: {result['report']}")
 

@@ -185,6 +185,8 @@ class EpisodeResult:
     success: bool | None
     skipped: bool = False
     cpu_seconds: float = 0.0  # CPU time the worker spent on it (simulate + render + write)
+    cut: bool = False  # --max-frames ended it before the route did (success is then unknown)
+    route_completion: float | None = None  # fraction of the route driven (the world's outcome)
 
 
 @dataclass
@@ -221,24 +223,28 @@ class CollectResult:
     failures: list[EpisodeFailure] = field(default_factory=list)
 
     def table(self) -> list[dict[str, Any]]:
-        """Rows per scenario: episodes, frames, expert successes and success rate; then a total."""
+        """Rows per scenario, then a total: episodes, frames, ``finished`` (ran to the route's
+        end), expert ``success`` and ``success_rate`` among the finished ones, ``cut`` (ended by
+        --max-frames: neither success nor failure) and their mean route completion ``cut_rc``."""
+        keys = ("episodes", "frames", "finished", "success", "cut")
         rows: dict[str, dict[str, Any]] = {}
+        rc: dict[str, list[float]] = {}
         for e in self.episodes:
-            r = rows.setdefault(
-                e.scenario, {"scenario": e.scenario, "episodes": 0, "frames": 0, "success": 0}
-            )
+            r = rows.setdefault(e.scenario, {"scenario": e.scenario, **dict.fromkeys(keys, 0)})
             r["episodes"] += 1
             r["frames"] += e.frames
-            r["success"] += int(bool(e.success))
+            r["cut"] += int(e.cut)
+            r["finished"] += int(not e.cut)
+            r["success"] += int(bool(e.success) and not e.cut)
+            if e.cut and e.route_completion is not None:
+                rc.setdefault(e.scenario, []).append(e.route_completion)
         out = [rows[k] for k in sorted(rows)]
-        total = {
-            "scenario": "total",
-            "episodes": sum(r["episodes"] for r in out),
-            "frames": sum(r["frames"] for r in out),
-            "success": sum(r["success"] for r in out),
-        }
+        total = {"scenario": "total", **{k: sum(r[k] for r in out) for k in keys}}
+        rc["total"] = [v for k in rows for v in rc.get(k, [])]
         for r in [*out, total]:
-            r["success_rate"] = r["success"] / r["episodes"] if r["episodes"] else 0.0
+            r["success_rate"] = r["success"] / r["finished"] if r["finished"] else None
+            done = rc.get(r["scenario"], [])
+            r["cut_rc"] = float(np.mean(done)) if done else None
         return [*out, total]
 
 
@@ -264,13 +270,17 @@ def format_summary(result: CollectResult) -> str:
     if not rows[:-1]:
         return "\n".join(["no episode completed", *failed])
     width = max([len("scenario"), *(len(r["scenario"]) for r in rows)])
-    lines = [f"{'scenario':<{width}}  episodes   frames  expert success"]
+    lines = [
+        f"{'scenario':<{width}}  episodes   frames  expert success (finished)  cut by --max-frames"
+    ]
     for r in rows:
         if r["scenario"] == "total":
             lines.append("-" * len(lines[0]))
+        cut = f"  {r['cut']} (RC {100 * r['cut_rc']:.0f} %)" if r["cut_rc"] is not None else ""
+        rate = f"{100 * r['success_rate']:5.1f} %" if r["success_rate"] is not None else "    -  "
         lines.append(
             f"{r['scenario']:<{width}}  {r['episodes']:>8} {r['frames']:>8}  "
-            f"{r['success']:>4}/{r['episodes']:<4} ({100 * r['success_rate']:5.1f} %)"
+            f"{r['success']:>4}/{r['finished']:<4} ({rate}){cut}"
         )
     return "\n".join([*lines, *failed])
 
@@ -309,15 +319,18 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
         jpeg_quality=cfg.jpeg_quality,
         compression=cfg.compression,
     ) as writer:
+        stopped = False
         for frame in episode.frames:
             frame.images = renderer.render_frame(frame)
             writer.write_frame(frame)
             frame.images = None  # keep memory flat on long episodes
             if cfg.max_frames is not None and writer.num_frames >= cfg.max_frames:
+                stopped = True
                 break
         outcome = episode.outcome() if episode.outcome is not None else episode.info.outcome
         writer.close(outcome)
     success = outcome.get("success")
+    cut = stopped and not outcome.get("reason")  # the world had not ended the episode itself
     return EpisodeResult(
         task.index,
         path,
@@ -325,6 +338,8 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
         writer.num_frames,
         success,
         cpu_seconds=time.process_time() - cpu0,
+        cut=bool(cut),
+        route_completion=outcome.get("route_completion"),
     )
 
 
@@ -387,6 +402,10 @@ def _existing(path: Path, task: EpisodeTask, cfg: CollectConfig) -> EpisodeResul
         int(reader.num_frames or 0),
         reader.info.outcome.get("success"),
         skipped=True,
+        cut=cfg.max_frames is not None
+        and int(reader.num_frames or 0) >= cfg.max_frames
+        and not reader.info.outcome.get("reason"),
+        route_completion=reader.info.outcome.get("route_completion"),
     )
 
 

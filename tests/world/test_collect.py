@@ -40,11 +40,29 @@ def test_collect_writes_one_readable_log_per_episode(reference):
         "scenario": "total",
         "episodes": 5,
         "frames": 15,
+        "finished": 5,
         "success": 4,
         "success_rate": 0.8,
+        "cut": 0,
+        "cut_rc": None,
     }
     text = format_summary(result)
     assert "SyntheticStraight" in text and "4/5" in text
+
+
+def test_episodes_cut_by_max_frames_are_neither_success_nor_failure(tmp_path):
+    """--max-frames ends episodes before their route does: reported as cut with the route
+    completion the world gave, and left out of the success rate (issue 12.6)."""
+    result = collect(_cfg(tmp_path, max_frames=2), SyntheticSource(num_frames=3))
+    assert all(e.cut and e.frames == 2 for e in result.episodes)
+    total = result.table()[-1]
+    assert (total["cut"], total["finished"], total["success"]) == (5, 0, 0)
+    assert total["success_rate"] is None and total["cut_rc"] == pytest.approx(1.0)
+    assert "0/0" in format_summary(result) and "5 (RC 100 %)" in format_summary(result)
+    # the same facts come back when a resumed run finds the logs complete
+    again = collect(_cfg(tmp_path, max_frames=2), SyntheticSource(num_frames=3))
+    assert all(e.skipped and e.cut for e in again.episodes)
+    assert again.table() == result.table()
 
 
 def test_resumed_collection_equals_uninterrupted(reference, tmp_path):
