@@ -385,11 +385,16 @@ class ClosedLoopEnv(EnvBase):
 
     def _record(self, slot: _Slot) -> None:
         frame = slot.frame
+        world_index = frame.index
         frame.images = slot.images
+        # The log counts its own 10 Hz frames, as ``bevad collect`` does: the world counts 20 Hz
+        # ticks, and training snippets need consecutive frame indices (the stream sampler).
+        frame.index = slot.ticks // self.cfg.record_interval
         try:
             slot.writer.write_frame(frame)
         finally:
             frame.images = None
+            frame.index = world_index
 
     def _outside_lanes(self, world, route_lanes: set[int]) -> bool:
         return outside_route_lanes(world, route_lanes, self.cfg.wrong_lane_angle)
