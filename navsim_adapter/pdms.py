@@ -97,6 +97,11 @@ _V1_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "ddc", "score")
 _V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score")
 
 
+#: bounds of a plausible plan in the ego frame (4 s at 8 poses; far beyond any real vehicle).
+MAX_PLAN_REACH_M = 10_000.0
+MAX_PLAN_HEADING_RAD = 100.0
+
+
 class PlanError(ValueError):
     """A plan that cannot be scored (wrong shape, NaN, unknown token)."""
 
@@ -155,6 +160,13 @@ def check_plan(token: str, poses, num_poses: int = 8) -> np.ndarray:
         )
     if not np.all(np.isfinite(arr)):
         raise PlanError(f"plan for token {token!r} contains NaN/inf")
+    reach, turn = float(np.abs(arr[:, :2]).max()), float(np.abs(arr[:, 2]).max())
+    if reach > MAX_PLAN_REACH_M or turn > MAX_PLAN_HEADING_RAD:
+        # Finite but meaningless (e.g. poses x 1e30): the geometry would overflow, not score.
+        raise PlanError(
+            f"plan for token {token!r} reaches {reach:.3g} m / heading {turn:.3g} rad from the "
+            f"ego; a 4 s plan stays within {MAX_PLAN_REACH_M:.0f} m and {MAX_PLAN_HEADING_RAD:.0f} rad"
+        )
     return arr
 
 

@@ -1,8 +1,14 @@
 """Submissions: NAVSIM's pickle (``pdms.md`` 5.4), JSON, and parquet (pyarrow) or CSV.
 
-All readers return ``{token: [8, 3] float64 poses}``. The pickle is read with
-:mod:`navsim_adapter.safe_pickle`, so opening someone else's file cannot run code; it is written
-so the official devkit reads it (``navsim.common.dataclasses.Trajectory`` objects).
+All readers return ``{token: [T, 3] float64 poses}``. The pickle is read with
+:mod:`navsim_adapter.safe_pickle`, so opening someone else's file cannot run code or allocate
+what it does not carry; it is written so the official devkit reads it
+(``navsim.common.dataclasses.Trajectory`` objects).
+
+What makes the whole file unusable raises :class:`SubmissionError` (``bevad score`` exits 2): an
+empty, truncated or garbage file, a wrong structure, no plans at all, or poses that are not
+numbers. A plan of the wrong shape (no headings, 5 poses) or with NaN / absurd coordinates is
+returned as it is, and the scorer makes only its scene invalid (``pdms.check_plan``).
 
 Examples:
     >>> import numpy as np, tempfile, pathlib
@@ -35,17 +41,57 @@ class SubmissionError(ValueError):
     """A submission file that cannot be read (format, structure, a bad entry)."""
 
 
+#: more numbers than any plan holds (NAVSIM: 8 x 3); a bound before numpy sizes nested lists.
+_MAX_POSE_VALUES = 4096
+
+
+def _flat_numbers(poses) -> bool:
+    """Whether ``poses`` is a list of rows of plain numbers (not nested references that numpy
+    would expand: a 30-byte pickle can name a list of itself 8^30 times)."""
+    rows = 0
+    for row in poses:
+        items = row if isinstance(row, (list, tuple)) else [row]
+        rows += len(items)
+        if rows > _MAX_POSE_VALUES:
+            return False
+        if not all(
+            isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in items
+        ):
+            return False
+    return True
+
+
 def _poses(token: str, value, path: Path) -> np.ndarray:
+    """The poses of one plan as float64 (any shape: the scorer judges the shape)."""
     poses = getattr(value, "poses", value)
+    if isinstance(poses, np.ndarray):
+        ok = not poses.dtype.hasobject and poses.size <= _MAX_POSE_VALUES
+    else:
+        ok = isinstance(poses, (list, tuple)) and _flat_numbers(poses)
+    if ok:
+        try:
+            return np.asarray(poses, dtype=np.float64)
+        except (TypeError, ValueError):
+            pass
+    raise SubmissionError(
+        f"{path}: token {token!r} has poses that are not a [T, 3] table of numbers "
+        f"(got {type(poses).__name__}); expected (x, y, heading) rows"
+    )
+
+
+def _load_pickle(path: Path):
+    if path.stat().st_size == 0:
+        raise SubmissionError(f"{path}: the file is empty (not a submission pickle)")
     try:
-        arr = np.asarray(poses, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise SubmissionError(f"{path}: token {token!r} has non-numeric poses ({err})") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
+        return safe_pickle.load(path)
+    except safe_pickle.UnsafePickleError as err:
+        raise SubmissionError(f"{path}: refused: {err}") from None
+    except MemoryError:
+        raise SubmissionError(f"{path}: unpickling it needs more memory than there is") from None
+    except Exception as err:  # truncated or garbage bytes raise many types (EOFError, ...)
         raise SubmissionError(
-            f"{path}: token {token!r} has poses of shape {arr.shape}, expected [T, 3]"
-        )
-    return arr
+            f"{path}: not a readable submission pickle ({type(err).__name__}: {err})"
+        ) from None
 
 
 def _fmt(path: Path) -> str:
@@ -104,14 +150,22 @@ def read_submission(path: str | Path) -> dict[str, np.ndarray]:
 
     Raises:
         FileNotFoundError: the file is missing.
-        SubmissionError: the format or structure is wrong (names the entry).
+        SubmissionError: the format or structure is wrong, the file is empty or unreadable, or
+            it holds no plans (names the file and the entry).
     """
     path = Path(path)
     fmt = _fmt(path)
     if not path.is_file():
         raise FileNotFoundError(f"submission not found: {path}")
+    plans = _read(path, fmt)
+    if not plans:
+        raise SubmissionError(f"{path}: the submission holds no plans (no tokens)")
+    return plans
+
+
+def _read(path: Path, fmt: str) -> dict[str, np.ndarray]:
     if fmt == ".pkl":
-        data = safe_pickle.load(path)
+        data = _load_pickle(path)
         preds = data.get("predictions") if isinstance(data, dict) else None
         if isinstance(preds, dict):  # a bare {token: Trajectory}
             preds = [preds]
