@@ -125,6 +125,9 @@ def _add_leaderboard(subparsers) -> None:
     add.add_argument("--results", required=True, help="CSV written by bevad score (or NAVSIM)")
     add.add_argument("--split", default="custom")
     add.add_argument("--config", default="{}", help="JSON object describing the run")
+    add.add_argument(
+        "--replace", action="store_true", help="replace an entry of the same name, version, split"
+    )
     show = sub.add_parser("show", help="render the leaderboard")
     show.add_argument("--db", required=True)
     show.add_argument("--version", choices=("v1.1", "v2"), default="v1.1")
@@ -199,6 +202,12 @@ def run_score(args: argparse.Namespace) -> int:
     if args.planner is None:
         plans = read_submission(args.submission)
         unknown = sorted(set(plans) - {s.token for s in scenes})
+        if len(unknown) == len(plans):
+            raise ValueError(
+                f"none of the {len(plans)} tokens of {args.submission} (e.g. {unknown[:3]}) is "
+                f"among the {len(scenes)} scenes to score (e.g. {[s.token for s in scenes[:3]]}); "
+                "was it made for other scenes?"
+            )
         if unknown and args.metric_cache:
             print(
                 f"metric cache: {len(unknown)} submission tokens have no cache entry, ignored: "
@@ -237,9 +246,9 @@ def run_score(args: argparse.Namespace) -> int:
     if len(bad) > 10:
         print(f"  ... and {len(bad) - 10} more in {out}.errors.csv", file=sys.stderr)
     if args.leaderboard:
-        from navsim_adapter.leaderboard import Leaderboard, read_average_row
+        from navsim_adapter.leaderboard import Leaderboard, read_results
 
-        metrics, n, version = read_average_row(out)
+        results = read_results(out)
         name = args.name or args.planner or Path(args.submission).stem
         config = {
             "planner": args.planner,
@@ -248,27 +257,47 @@ def run_score(args: argparse.Namespace) -> int:
             "solver": args.solver,
         }
         Leaderboard(args.leaderboard).add(
-            name, version, args.split, metrics, num_scenes=n, config=config
+            name,
+            results.version,
+            args.split,
+            results.metrics,
+            num_scenes=results.num_scenes,
+            scene_set=results.scene_set,
+            config=config,
         )
         print(f"added {name!r} to {args.leaderboard}")
     return 0
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:
-    from navsim_adapter.leaderboard import Leaderboard, read_average_row
+    from navsim_adapter.leaderboard import Leaderboard, read_results
 
-    db = Leaderboard(args.db)
     if args.lb_command == "add":
         try:
             config = json.loads(args.config)
         except json.JSONDecodeError as err:
             raise ValueError(f"--config is not valid JSON: {err}") from None
-        metrics, n, version = read_average_row(args.results)
-        entry = db.add(args.name, version, args.split, metrics, num_scenes=n, config=config)
+        if not isinstance(config, dict):
+            raise ValueError(f"--config must be a JSON object, got {args.config!r}")
+        # Read and check everything before the database is opened (or created).
+        results = read_results(args.results)
+        db = Leaderboard(args.db)
+        entry = db.add(
+            args.name,
+            results.version,
+            args.split,
+            results.metrics,
+            num_scenes=results.num_scenes,
+            scene_set=results.scene_set,
+            config=config,
+            replace=args.replace,
+        )
         print(
-            f"entry {entry}: {args.name} ({version}, {args.split}) PDMS {100 * metrics['score']:.2f}"
+            f"entry {entry}: {args.name} ({results.version}, {args.split}, "
+            f"{results.num_scenes} scenes) score {100 * results.metrics['score']:.2f} %"
         )
         return 0
+    db = Leaderboard(args.db, create=False)
     text = (
         db.to_markdown(args.version, args.split)
         if args.format == "md"

@@ -78,7 +78,10 @@ def test_score_planner_writes_navsim_csv_and_leaderboard(scene_file, tmp_path, c
     text = capsys.readouterr().out
     assert "PDMS v1.1: 2 valid / 0 invalid of 2 scenes" in text
     assert main(["leaderboard", "show", "--db", str(db)]) == 0
-    assert "| 1 | cv | v1.1 | custom | 2 |" in capsys.readouterr().out
+    shown = capsys.readouterr().out
+    assert "**v1.1, split custom: 2 scenes, scene set " in shown
+    row = next(line for line in shown.splitlines() if line.startswith("| 1 | cv |"))
+    assert row.split(" | ")[-3:-1] == ["custom", "2"]
 
 
 def test_score_submission_with_bad_entries(scene_file, tmp_path, capsys):
@@ -166,7 +169,7 @@ def test_score_v2_and_html_leaderboard(scene_file, tmp_path):
         )
         == 0
     )
-    assert "<td>human</td>" in html.read_text()
+    assert ">human</td>" in html.read_text()
 
 
 def test_clear_errors(scene_file, tmp_path, capsys):
@@ -216,3 +219,76 @@ def test_explicit_references_file(tmp_path, capsys):
     )
     ep = float(read_rows(out)[0]["ego_progress"])
     assert 0.45 < ep < 0.6  # ~40 m of the human vs ~80 m of the reference
+
+
+def test_leaderboard_user_errors_change_nothing(tmp_path, capsys):
+    typo = tmp_path / "typo.db"
+    assert main(["leaderboard", "show", "--db", str(typo)]) == 2
+    err = capsys.readouterr().err
+    assert f"no leaderboard at {typo}" in err and "Traceback" not in err
+    assert not typo.exists()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("token,valid,score\na,True,0.5\naverage,True,great\n")
+    db = tmp_path / "lb.sqlite"
+    add = ["leaderboard", "add", "--db", str(db), "--results", str(bad), "--name"]
+    assert main([*add, "x"]) == 2
+    assert "average score = 'great' is not a number" in capsys.readouterr().err
+    assert not db.exists()  # refused before the database was created
+    bad.write_text("token,valid,score\na,True,0.5\naverage,True,0.5\n")
+    assert main([*add, ""]) == 2
+    assert "non-empty name" in capsys.readouterr().err
+    assert main([*add, "x"]) == 0
+    assert "(v1.1, custom, 1 scenes) score 50.00 %" in capsys.readouterr().out
+    before = db.read_bytes()
+    assert main([*add, "x"]) == 2
+    assert "'x' is already on the board for v1.1 / custom" in capsys.readouterr().err
+    assert db.read_bytes() == before
+    assert main([*add, "x", "--replace"]) == 0
+
+
+def _score_submission(scene_file, sub, out):
+    return main(["score", "--scenes", str(scene_file), "--submission", str(sub), "--out",
+                 str(out), "--workers", "1", "--no-progress"])  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", "the file is empty"),
+        (b"\x80\x04\x95garbage", "not a readable submission pickle"),
+        (b"\x80\x04\x95\x1f\x00\x00\x00\x00\x00\x00\x00\x8c\x08builtins\x94\x8c\tbytearray"
+         b"\x94\x93\x94\x8a\x06\x00\x00\x00\x00\x00\x10\x85\x94R\x94.", "builtins.bytearray"),
+    ],
+)  # fmt: skip
+def test_unusable_submissions_exit_2_without_a_traceback(
+    scene_file, tmp_path, capsys, content, message
+):
+    sub = tmp_path / "sub.pkl"
+    sub.write_bytes(content)
+    out = tmp_path / "out.csv"
+    assert _score_submission(scene_file, sub, out) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(sub) in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_empty_or_foreign_submissions_exit_2(scene_file, tmp_path, capsys):
+    empty = write_submission(tmp_path / "empty.json", {})
+    assert _score_submission(scene_file, empty, tmp_path / "o.csv") == 2
+    assert "holds no plans" in capsys.readouterr().err
+    foreign = write_submission(tmp_path / "foreign.json", {"elsewhere": cv(10.0)})
+    assert _score_submission(scene_file, foreign, tmp_path / "o.csv") == 2
+    assert "none of the 1 tokens" in capsys.readouterr().err
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_absurd_or_headless_plans_make_only_their_scene_invalid(scene_file, tmp_path, capsys):
+    plans = {"free": cv(10.0) * 1e30, "blocked": cv(10.0)[:, :2]}
+    sub = write_submission(tmp_path / "sub.json", plans)
+    out = tmp_path / "out.csv"
+    assert _score_submission(scene_file, sub, out) == 0
+    rows = read_rows(out)
+    assert [r["valid"] for r in rows[:2]] == ["False", "False"]
+    errors = {r["token"]: r["error"] for r in read_rows(tmp_path / "out.csv.errors.csv")}
+    assert "reaches 4e+31 m" in errors["free"]
+    assert "shape (8, 2)" in errors["blocked"]
