@@ -249,7 +249,20 @@ def convert_logs(
     return report
 
 
+def _check_out_dir(out: Path) -> None:
+    """``--out`` must be a directory or creatable as one (not a file, not under a file)."""
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                where = "is a file" if path == out else f"is under {path}, which is a file"
+                raise ValueError(
+                    f"--out {out} {where}; give a dataset directory (new or made by bevad convert)"
+                )
+            return
+
+
 def run(args: argparse.Namespace) -> int:
+    _check_out_dir(Path(args.out))
     cfg = ConvertConfig(
         image_height=args.height, image_width=args.width, images=args.images, targets=TargetConfig()
     )

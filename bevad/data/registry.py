@@ -103,8 +103,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
     ):
         self.dataset_id = str(dataset_id)
         self.root = Path(root) if root is not None else default_root()
-        path = Path(dataset_id).expanduser()
-        self._path = path if path.is_absolute() or path.exists() else self.root / path
+        self._path = _find_dataset(Path(dataset_id).expanduser(), self.root)
         if int(batch_size) < 1:
             raise ValueError(f"batch_size (snippets per batch) must be >= 1, got {batch_size}")
         self.dataset = BevADDataset(self._path)
@@ -180,6 +179,20 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
                 found = True
         if enabled and not found:
             raise ValueError("this buffer was built without augmentation; pass augment=True")
+
+
+def _find_dataset(path: Path, root: Path) -> Path:
+    """``path`` as given (relative to the working directory) first, then under ``root``."""
+    if path.is_absolute() or path.exists():
+        return path
+    named = root / path
+    if named.exists():
+        return named
+    raise DatasetError(
+        f"dataset {path} not found; tried {path.resolve()} (relative to the working directory) "
+        f"and {named} (named datasets under $BEVAD_DATA or ~/.cache/torchrl/bevad); "
+        f"make one with `bevad convert LOGS... --out {path}`"
+    )
 
 
 def make_replay_buffer(

@@ -111,3 +111,14 @@ def test_mcap_image_mode_samples_equal_decoded_mode(mcap_logs, tmp_path):
         assert torch.equal(x[K.FRAME], y[K.FRAME]) and torch.equal(x[K.EPISODE], y[K.EPISODE])
         assert torch.equal(x[K.OBS_IMAGES], y[K.OBS_IMAGES])
         assert torch.equal(x[K.TARGET_PATH], y[K.TARGET_PATH])
+
+
+def test_cli_out_that_is_a_file_is_refused_untouched(mcap_logs, tmp_path, capsys):
+    _, (a, _) = mcap_logs
+    target = tmp_path / "notes.txt"
+    target.write_text("keep me")
+    for out in (target, target / "data"):
+        assert main(["convert", str(a), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}" in err and "a file" in err and "Traceback" not in err
+    assert target.read_text() == "keep me"

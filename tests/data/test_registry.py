@@ -21,8 +21,23 @@ def test_named_dataset_under_root(small_dataset, monkeypatch):
     monkeypatch.setenv("BEVAD_DATA", str(small_dataset.parent))
     rb = load_dataset(f"bevad:{small_dataset.name}", batch_size=2, snippet_length=3)
     assert rb.sample().batch_size == (2, 3)
-    with pytest.raises(DatasetError, match="is not a bevad dataset .*`bevad convert"):
+    with pytest.raises(DatasetError, match="dataset missing not found; tried .*`bevad convert"):
         load_dataset("bevad:missing", batch_size=2)
+
+
+def test_a_relative_dataset_is_found_from_the_working_directory_first(
+    small_dataset, monkeypatch, tmp_path
+):
+    monkeypatch.setenv("BEVAD_DATA", str(tmp_path / "named"))
+    monkeypatch.chdir(small_dataset.parent.parent)
+    relative = small_dataset.relative_to(small_dataset.parent.parent)
+    rb = make_replay_buffer(relative, batch_size=2, snippet_length=3)
+    assert rb.sample().batch_size == (2, 3)
+    with pytest.raises(DatasetError) as err:
+        make_replay_buffer("bad/nope", batch_size=2, snippet_length=3)
+    msg = str(err.value)
+    assert str(small_dataset.parent.parent / "bad" / "nope") in msg  # the working directory
+    assert str(tmp_path / "named" / "bad" / "nope") in msg  # and the named-dataset root
 
 
 def test_make_replay_buffer_split_augment_and_eval(small_dataset):
