@@ -44,6 +44,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "score": ("navsim_adapter.cli", "open-loop PDMS v1.1 / EPDMS of a planner or a submission"),
     "leaderboard": ("navsim_adapter.cli", "keep and render a local PDMS leaderboard (SQLite)"),
+    "compile-metric-cache": (
+        "navsim_adapter.cli",
+        "decode an official metric cache once into a compiled store that score reads",
+    ),
 }
 
 #: options of ``bevad`` itself, none of which takes a value (so the command is the first word).

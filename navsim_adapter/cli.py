@@ -27,17 +27,63 @@ from pathlib import Path
 from navsim_adapter.pdms import ScorerConfig
 from navsim_adapter.simulation import LQRConfig
 
-__all__ = ["add_parser", "run_leaderboard", "run_score"]
+__all__ = ["add_parser", "run_compile", "run_leaderboard", "run_score"]
 
 log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers) -> None:
-    """Register ``score`` and ``leaderboard`` (idempotent: bevad.cli calls it once per name)."""
+    """Register ``score``, ``leaderboard`` and ``compile-metric-cache`` (idempotent)."""
     if "score" not in subparsers.choices:
         _add_score(subparsers)
     if "leaderboard" not in subparsers.choices:
         _add_leaderboard(subparsers)
+    if "compile-metric-cache" not in subparsers.choices:
+        _add_compile(subparsers)
+
+
+def _add_compile(subparsers) -> None:
+    p = subparsers.add_parser(
+        "compile-metric-cache",
+        help="decode an official metric cache once into a compiled store that score reads",
+        description="Decode every token of an official NAVSIM metric cache once and write "
+        "<cache>/compiled/ (memmapped columns with checksums); `bevad score --metric-cache` "
+        "then reads it while it is intact and up to date.",
+    )
+    p.add_argument("cache", help="the metric cache directory")
+    p.add_argument("--out", help="store directory (default <cache>/compiled, where score looks)")
+    p.add_argument("--workers", type=int, default=1, help="processes decoding the pickles")
+    p.add_argument(
+        "--cache-module",
+        action="append",
+        default=[],
+        help="extra module allowed in metric-cache pickles besides navsim/nuplan (repeatable)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_compile)
+
+
+def run_compile(args: argparse.Namespace) -> int:
+    """``bevad compile-metric-cache``: write the compiled store and say how many tokens."""
+    from navsim_adapter.compiled_cache import compile_metric_cache
+    from navsim_adapter.metric_cache import MetricCacheError
+
+    try:
+        out = compile_metric_cache(
+            args.cache,
+            args.out,
+            extra_modules=args.cache_module,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
+    except MetricCacheError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    manifest = json.loads((Path(out) / "manifest.json").read_text())
+    print(f"compiled {manifest['tokens']} tokens into {out}")
+    if manifest["errors"]:
+        print(f"{len(manifest['errors'])} cache files could not be read", file=sys.stderr)
+    return 0
 
 
 def _add_score(subparsers) -> None:

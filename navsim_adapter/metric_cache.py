@@ -641,6 +641,29 @@ def merge_log_scene(cache_scene: Scene, log_scene: Scene) -> Scene:
     )
 
 
+def _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes: list[str]):
+    """Scenes from the compiled store when it is intact and up to date, else from the pickles.
+
+    A damaged or stale store is refused with a note naming the reason (and the file).
+    """
+    from navsim_adapter.compiled_cache import CompiledCacheError, open_compiled
+
+    try:
+        store = open_compiled(cache_dir)
+    except CompiledCacheError as err:
+        notes.append(f"compiled cache not used: {err}; reading the cache pickles instead")
+        store = None
+    if store is not None:
+        scenes = store.scenes(wanted)
+        log.info("metric cache: %d scenes from the compiled store %s", len(scenes), store.path)
+        keep = None if wanted is None else set(wanted)
+        errors = {t: e for t, e in store.errors.items() if keep is None or t in keep}
+        return scenes, errors
+    return load_metric_cache_scenes(
+        cache_dir, wanted, extra_modules=extra_modules, progress=progress, workers=workers
+    )
+
+
 def scenes_for_scoring(
     cache_dir: str | Path,
     log_scenes: Sequence[Scene] | None = None,
@@ -659,14 +682,12 @@ def scenes_for_scoring(
         ``(scenes, notes)``; the notes name missing / unused tokens and unreadable cache files.
     """
     wanted = None if log_scenes is None else [s.token for s in log_scenes]
-    cached, errors = load_metric_cache_scenes(
-        cache_dir, wanted, extra_modules=extra_modules, progress=progress, workers=workers
-    )
-    notes = (
-        [f"{len(errors)} cache files could not be read, skipped: {dict(list(errors.items())[:5])}"]
-        if errors
-        else []
-    )
+    notes: list[str] = []
+    cached, errors = _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes)
+    if errors:
+        notes.append(
+            f"{len(errors)} cache files could not be read, skipped: {dict(list(errors.items())[:5])}"
+        )
     if log_scenes is None:
         no_human = [t for t, sc in cached.items() if not np.any(sc.human_future)]
         if no_human:
