@@ -91,8 +91,17 @@ def optimizer_mode(optimizer: torch.optim.Optimizer, mode: str) -> Iterator[None
     if switch is None:
         yield
         return
+    # Schedule-free keeps y (train) in the parameters and swaps in x (eval) by a lerp with z;
+    # the lerp back does not round-trip in floating point, so a run that validates or saves
+    # would drift (~1e-7 per switch) from one resumed from its checkpoint. Restore y exactly.
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    saved = [p.detach().clone() for p in params] if mode == "eval" else None
     switch()
     try:
         yield
     finally:
         other()
+        if saved is not None:
+            with torch.no_grad():
+                for p, y in zip(params, saved, strict=True):
+                    p.copy_(y)

@@ -44,7 +44,8 @@ def test_schedule_free_eval_mode_switch_and_step_changes_weights():
     train_w = net.weight.detach().clone()
     with optimizer_mode(opt, "eval"):
         eval_w = net.weight.detach().clone()
-    torch.testing.assert_close(net.weight.detach(), train_w)
+    # Bit for bit (the lerp back alone rounds): a run that validates equals its resumed copy.
+    assert torch.equal(net.weight.detach(), train_w)
     assert not torch.equal(eval_w, train_w)  # eval sees the averaged (x) sequence
     with pytest.raises(ValueError, match="mode must be"):
         with optimizer_mode(opt, "test"):
