@@ -11,17 +11,24 @@ A recipe config is a :class:`TrainConfig`. Its ``policy`` block starts from the 
 
 ``tiny=true`` swaps in the ``tiny`` preset while keeping the experiment's changes, so every paper
 config has a CPU variant without a second file. It also shrinks the batch to CPU size
-(:data:`TINY_DEFAULTS`), and a config's own ``tiny_overrides`` apply after that.
+(:data:`TINY_DEFAULTS`: ``data.batch_size=2``, ``data.snippet_length=4``, whatever the file
+says), and a config's own ``tiny_overrides`` and then the command line apply after that.
+
+Every value is checked once, when the config is built (``__post_init__``: ranges, choices, cross-
+field rules), so ``bevad validate``, ``bevad train --dry-run`` and ``bevad train`` accept and
+refuse the same configs before anything heavy is built. ``output_dir`` left empty becomes
+``runs/<config>`` (``runs/tiny/<config>`` with ``tiny=true``; ``runs/train`` without a file).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from bevad.config import ConfigError, load_config, load_yaml
+from bevad.config import ConfigError, config_to_dict, load_config, load_yaml
 from bevad.data.augmentation import AugmentationConfig
 from bevad.modules.configuration_bevad import PRESETS, PolicyConfig, policy_config
 
@@ -29,15 +36,31 @@ __all__ = [
     "DataConfig",
     "OptimConfig",
     "TrainConfig",
+    "config_warnings",
+    "default_output_dir",
     "list_configs",
     "load_train_config",
     "resolve_config_path",
+    "to_yaml",
 ]
 
 STAGES = ("perception", "planning", "joint")
 #: what ``tiny=true`` changes besides the policy preset (before the config's ``tiny_overrides``).
 TINY_DEFAULTS = ("data.batch_size=2", "data.snippet_length=4", "num_threads=1")
 PRECISIONS = ("auto", "fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+
+
+def _require(where: str, value, ok: bool, rule: str) -> None:
+    """Raise ``ConfigError('where = value must be rule')`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{where} = {value!r} must be {rule}")
+
+
+def _choice(where: str, value, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{where} = {value!r} is not one of {', '.join(choices)}")
 
 
 @dataclass
@@ -66,6 +89,13 @@ class DataConfig:
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     prefetch: int = 0
 
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "snippet_length"):
+            _require(f"data.{name}", getattr(self, name), getattr(self, name) > 0, "> 0")
+        _require("data.prefetch", self.prefetch, self.prefetch >= 0, ">= 0 (0: no prefetching)")
+        _require("data.val_fraction", self.val_fraction, 0 <= self.val_fraction < 1, "in [0, 1)")
+        _require("data.dataset", self.dataset, bool(self.dataset.strip()), "a directory")
+
 
 @dataclass
 class OptimConfig:
@@ -84,6 +114,14 @@ class OptimConfig:
     lora_lr_scale: float = 0.1
     grad_clip: float = 35.0
     warmup_steps: int = 0
+
+    def __post_init__(self) -> None:
+        _require("optim.lr", self.lr, self.lr > 0 and math.isfinite(self.lr), "> 0")
+        for name in ("weight_decay", "lora_lr_scale"):
+            value = getattr(self, name)
+            _require(f"optim.{name}", value, value >= 0 and math.isfinite(value), ">= 0")
+        _require("optim.grad_clip", self.grad_clip, self.grad_clip >= 0, ">= 0 (0 disables)")
+        _require("optim.warmup_steps", self.warmup_steps, self.warmup_steps >= 0, ">= 0")
 
 
 @dataclass
@@ -113,7 +151,8 @@ class TrainConfig:
         seed: seeds model init, sampler, augmentation and noise.
         device: ``auto``, ``cpu`` or ``cuda``.
         precision: ``auto`` (bf16 autocast on CUDA with bf16 support, else fp32), ``fp32``, ``bf16``.
-        output_dir: run directory (config, checkpoints, logs).
+        output_dir: run directory (config, checkpoints, logs); empty: ``runs/<config>``
+            (``runs/tiny/<config>`` with ``tiny=true``).
         logger: ``csv``, ``tensorboard``, ``wandb``, ``mlflow`` or ``none``.
         progress: show a progress bar.
         num_threads: torch CPU threads (0: torch's default, one per core). On a small, busy CPU
@@ -141,25 +180,27 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     precision: str = "auto"
-    output_dir: str = "runs/train"
+    output_dir: str = ""
     logger: str = "csv"
     progress: bool = True
     num_threads: int = 0
     log_samples: bool = False
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise ConfigError(f"stage = {self.stage!r} is not one of {', '.join(STAGES)}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(
-                f"precision = {self.precision!r} is not one of {', '.join(PRECISIONS)}"
-            )
-        for name in ("steps", "log_every"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"{name} = {getattr(self, name)!r} must be > 0")
-        for name in ("batch_size", "snippet_length"):
-            if getattr(self.data, name) <= 0:
-                raise ConfigError(f"data.{name} = {getattr(self.data, name)!r} must be > 0")
+        _choice("stage", self.stage, STAGES)
+        _choice("precision", self.precision, PRECISIONS)
+        _choice("device", self.device, DEVICES)
+        _choice("logger", self.logger, LOGGERS)
+        for name in ("steps", "log_every", "save_every", "val_batches"):
+            _require(name, getattr(self, name), getattr(self, name) > 0, "> 0")
+        _require("val_every", self.val_every, self.val_every >= 0, ">= 0 (0 disables)")
+        _require(
+            "val_pdms_scenes", self.val_pdms_scenes, self.val_pdms_scenes >= 0, ">= 0 (0 disables)"
+        )
+        _require(
+            "num_threads", self.num_threads, self.num_threads >= 0, ">= 0 (0: torch's default)"
+        )
+        _require("seed", self.seed, self.seed >= 0, ">= 0")
         if self.stage == "perception" and not self.policy.detection.enabled:
             raise ConfigError(
                 "stage=perception trains the BEV with detection supervision, but "
@@ -225,4 +266,30 @@ def load_train_config(
     preset, tiny_overrides = _peek(resolved, overrides)
     base = {"policy": policy_config(preset).to_dict()}
     # Order: preset < file < tiny-only overrides < command line.
-    return load_config(TrainConfig, resolved, [*tiny_overrides, *overrides], base=base)
+    cfg = load_config(TrainConfig, resolved, [*tiny_overrides, *overrides], base=base)
+    if not cfg.output_dir:
+        cfg.output_dir = default_output_dir(resolved, tiny=cfg.tiny)
+    return cfg
+
+
+def default_output_dir(path: Path | None, *, tiny: bool = False) -> str:
+    """``runs/<config>`` (``runs/tiny/<config>`` for the CPU variant; ``runs/train`` with no file),
+    so two configs never share a run directory by default."""
+    name = path.stem if path is not None else "train"
+    return str(Path("runs", "tiny", name) if tiny else Path("runs", name))
+
+
+def config_warnings(cfg: TrainConfig) -> list[str]:
+    """Settings that are valid but probably not meant (shown by validate, dry-run and train)."""
+    out = []
+    if cfg.freeze_bev and not cfg.init_from:
+        out.append(
+            "freeze_bev=true without init_from: the frozen BEV keeps its random init, so the "
+            "planner learns from untrained features (set init_from=RUN_DIR of a perception run)"
+        )
+    return out
+
+
+def to_yaml(cfg: TrainConfig) -> str:
+    """The resolved config as YAML (what ``bevad train --print-config`` shows)."""
+    return OmegaConf.to_yaml(OmegaConf.create(config_to_dict(cfg)))

@@ -37,7 +37,8 @@ from bevad.train import (
     save_checkpoint,
 )
 from bevad.train.checkpoint import CheckpointError, config_differences, set_rng_state
-from recipes.config import TrainConfig, load_train_config
+from recipes.config import TrainConfig, config_warnings, load_train_config
+from recipes.run_dir import check_run_dir, clear_run, trim_logs_after
 from recipes.validation import L2_METRICS, open_loop_metrics
 from tensordict_specs import keys as K
 
@@ -57,11 +58,15 @@ class ILRecipe:
     Keyword Args:
         resume: continue from ``<output_dir>/checkpoints/last`` (model, optimizer, sampler,
             augmentation and RNG state, step), exactly.
+        overwrite: replace the run already in ``output_dir`` (without it, or ``resume``, a
+            non-empty ``output_dir`` is refused before anything is built).
     """
 
-    def __init__(self, cfg: TrainConfig, *, resume: bool = False):
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False):
+        check_run_dir(cfg.output_dir, resume=resume, overwrite=overwrite)
         self.cfg = cfg
         self.resume = resume
+        self.overwrite = overwrite
         self.run_dir = Path(cfg.output_dir)
         self.step = 0
         self.dist = init_distributed(cfg.device)
@@ -73,6 +78,11 @@ class ILRecipe:
     # --- setup -----------------------------------------------------------------------------------
     def setup(self) -> None:
         """Build, in dependency order: data, policy, loss, optimizer, logger; then resume."""
+        for warning in config_warnings(self.cfg):
+            log.warning(warning)
+        if self.overwrite and self.dist.is_main:
+            clear_run(self.run_dir)
+        self.dist.barrier()
         if self.cfg.num_threads > 0:
             torch.set_num_threads(self.cfg.num_threads)
         torch.manual_seed(self.cfg.seed + self.dist.rank)
@@ -238,6 +248,10 @@ class ILRecipe:
             self.buffer.transform.load_state_dict(extra["transform"])
         set_rng_state(ck["rng"])
         self.step = ck["step"]
+        self.metrics.history = list(extra.get("metrics_history", []))
+        self.metrics.load_window_state(extra.get("metrics_window"))
+        if self.dist.is_main:
+            trim_logs_after(self.run_dir / "logs", self.step)
         log.info("resumed from %s at step %d", ck["dir"], self.step)
 
     # --- training --------------------------------------------------------------------------------
@@ -383,6 +397,8 @@ class ILRecipe:
             "sampler": self.buffer.sampler.state_dict(),
             "transform": transform.state_dict() if transform is not None else None,
             "metrics_history": self.metrics.history,
+            # A checkpoint inside a logging window: resume continues the window's means exactly.
+            "metrics_window": self.metrics.window_state(),
             # Schedule-free AdamW trains on one weight sequence (y) and evaluates on another (x).
             # The checkpoint's model file holds x, for inference; resume needs y, bit for bit.
             "train_weights": {
@@ -407,9 +423,11 @@ class ILRecipe:
         self.dist.close()
 
 
-def recipe_main(cfg: TrainConfig, *, resume: bool = False) -> dict[str, float]:
+def recipe_main(
+    cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False
+) -> dict[str, float]:
     """Set up, train and clean up; returns the last logged scalars."""
-    recipe = ILRecipe(cfg, resume=resume)
+    recipe = ILRecipe(cfg, resume=resume, overwrite=overwrite)
     try:
         recipe.setup()
         return recipe.train()
@@ -418,16 +436,17 @@ def recipe_main(cfg: TrainConfig, *, resume: bool = False) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m recipes.train_il CONFIG [key=value ...] [--resume]`` (what torchrun launches)."""
+    """``python -m recipes.train_il CONFIG [key=value ...] [--resume | --overwrite]`` (what
+    torchrun launches)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    resume = "--resume" in argv
-    argv = [a for a in argv if a != "--resume"]
+    resume, overwrite = "--resume" in argv, "--overwrite" in argv
+    argv = [a for a in argv if a not in ("--resume", "--overwrite")]
     path = argv[0] if argv and "=" not in argv[0] else None
     overrides = [a for a in argv if a is not path]
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    recipe_main(load_train_config(path, overrides), resume=resume)
+    recipe_main(load_train_config(path, overrides), resume=resume, overwrite=overwrite)
     return 0
 
 

@@ -64,6 +64,18 @@ class MetricLogger:
                 self._logger.log_metrics(means, step=step)
         return means
 
+    def window_state(self) -> dict[str, dict[str, float]]:
+        """The scalars accumulated since the last flush (saved with a checkpoint)."""
+        return {"sums": dict(self._sums), "counts": dict(self._counts)}
+
+    def load_window_state(self, state: dict | None) -> None:
+        """Continue a window saved by :meth:`window_state` (None: start an empty one)."""
+        self._sums.clear()
+        self._counts.clear()
+        if state:
+            self._sums.update(state["sums"])
+            self._counts.update(state["counts"])
+
     def log_hparams(self, config: dict) -> None:
         if self._logger is not None:
             self._logger.log_hparams(config)

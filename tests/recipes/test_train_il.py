@@ -53,7 +53,8 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     second.setup()
     assert second.step == 2
     second.train()
-    assert _losses(first) + _losses(second) == _losses(full)
+    assert _losses(first) == _losses(full)[:2]
+    assert _losses(second) == _losses(full)  # the resumed run carries the history it resumed
 
 
 def test_resume_refuses_incompatible_checkpoint(tiny_dataset, tmp_path):
@@ -63,9 +64,8 @@ def test_resume_refuses_incompatible_checkpoint(tiny_dataset, tmp_path):
         CheckpointError, match=r"incompatible policy config:\n  policy.head.ffn_dim"
     ):
         other.setup()
-    missing = ILRecipe(_cfg(tiny_dataset, tmp_path / "none", "steps=2"), resume=True)
-    with pytest.raises(CheckpointError, match="cannot resume: no checkpoint at"):
-        missing.setup()
+    with pytest.raises(ConfigError, match=r"--resume: output_dir=.*none holds no checkpoint"):
+        ILRecipe(_cfg(tiny_dataset, tmp_path / "none", "steps=2"), resume=True)
 
 
 def test_stages_and_freezing(tiny_dataset, tmp_path):
