@@ -16,6 +16,7 @@ leaves a half checkpoint under a real name.
 
 from __future__ import annotations
 
+import os
 import random
 import shutil
 from pathlib import Path
@@ -106,7 +107,11 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     (tmp / "pretrained_model").mkdir(parents=True)
-    save_file(_model_state(model), str(tmp / "pretrained_model" / MODEL_FILE))
+    model_file = tmp / "pretrained_model" / MODEL_FILE
+    save_file(_model_state(model), str(model_file))
+    # safetensors writes through a private temporary file (mode 0600); give the weights the
+    # same mode as the rest of the checkpoint, so a shared run directory is readable by all.
+    model_file.chmod(_file_mode())
     (tmp / "pretrained_model" / CONFIG_FILE).write_text(OmegaConf.to_yaml(OmegaConf.create(config)))
     if model_config is not None:
         (tmp / "pretrained_model" / MODEL_CONFIG_FILE).write_text(
@@ -123,6 +128,13 @@ def save_checkpoint(
     last_tmp.write_text(final.name + "\n")
     last_tmp.replace(root / "last")
     return final
+
+
+def _file_mode() -> int:
+    """0666 less the process umask: the mode ``open()`` gives every other checkpoint file."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def find_last_checkpoint(path: str | Path) -> Path:

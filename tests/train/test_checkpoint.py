@@ -75,3 +75,21 @@ def test_config_differences():
         "new: checkpoint has '<absent>', config has True",
         "policy.width: checkpoint has 64, config has 128",
     ]
+
+
+def test_every_checkpoint_file_gets_the_same_mode(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        step_dir = save_checkpoint(tmp_path, 1, _model(), {"steps": 1}, model_config={"a": 1})
+    finally:
+        os.umask(old)
+    modes = {
+        p.relative_to(step_dir).as_posix(): stat.S_IMODE(p.stat().st_mode)
+        for p in step_dir.rglob("*")
+        if p.is_file()
+    }
+    assert modes["pretrained_model/model.safetensors"] == 0o644  # was 0600
+    assert set(modes.values()) == {0o644}, modes
