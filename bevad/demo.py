@@ -191,11 +191,14 @@ def _score(cfg: DemoConfig) -> dict:
             },
         }
         plans_by[name] = plans
-    panels = [
-        {"expert": s.human_future, "bevad": plans_by["bevad (tiny)"][s.token]}
-        for s in scenes[:: max(1, len(scenes) // 8)][:8]
-    ]
-    return {"results": results, "panels": panels, "num_scenes": len(scenes)}
+    shown = scenes[:: max(1, len(scenes) // 8)][:8]
+    panels = [{"expert": s.human_future, "bevad": plans_by["bevad (tiny)"][s.token]} for s in shown]
+    return {
+        "results": results,
+        "panels": panels,
+        "panel_titles": [s.token for s in shown],
+        "num_scenes": len(scenes),
+    }
 
 
 def _drive(cfg: DemoConfig) -> dict:
@@ -307,7 +310,12 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
     steps, losses = _loss_curve(cfg)
     if steps:
         line_chart(
-            {"train/loss": (steps, losses)}, cfg.out / "loss.png", title="training loss", log_y=True
+            {"train/loss": (steps, losses)},
+            cfg.out / "loss.png",
+            title="training loss",
+            x_label="optimizer step",
+            y_label="loss",
+            log_y=True,
         )
         lines += ["", "## Training", "", "![loss curve](loss.png)", ""]
     last = stages["train"]["last"]
@@ -317,18 +325,19 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
     score = stages["score"]
     lines += [
         "",
-        f"## Open loop (PDMS on {score['num_scenes']} held-out scenes)",
+        f"## Open loop (PDMS on {score['num_scenes']} held-out scenes, in %)",
         "",
         "| planner | PDMS | NC | DAC | EP |",
         "|---|---|---|---|---|",
     ]
     for name, r in score["results"].items():
+        # Percent, as `bevad score` and the leaderboard print them.
         lines.append(
-            f"| {name} | {r['pdms']:.3f} | {r.get('nc', float('nan')):.3f} | "
-            f"{r.get('dac', float('nan')):.3f} | {r.get('ep', float('nan')):.3f} |"
+            f"| {name} | {100 * r['pdms']:.1f} | {100 * r.get('nc', float('nan')):.1f} | "
+            f"{100 * r.get('dac', float('nan')):.1f} | {100 * r.get('ep', float('nan')):.1f} |"
         )
     if score["panels"]:
-        bev_plan_view(score["panels"], cfg.out / "plans.png")
+        bev_plan_view(score["panels"], cfg.out / "plans.png", titles=score.get("panel_titles"))
         lines += [
             "",
             "Planned (BevAD) vs expert paths, ego frame, x up:",
@@ -392,9 +401,9 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 def _print_summary(result: dict) -> None:
     score, drive = result["stages"]["score"]["results"], result["stages"]["drive"]
-    print("\nopen loop (PDMS, held-out scenes)")
+    print("\nopen loop (PDMS %, held-out scenes)")
     for name, r in score.items():
-        print(f"  {name:20s} {r['pdms']:.3f}")
+        print(f"  {name:20s} {100 * r['pdms']:.1f}")
     print("closed loop (held-out routes)")
     for name, r in drive.items():
         cut = f"  cut at the tick cap: {r['cut']} (RC {r['cut_RC']:.0f})" if r["cut"] else ""

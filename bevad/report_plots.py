@@ -1,5 +1,10 @@
 """Small PNG plots drawn with OpenCV (a required dependency), so ``bevad demo`` reports need no
-plotting extra: a line chart for loss curves and a top-down view of planned vs expert paths."""
+plotting extra: a line chart for loss curves and a top-down view of planned vs expert paths.
+
+Both label what they show: the chart has axis labels and its legend above the plot area (never
+over a curve); the top-down view labels its range rings in metres, names each panel's scene, and
+lays panels out in full rows (no blank tiles).
+"""
 
 from __future__ import annotations
 
@@ -23,10 +28,15 @@ def line_chart(
     path: str | Path,
     *,
     title: str = "",
+    x_label: str = "step",
+    y_label: str = "",
     log_y: bool = False,
     size: tuple[int, int] = (640, 360),
 ) -> Path:
     """Write a PNG line chart of ``{name: (x, y)}`` series; returns the path.
+
+    The legend is a row above the plot area, right-aligned, so it never covers a curve; the x axis
+    is labelled under its tick values and the y axis above its tick values.
 
     Examples:
         >>> import tempfile, os
@@ -35,7 +45,7 @@ def line_chart(
         True
     """
     w, h = size
-    left, right, top, bottom = 70, 20, 40, 40
+    left, right, top, bottom = 70, 20, 56, 52
     img = np.full((h, w, 3), 255, np.uint8)
     xs = [np.asarray(x, float) for x, _ in series.values()]
     ys = [np.asarray(y, float) for _, y in series.values()]
@@ -72,30 +82,58 @@ def line_chart(
             (60, 60, 60),
             1,
         )
-    for i, (name, x, y) in enumerate(zip(series, xs, ys, strict=True)):
+    font, grey = cv2.FONT_HERSHEY_SIMPLEX, (60, 60, 60)
+    (xw, _), _ = cv2.getTextSize(x_label, font, 0.45, 1)
+    cv2.putText(img, x_label, ((left + w - right - xw) // 2, h - 10), font, 0.45, grey, 1)
+    if y_label:
+        cv2.putText(img, y_label + (" (log scale)" if log_y else ""), (4, top - 8), font, 0.45,
+                    grey, 1)  # fmt: skip
+    legend_x = w - right
+    for i, (name, x, y) in reversed(list(enumerate(zip(series, xs, ys, strict=True)))):
         color = _bgr(_COLORS[i % len(_COLORS)])
         ok = np.isfinite(y)
         cv2.polylines(img, [px(x[ok], y[ok])], False, color, 2, cv2.LINE_AA)
-        cv2.putText(
-            img, name, (left + 8, top + 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1
-        )
-    cv2.putText(img, title, (left, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+        (tw, _), _ = cv2.getTextSize(name, font, 0.45, 1)
+        legend_x -= tw
+        cv2.putText(img, name, (legend_x, 24), font, 0.45, color, 1)
+        cv2.line(img, (legend_x - 24, 20), (legend_x - 6, 20), color, 2, cv2.LINE_AA)
+        legend_x -= 40
+    cv2.putText(img, title, (left, 24), font, 0.55, (0, 0, 0), 1)
     path = Path(path)
     cv2.imwrite(str(path), img)
     return path
+
+
+def _columns(n: int, most: int = 4) -> int:
+    """Panels per row so that every row is full (4, 3, 2 ... dividing ``n``; one row if none)."""
+    for cols in range(min(most, n), 1, -1):
+        if n % cols == 0:
+            return cols
+    return n if n <= 2 * most else most
 
 
 def bev_plan_view(
     panels: Sequence[Mapping[str, np.ndarray]],
     path: str | Path,
     *,
+    titles: Sequence[str] | None = None,
     extent: float = 32.0,
     panel_px: int = 240,
 ) -> Path:
     """Top-down views, one panel per sample: ``{"expert": [N, 2], "plan": [M, 2], ...}`` ego-frame
-    polylines (x forward drawn up, y left drawn left), with the ego box at the origin."""
+    polylines (x forward drawn up, y left drawn left), with the ego box at the origin, range rings
+    every 10 m (labelled) and ``titles`` (the scene names) under each panel.
+
+    Panels are laid out in full rows; where no row length up to 4 divides their number (and
+    there are more than 8), the last ones are left out rather than leaving blank tiles.
+    """
     if not panels:
         raise ValueError("bev_plan_view: no panels to draw")
+    if titles is not None and len(titles) != len(panels):
+        raise ValueError(f"bev_plan_view: {len(titles)} titles for {len(panels)} panels")
+    cols = _columns(len(panels))
+    keep = len(panels) // cols * cols
+    panels, titles = panels[:keep], (list(titles)[:keep] if titles is not None else None)
     scale = panel_px / (2 * extent)
     c = panel_px // 2
 
@@ -103,11 +141,15 @@ def bev_plan_view(
         xy = np.asarray(xy, float)[:, :2]
         return np.stack([c - xy[:, 1] * scale, c - xy[:, 0] * scale], -1).round().astype(np.int32)
 
+    font = cv2.FONT_HERSHEY_SIMPLEX
     tiles = []
-    for panel in panels:
+    for k, panel in enumerate(panels):
         tile = np.full((panel_px, panel_px, 3), 245, np.uint8)
-        for r in range(0, int(extent) + 1, 10):
-            cv2.circle(tile, (c, c), int(r * scale), (220, 220, 220), 1)
+        for r in range(10, int(extent) + 1, 10):
+            cv2.circle(tile, (c, c), int(r * scale), (215, 215, 215), 1)
+            # The ring's radius at 45 degrees front-right, clear of the legend and the title.
+            d = int(r * scale * 0.7071)
+            cv2.putText(tile, f"{r} m", (c + d + 2, c - d - 2), font, 0.33, (150, 150, 150), 1)
 
         car = np.array([[4.0, 1.15], [4.0, -1.15], [-1.1, -1.15], [-1.1, 1.15]])
         cv2.fillPoly(tile, [to_px(car)], (90, 90, 90))
@@ -115,18 +157,12 @@ def bev_plan_view(
             color = _bgr(_COLORS[i % len(_COLORS)])
             pts = to_px(np.concatenate([np.zeros((1, 2)), np.asarray(line)[:, :2]]))
             cv2.polylines(tile, [pts], False, color, 2, cv2.LINE_AA)
-            cv2.putText(tile, name, (6, 16 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1)
+            cv2.putText(tile, name, (6, 16 + 14 * i), font, 0.4, color, 1)
+        if titles is not None:
+            cv2.putText(tile, str(titles[k])[:34], (6, panel_px - 8), font, 0.38, (40, 40, 40), 1)
+        cv2.rectangle(tile, (0, 0), (panel_px - 1, panel_px - 1), (255, 255, 255), 2)
         tiles.append(tile)
-    cols = min(4, len(tiles))
-    rows = -(-len(tiles) // cols)
-    blank = np.full_like(tiles[0], 255)
-    grid = [
-        np.hstack(
-            tiles[r * cols : (r + 1) * cols]
-            + [blank] * (cols - len(tiles[r * cols : (r + 1) * cols]))
-        )
-        for r in range(rows)
-    ]
+    grid = [np.hstack(tiles[r * cols : (r + 1) * cols]) for r in range(len(tiles) // cols)]
     path = Path(path)
     cv2.imwrite(str(path), np.vstack(grid))
     return path
