@@ -4,6 +4,8 @@ Run::
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_train.py            # tiny + paper
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_train.py --only tiny --steps 10
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py --only tiny --threads 1 --cached
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py --only tiny --threads 1 --profile 5
     .venv/bin/python benchmarks/bench_train.py --only paper --device cuda  # bf16, batch 16
 
 Two measurements, both through :class:`recipes.train_il.ILRecipe` (its replay buffer, its
@@ -13,6 +15,13 @@ Two measurements, both through :class:`recipes.train_il.ILRecipe` (its replay bu
   ``--tiny-batch 2 --tiny-snippet 4``: ``bevad_m.yaml``'s own 16 x 20 takes minutes a step here) on a synthetic dataset at the tiny image
   size (6 cameras x 128 x 256, made here with ``collect(source=SyntheticSource)`` +
   ``convert_logs``), ``--steps`` optimizer steps after ``--warmup`` unmeasured ones.
+* ``tiny_cached`` (``--cached``, side by side with ``tiny`` in the same run): the same config
+  as a planner-only stage-2 run (``freeze_bev=true``) from a frozen-BEV feature cache
+  (``bevad cache-bev``, ``--draws`` draws) built from the ``tiny`` run's own perception on the
+  same dataset: the tokenizer and planner train, perception and detection do not run. The
+  cache build time is reported too (once per perception checkpoint, not per run).
+* ``--profile N``: cProfile over N end-to-end ``tiny`` steps, the functions with the most own
+  time (to see what is not model compute).
 * ``paper``: the full ``bevad_m`` config (6 x 448 x 800 images, 100 x 100 x 256 BEV, 8 x 512
   head): one step at batch 1 on CPU; on CUDA the paper's batch 16, bf16 autocast, a few steps.
 
@@ -66,8 +75,11 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def measure(cfg, steps: int, warmup: int) -> dict:
-    """Time ``warmup + steps`` recipe steps; report the last ``steps``."""
+def measure(cfg, steps: int, warmup: int, *, keep: bool = False) -> dict:
+    """Time ``warmup + steps`` recipe steps; report the last ``steps``.
+
+    ``keep`` returns the recipe too (under ``"_recipe"``), not cleaned up.
+    """
     recipe = ILRecipe(cfg)
     recipe.setup()
     device = recipe.device
@@ -111,8 +123,54 @@ def measure(cfg, steps: int, warmup: int) -> dict:
     }
     if device.type == "cuda":
         out["max_memory_GiB"] = torch.cuda.max_memory_allocated(device) / 2**30
-    recipe.cleanup()
+    if keep:
+        out["_recipe"] = recipe
+    else:
+        recipe.cleanup()
     return out
+
+
+def measure_cached(
+    overrides: list[str], recipe, data: Path, run_dir: Path, steps: int, warmup: int, draws: int
+):
+    """Build a BEV cache from ``recipe``'s perception, then time the planner-only run from it."""
+    from bevad.data.bev_cache import build_bev_cache
+
+    ckpt = recipe.save_checkpoint()
+    t0 = time.perf_counter()
+    build_bev_cache(
+        recipe.policy, data, draws=draws, checkpoint=str(ckpt), overwrite=True, progress=False
+    )
+    build_s = time.perf_counter() - t0
+    cached = load_train_config(
+        "bevad_m",
+        [*overrides, "freeze_bev=true", f"init_from={ckpt}", "data.bev_cache=default",
+         f"output_dir={run_dir}"],
+    )  # fmt: skip
+    out = measure(cached, steps, warmup)
+    out["cache_build_s"] = build_s
+    out["cache_frames_per_s"] = len(recipe.buffer.dataset) * draws / build_s
+    return out
+
+
+def profile_steps(cfg, steps: int, top: int = 25) -> str:
+    """cProfile of ``steps`` end-to-end steps (after one warm-up): the top functions by own time."""
+    import cProfile
+    import io
+    import pstats
+
+    recipe = ILRecipe(cfg)
+    recipe.setup()
+    recipe.train_step(recipe.buffer.sample())
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        recipe.train_step(recipe.buffer.sample())
+    prof.disable()
+    recipe.cleanup()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(top)
+    return buf.getvalue()
 
 
 def _device_name(device: torch.device) -> str:
@@ -133,6 +191,9 @@ def main() -> None:
     p.add_argument("--paper-batch", type=int, default=None, help="default: 1 on CPU, 16 on CUDA")
     p.add_argument("--paper-snippet", type=int, default=2, help="frames per paper snippet")
     p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument("--cached", action="store_true", help="also time the planner-only cached run")
+    p.add_argument("--draws", type=int, default=2, help="augmentation draws of the cache (2)")
+    p.add_argument("--profile", type=int, default=0, help="cProfile N end-to-end tiny steps")
     p.add_argument(
         "--threads", type=int, nargs="+", default=[0],
         help="torch threads to compare side by side on the tiny run (0: torch's default)",
@@ -147,18 +208,31 @@ def main() -> None:
         tmp = Path(tmp)
         if args.only in (None, "tiny"):
             data = make_dataset(tmp / "tiny", 128, 256, episodes=4, frames=30)
-            cfg = load_train_config(
-                "bevad_m",
-                ["tiny=true", "num_threads=0", f"data.dataset={data}", f"output_dir={tmp / 'run_tiny'}",
-                 f"data.batch_size={args.tiny_batch}", f"data.snippet_length={args.tiny_snippet}",
-                 "data.val_fraction=0", *common],
-            )  # fmt: skip
+            overrides = [
+                "tiny=true", "num_threads=0", f"data.dataset={data}",
+                f"data.batch_size={args.tiny_batch}", f"data.snippet_length={args.tiny_snippet}",
+                "data.val_fraction=0", *common,
+            ]  # fmt: skip
+            cfg = load_train_config("bevad_m", [*overrides, f"output_dir={tmp / 'run_tiny'}"])
             default_threads = torch.get_num_threads()
             for threads in args.threads:
                 torch.set_num_threads(threads or default_threads)
                 name = "tiny" if threads == 0 else f"tiny_{threads}_threads"
-                results[name] = measure(cfg, args.steps, args.warmup)
-                print(f"{name}:", json.dumps(results[name], indent=1))
+                results[name] = measure(cfg, args.steps, args.warmup, keep=args.cached)
+                if args.cached:
+                    recipe = results[name].pop("_recipe")
+                    cached = measure_cached(
+                        overrides, recipe, data, tmp / f"run_{name}_cached", args.steps * 4,
+                        args.warmup, args.draws,
+                    )  # fmt: skip
+                    recipe.cleanup()
+                    cached["speedup_vs_end_to_end"] = (
+                        cached["samples_per_s_wall"] / results[name]["samples_per_s_wall"]
+                    )
+                    results[f"{name}_cached"] = cached
+                print(f"{name}:", json.dumps(results, indent=1))
+                if args.profile:
+                    print(profile_steps(cfg, args.profile))
             torch.set_num_threads(default_threads)
         if args.only in (None, "paper"):
             batch = args.paper_batch or (16 if cuda else 1)

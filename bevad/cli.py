@@ -2,6 +2,7 @@
 
     bevad collect --out logs/ --episodes 8        # world -> MCAP logs
     bevad convert logs/*.mcap --out data/          # logs -> memmapped dataset
+    bevad cache-bev --checkpoint RUN --dataset data/  # frozen BEV features for planner-only runs
     bevad train recipes/configs/bevad_s.yaml       # imitation learning
     bevad score ...                                 # open-loop PDMS
     bevad drive ...                                 # closed loop in the world
@@ -34,6 +35,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "convert": (
         "bevad.data.convert",
         "convert MCAP logs into a memmapped training dataset (appends; refuses duplicates)",
+    ),
+    "cache-bev": (
+        "bevad.data.bev_cache",
+        "cache a frozen perception's BEV features in a dataset (planner-only training)",
     ),
     "train": ("recipes.cli", "imitation learning with a recipe config"),
     "validate": ("recipes.cli", "check configs: every bad key, value and component"),

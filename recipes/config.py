@@ -77,6 +77,10 @@ class DataConfig:
         augment: BEV camera augmentation on the training samples (paper: on).
         augmentation: its ranges.
         prefetch: batches prepared ahead in background threads (0 keeps resume exact).
+        bev_cache: train from a frozen-BEV feature cache (``bevad cache-bev``; a name under
+            ``DATASET/bev_cache/`` or a path) instead of images: the perception and detection
+            stages do not run. Needs ``freeze_bev=true`` and the cache's perception weights
+            (``init_from`` the checkpoint it was built from); empty: no cache.
     """
 
     dataset: str = "runs/demo/data"
@@ -88,6 +92,7 @@ class DataConfig:
     augment: bool = True
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     prefetch: int = 0
+    bev_cache: str = ""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "snippet_length"):
@@ -210,6 +215,15 @@ class TrainConfig:
             raise ConfigError("stage=perception with freeze_bev=true would train nothing")
         if self.freeze_bev and self.policy.perception is None:
             raise ConfigError("freeze_bev=true needs a perception stack (policy.perception)")
+        if self.data.bev_cache and not self.freeze_bev:
+            raise ConfigError(
+                f"data.bev_cache={self.data.bev_cache!r} holds the features of a frozen "
+                "perception; set freeze_bev=true (or data.bev_cache='' to train the BEV)"
+            )
+        if self.data.bev_cache and self.stage == "perception":
+            raise ConfigError(
+                "data.bev_cache skips perception; stage=perception would train nothing"
+            )
 
 
 def configs_dir() -> Path:

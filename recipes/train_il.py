@@ -9,7 +9,9 @@ One optimizer step consumes a ``[B, n]`` batch of snippets: the perception stack
 snippet with the streaming BEV memory (the previous BEV is reused, detached, never recomputed),
 every frame is planned and supervised, and the loss is the sum of the named terms (planning x100,
 detection x1). ``stage`` picks the paper's two stages: ``perception`` (detection supervision
-only, to warm up the BEV) then ``planning``/``joint`` with ``freeze_bev`` on or off.
+only, to warm up the BEV) then ``planning``/``joint`` with ``freeze_bev`` on or off. With
+``freeze_bev`` and ``data.bev_cache`` (``bevad cache-bev``), the tokenizer and planner train from
+the cached features of the frozen perception, and perception and detection do not run.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import logging
 import math
 import sys
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import torch
@@ -111,6 +114,7 @@ class ILRecipe:
             split=d.split,
             augment=d.augmentation if d.augment else False,
             prefetch=d.prefetch or None,
+            bev_cache=d.bev_cache or None,
             **common,
         )
         self.val_buffer = None
@@ -118,7 +122,11 @@ class ILRecipe:
         if d.val_split and self.cfg.val_every > 0:
             try:
                 self.val_buffer = make_replay_buffer(
-                    d.dataset, seed=self.cfg.seed + 1, split=d.val_split, **common
+                    d.dataset,
+                    seed=self.cfg.seed + 1,
+                    split=d.val_split,
+                    bev_cache=d.bev_cache or None,
+                    **common,
                 )
                 # Every validation replays these snippets: the curve measures the model, not the draw.
                 self._val_start = self.val_buffer.sampler.state_dict()
@@ -164,15 +172,25 @@ class ILRecipe:
             for name in _PERCEPTION_STAGES:
                 if name in policy.module:
                     policy.module[name].requires_grad_(False)
-        self.policy: BevADPolicy = policy.to(self.device).train()
-        self.model = self.policy
+        self.policy: BevADPolicy = policy.to(self.device)
+        self._train_mode()
+        # The chain a training step runs: the whole policy, or from cached BEV features only the
+        # stages after perception (detection is frozen with it, so it is left out too).
+        self.train_chain = self.policy
+        if self.buffer.bev_cache is not None:
+            self._check_bev_cache()
+            stages = [n for n in self.policy.module.keys() if n not in ("perception", "detection")]
+            self.train_chain = BevADPolicy(
+                OrderedDict((n, self.policy.module[n]) for n in stages), config=self.policy.config
+            )
+        self.model = self.train_chain
         if self.dist.is_distributed:
             from torch.nn.parallel import DistributedDataParallel
 
             # The perception stack runs once per frame of a snippet, so its parameters are used
             # several times per backward; the graph is the same every step, which static_graph
             # tells DDP (it also copes with stage-unused parameters).
-            self.model = DistributedDataParallel(self.policy, static_graph=True)
+            self.model = DistributedDataParallel(self.train_chain, static_graph=True)
         n_train = sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
         n_all = sum(p.numel() for p in self.policy.parameters())
         log.info(
@@ -181,6 +199,23 @@ class ILRecipe:
             n_all / 1e6,
             n_train / 1e6,
         )
+
+    def _train_mode(self) -> None:
+        """Training mode, except frozen stages: a frozen perception is a fixed function (no
+        dropout), which is also how ``bevad cache-bev`` computes its features."""
+        self.policy.train()
+        if self.cfg.freeze_bev:
+            for name in _PERCEPTION_STAGES:
+                if name in self.policy.module:
+                    self.policy.module[name].eval()
+
+    def _check_bev_cache(self) -> None:
+        from bevad.data.bev_cache import perception_fingerprint
+
+        perception = self.policy.module["perception"]
+        fingerprint = perception_fingerprint(perception, self.policy.config.to_dict()["perception"])
+        self.buffer.bev_cache.check(fingerprint=fingerprint)
+        log.info("training from the BEV cache %s", self.buffer.bev_cache.path)
 
     def _init_from(self, policy: BevADPolicy) -> None:
         """Start from another run's weights where names and shapes agree (stage 2 after stage 1).
@@ -206,7 +241,7 @@ class ILRecipe:
         )
 
     def _setup_loss(self) -> None:
-        self.loss_module = self.policy.loss_module().to(self.device)
+        self.loss_module = self.train_chain.loss_module().to(self.device)
 
     def _setup_optimizer(self) -> None:
         self.trainable = [p for p in self.policy.parameters() if p.requires_grad]
@@ -368,7 +403,7 @@ class ILRecipe:
             for _ in range(self.cfg.val_batches):
                 batch = self.val_buffer.sample().to(self.device)
                 with self._autocast():
-                    out = self.policy(batch)
+                    out = self.train_chain(batch)
                 metrics = open_loop_metrics(out)
                 for i, name in enumerate(L2_METRICS):
                     if name in metrics:  # absent where no target point is valid
@@ -376,7 +411,7 @@ class ILRecipe:
                         counts[i] += 1
             # Rank 0 only, outside the all-reduce: every rank must reduce the same tensors.
             pdms = self.pdms(self.policy) if self.pdms is not None else {}
-        self.policy.train()
+        self._train_mode()
         sums = self.dist.all_reduce_mean(sums)
         counts = self.dist.all_reduce_mean(counts)
         out = {

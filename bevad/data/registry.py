@@ -37,6 +37,7 @@ with warnings.catch_warnings():
 from torchrl.envs.transforms import Compose, Transform
 
 from bevad.data.augmentation import AugmentationConfig, BEVAugmentation
+from bevad.data.bev_cache import BEVCache, CachedBEVDraws, frames_without_images, resolve_cache_path
 from bevad.data.dataset import FRAMES, BevADDataset, DatasetError
 from bevad.data.lazy_images import McapImageStorage
 from bevad.data.sampler import StreamSampler
@@ -77,6 +78,9 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         order: ``"random"`` (training) or ``"sequential"`` (evaluation: each non-overlapping
             snippet once per epoch, see :class:`StreamSampler`).
         reuse_buffers: let the storage reuse output buffers that nothing references any more.
+        bev_cache: a frozen-BEV feature cache (a name under ``DATASET/bev_cache/`` or a path,
+            see :mod:`bevad.data.bev_cache`): samples carry its ``bev.features`` instead of
+            ``obs.images``, and ``augment`` picks one of its augmented draws per snippet.
 
     Raises:
         DatasetError: the directory is not a converted dataset (the message says how to make
@@ -100,6 +104,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         prefetch: int | None = None,
         order: str = "random",
         reuse_buffers: bool = True,
+        bev_cache: str | Path | None = None,
     ):
         self.dataset_id = str(dataset_id)
         self.root = Path(root) if root is not None else default_root()
@@ -125,16 +130,29 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
             order=order,
         )
         transforms: list[Transform] = []
+        aug_cfg = None
         if augment:
-            cfg = augment if isinstance(augment, AugmentationConfig) else AugmentationConfig()
-            transforms.append(BEVAugmentation(cfg, seed=seed))
+            aug_cfg = augment if isinstance(augment, AugmentationConfig) else AugmentationConfig()
+        self.bev_cache = None
+        if bev_cache:
+            self.bev_cache = BEVCache(resolve_cache_path(self._path, bev_cache))
+            self.bev_cache.check(dataset=self.dataset, augmentation=aug_cfg)
+            transforms.append(
+                CachedBEVDraws(self.bev_cache, self.dataset, augment=bool(augment), seed=seed)
+            )
+        elif aug_cfg is not None:
+            transforms.append(BEVAugmentation(aug_cfg, seed=seed))
         if transform is not None:
             transforms.append(transform)
         frames = TensorDict.load_memmap(self._path / FRAMES)
         n = len(self.dataset)
         if frames.batch_size[0] != n:  # ignore rows of an interrupted append
             frames = frames[:n]
-        if self.dataset.config.images == "mcap":
+        if self.bev_cache is not None:  # the features stand in for the images: never read them
+            storage = SnippetStorage(
+                frames_without_images(self.dataset), reuse_buffers=reuse_buffers
+            )
+        elif self.dataset.config.images == "mcap":
             contract = self.dataset.contract_config()
             storage = McapImageStorage(
                 frames,
@@ -174,7 +192,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         """Switch the BEV camera augmentation on (training) or off (evaluation)."""
         found = False
         for t in self.transform.transforms if self.transform is not None else ():
-            if isinstance(t, BEVAugmentation):
+            if isinstance(t, (BEVAugmentation, CachedBEVDraws)):
                 t.set_enabled(enabled)
                 found = True
         if enabled and not found:
