@@ -135,12 +135,16 @@ def measure_cached(
 ):
     """Build a BEV cache from ``recipe``'s perception, then time the planner-only run from it."""
     from bevad.data.bev_cache import build_bev_cache
+    from bevad.policy import BevADPolicy
 
+    # From the saved checkpoint, as `bevad cache-bev` does: it holds the schedule-free evaluation
+    # weights, which differ from the live training weights (the cache check would refuse those).
     ckpt = recipe.save_checkpoint()
     t0 = time.perf_counter()
     build_bev_cache(
-        recipe.policy, data, draws=draws, checkpoint=str(ckpt), overwrite=True, progress=False
-    )
+        BevADPolicy.from_pretrained(ckpt), data, draws=draws, checkpoint=str(ckpt),
+        overwrite=True, progress=False,
+    )  # fmt: skip
     build_s = time.perf_counter() - t0
     cached = load_train_config(
         "bevad_m",

@@ -370,6 +370,12 @@ class CachedBEVDraws(Transform):
         self.enabled = bool(augment)
         self._starts = torch.tensor([e.start for e in dataset.episodes], dtype=torch.int64)
         self._generator = torch.Generator().manual_seed(int(seed))
+        # Plain-tensor views of the memmaps: MemoryMappedTensor's Python-level __getitem__ cost
+        # more than the copies here. The small per-frame inputs (76 bytes a frame) live in RAM.
+        self._features = cache.draws.get(K.BEV_FEATURES).as_subclass(torch.Tensor)
+        self._inputs = {
+            key: cache.draws.get(key).as_subclass(torch.Tensor).clone() for key in _DRAW_INPUTS
+        }
 
     def set_enabled(self, enabled: bool = True) -> CachedBEVDraws:
         """Augmented draws (training) or draw 0 (evaluation); returns ``self``."""
@@ -394,17 +400,13 @@ class CachedBEVDraws(Transform):
             )
         b, n = tensordict.batch_size
         starts = self._starts[tensordict.get(K.EPISODE)[:, 0]] + tensordict.get(K.FRAME)[:, 0]
-        src = self.cache.draws
-        feats = src.get(K.BEV_FEATURES)
-        out = torch.empty(b, n, *feats.shape[2:], dtype=torch.float32)
-        keys = _DRAW_INPUTS if bool((draws > 0).any()) else ()
-        inputs = {key: torch.empty(b, n, *src.get(key).shape[2:]) for key in keys}
+        out = torch.empty(b, n, *self._features.shape[2:], dtype=torch.float32)
         for i, (k, s) in enumerate(zip(draws.tolist(), starts.tolist(), strict=True)):
-            out[i].copy_(feats[k, s : s + n])
-            for key in keys:
-                inputs[key][i].copy_(src.get(key)[k, s : s + n])
+            out[i].copy_(self._features[k, s : s + n])
         td = tensordict
-        if keys:
+        if bool((draws > 0).any()):
+            rows = starts[:, None] + torch.arange(n)  # [B, n]
+            inputs = {key: v[draws[:, None], rows] for key, v in self._inputs.items()}
             td = apply_bev_transform(td, inputs[K.AUG_BEV_FROM_EGO])
             td.set(K.OBS_EGO_SPEED, inputs[K.OBS_EGO_SPEED])
             td.set(K.OBS_EGO_VELOCITY, inputs[K.OBS_EGO_VELOCITY])
