@@ -7,6 +7,7 @@
     bevad score ...                                 # open-loop PDMS
     bevad drive ...                                 # closed loop in the world
     bevad demo                                      # all of it, small, on one CPU
+    bevad study tiny --budget-hours 2               # PDMS / DS against steps and data size
 
 Each subcommand lives with the code it runs. ``SUBCOMMANDS`` maps its name to the module that
 defines ``add_parser(subparsers)`` and to the one-line help ``bevad --help`` shows. Only the
@@ -43,6 +44,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("recipes.cli", "imitation learning with a recipe config"),
     "validate": ("recipes.cli", "check configs: every bad key, value and component"),
     "demo": ("bevad.demo", "run the whole flow small, on one CPU machine"),
+    "study": ("bevad.study", "PDMS and DS of planners against steps and data size"),
     "drive": (
         "bevad.closed_loop.cli",
         "closed-loop driving in the world (DS, SR, IR_s, IR_d, abilities), or score CARLA results",
