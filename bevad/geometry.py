@@ -7,6 +7,8 @@ or torch tensors (and returns the same kind), with any leading batch dims.
 Conventions:
     * Ego frame: origin at the rear axle, x forward, y left, z up (nuPlan / NAVSIM).
     * Camera frame: OpenCV, x right, y down, z forward (optical axis).
+    * Pixels: OpenCV, the centre of pixel ``(row i, col j)`` is ``(u, v) = (j, i)``; an image of
+      width W spans ``u in [-0.5, W - 0.5]`` (:func:`pixels_to_unit` maps it to ``[0, 1]``).
     * A pose ``(x, y, heading)`` is an SE(2) element; ``T_a2b`` maps points in frame a to frame b.
     * Angles in radians, counter-clockwise positive; lengths in metres.
 
@@ -32,6 +34,7 @@ __all__ = [
     "camera_to_ego",
     "center_to_rear_axle",
     "invert_se3",
+    "pixels_to_unit",
     "local_to_world_poses",
     "project_points",
     "rear_axle_to_center",
@@ -247,6 +250,20 @@ def project_points(points_ego, intrinsics, cam2ego, eps: float = 1e-5):
     )
     uv = pix[..., :2] / safe[..., None]
     return uv, depth, in_front
+
+
+def pixels_to_unit(uv, width: int, height: int):
+    """OpenCV pixel coordinates ``[..., 2]`` -> unit image coordinates (``[0, 1]`` edge to edge).
+
+    The unit convention is ``grid_sample``'s with ``align_corners=False`` (pixel ``j``'s centre
+    at ``(j + 0.5) / W``), so features of any stride are sampled where the pixel was.
+
+    Examples:
+        >>> import numpy as np
+        >>> pixels_to_unit(np.array([[0.0, 0.0], [-0.5, 3.5]]), 4, 4).tolist()
+        [[0.125, 0.125], [0.0, 1.0]]
+    """
+    return (uv + 0.5) / _like([float(width), float(height)], uv)
 
 
 def backproject_pixels(uv, depth, intrinsics, cam2ego):

@@ -6,17 +6,17 @@ is tested with hand-made frames and does not care where they came from (an MCAP 
 simulator, a test).
 
 Images: every camera is resized to the dataset size with ``cv2.INTER_AREA`` (the right filter for
-down-scaling) and stored as ``uint8 [N_cam, 3, H, W]``. Pixel convention (the rig's): pixel
-``(row i, col j)`` covers ``u in [j, j + 1)``, ``v in [i, i + 1)``, so its centre is at
-``(j + 0.5, i + 0.5)`` and the image edge at ``u = 0`` and ``u = W``. Under this convention a
-resize by ``sx = W_out / W_in`` maps ``u -> u * sx`` exactly, hence ``fx' = fx * sx``,
-``cx' = cx * sx`` (and the same with ``sy`` for ``fy``, ``cy``), with no half-pixel term.
+down-scaling) and stored as ``uint8 [N_cam, 3, H, W]``. Pixel convention (OpenCV's, the rig's):
+the centre of pixel ``(row i, col j)`` is ``(u, v) = (j, i)`` and the image spans
+``u in [-0.5, W - 0.5]``. A resize by ``sx = W_out / W_in`` (which ``cv2.resize`` does edge to
+edge) maps ``u + 0.5 -> (u + 0.5) * sx``, hence ``fx' = fx * sx`` and
+``cx' = (cx + 0.5) * sx - 0.5`` (the same with ``sy`` for ``fy``, ``cy``).
 
 Examples:
     >>> import numpy as np
     >>> K = np.array([[100.0, 0, 64], [0, 100.0, 32], [0, 0, 1]])
     >>> scale_intrinsics(K, 0.5, 0.25).tolist()
-    [[50.0, 0.0, 32.0], [0.0, 25.0, 8.0], [0.0, 0.0, 1.0]]
+    [[50.0, 0.0, 31.75], [0.0, 25.0, 7.625], [0.0, 0.0, 1.0]]
 """
 
 from __future__ import annotations
@@ -103,11 +103,13 @@ class ConvertConfig:
 def scale_intrinsics(intrinsics: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Pinhole ``[..., 3, 3]`` after resizing by ``sx`` (width) and ``sy`` (height).
 
-    Exact under the pixel-corner convention of this module: ``fx*sx, cx*sx, fy*sy, cy*sy``.
+    Exact in the OpenCV pixel convention: ``fx*sx``, ``(cx + 0.5)*sx - 0.5`` (and ``y`` alike).
     """
     out = np.array(intrinsics, dtype=np.float64, copy=True)
     out[..., 0, :] *= sx
     out[..., 1, :] *= sy
+    out[..., 0, 2] += 0.5 * sx - 0.5
+    out[..., 1, 2] += 0.5 * sy - 0.5
     return out
 
 

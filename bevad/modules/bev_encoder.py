@@ -51,7 +51,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from bevad.geometry import project_points
+from bevad.geometry import pixels_to_unit, project_points
 from bevad.modules._checks import check_observation
 from bevad.modules.deformable import DeformableAttention, add_offsets, deformable_sample
 from tensordict_specs import ContractError
@@ -410,8 +410,7 @@ class BEVEncoder(nn.Module):
         b, n = intrinsics.shape[:2]
         pts = self.pillars.reshape(1, 1, q * d, 3)
         uv, _, in_front = project_points(pts, intrinsics.float(), cam2ego.float())
-        size = torch.tensor([image_size[1], image_size[0]], dtype=uv.dtype, device=uv.device)
-        uv = uv / size
+        uv = pixels_to_unit(uv, image_size[1], image_size[0])  # OpenCV pixel centres -> [0, 1]
         inside = (uv >= 0).all(-1) & (uv <= 1).all(-1)
         valid = in_front & inside
         uv = torch.where(valid.unsqueeze(-1), uv, torch.full_like(uv, -2.0))  # far outside: reads 0

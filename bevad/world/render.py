@@ -11,8 +11,10 @@ Every camera image is drawn on its own canvas with ``cv2.fillPoly`` / ``cv2.fill
    their lit lamp, stop signs, sorted far to near (painter's algorithm); back faces are culled.
 
 Geometry is exactly :mod:`bevad.geometry`: world -> ego with the ego pose (rear axle), ego ->
-camera with the inverse of each ``cam2ego``, pinhole projection with the camera's intrinsics. So a
-box corner projected with the logged calibration lands on the drawn box. Polygons are clipped
+camera with the inverse of each ``cam2ego``, pinhole projection with the camera's intrinsics, in
+the OpenCV pixel convention (pixel centres at integer ``(u, v)``, as ``cv2.fillPoly`` and
+Foxglove/ROS assume). So a box corner projected with the logged calibration lands on the drawn
+pixel. Polygons are clipped
 against the near plane in 3-D before projection (Sutherland-Hodgman), so geometry that passes
 behind the camera is drawn correctly. All vertices of a frame are transformed with one numpy call
 per camera, and polygons are culled by distance and by the view frustum before any drawing.
@@ -297,10 +299,11 @@ class Renderer:
             planes.append(
                 [
                     [0, 0, 1, -self.config.near],
-                    [fx, 0, cx, 0],
-                    [-fx, 0, w - cx, 0],
-                    [0, fy, cy, 0],
-                    [0, -fy, h - cy, 0],
+                    # the image spans u in [-0.5, W - 0.5] (pixel centres at integers)
+                    [fx, 0, cx + 0.5, 0],
+                    [-fx, 0, w - 0.5 - cx, 0],
+                    [0, fy, cy + 0.5, 0],
+                    [0, -fy, h - 0.5 - cy, 0],
                 ]
             )
         return np.asarray(planes, float)
@@ -422,7 +425,7 @@ class Renderer:
 
     def _sky(self) -> np.ndarray:
         """``[C, H, W, 3]`` sky gradient from each pixel ray's elevation (ego frame)."""
-        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(float) + 0.5
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(float)  # pixel centres
         out = np.empty((len(self.cameras), self.height, self.width, 3), np.uint8)
         lt = self.lighting
         for i, K in enumerate(self.K):
@@ -469,7 +472,7 @@ class Renderer:
     def _project(self, cam_pts: np.ndarray, cam: int) -> np.ndarray:
         """Camera points ``[..., 3]`` (z > 0) -> fixed-point pixel coords ``[..., 2]`` int32."""
         z = np.maximum(cam_pts[..., 2:3], 1e-6)
-        uv = (cam_pts @ self.K[cam, :2].T) / z - 0.5  # pixel centres sit at +0.5
+        uv = (cam_pts @ self.K[cam, :2].T) / z  # OpenCV: pixel centres at integers, as cv2 fills
         return np.clip(np.rint(uv * _SCALE), -(2**28), 2**28).astype(np.int32)
 
     def _fill(self, img, cam_pts, cam, colour, convex) -> None:

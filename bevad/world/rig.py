@@ -4,8 +4,9 @@ Cameras, in rig order: front, front-left, front-right, back, back-left, back-rig
 and yaws follow the nuScenes rig (ego frame: origin at the rear axle, x forward, y left, z up);
 the field of view is 70 degrees for every camera except the back one (110 degrees), as in
 nuScenes. Pinhole intrinsics come from the horizontal field of view with square pixels and the
-principal point at the image centre; a pixel ``(row i, col j)`` covers ``u in [j, j + 1)``,
-``v in [i, i + 1)``. The default 128 x 256 (H x W) matches the contract's default image size and
+principal point at the image centre, in the OpenCV pixel convention (as ROS and Foxglove): the
+centre of pixel ``(row i, col j)`` is ``(u, v) = (j, i)``, the image spans ``u in [-0.5, W - 0.5]``,
+so ``cx = W / 2 - 0.5`` (log schema 1 used pixel corners, ``cx = W / 2``). The default 128 x 256 (H x W) matches the contract's default image size and
 keeps CPU training cheap; any resolution works.
 
 Examples:
@@ -13,7 +14,7 @@ Examples:
     >>> [c.name for c in rig]
     ['CAM_FRONT', 'CAM_FRONT_LEFT', 'CAM_FRONT_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT', 'CAM_BACK_RIGHT']
     >>> round(float(rig[0].intrinsics[0, 0]), 2), float(rig[0].intrinsics[0, 2])
-    (182.8, 128.0)
+    (182.8, 127.5)
 """
 
 from __future__ import annotations
@@ -104,9 +105,10 @@ class RigConfig:
 
 
 def pinhole(width: int, height: int, hfov_deg: float) -> np.ndarray:
-    """``[3, 3]`` intrinsics with square pixels and the principal point at the image centre."""
+    """``[3, 3]`` intrinsics, square pixels, principal point at the image centre (OpenCV pixels)."""
     fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    return np.array([[fx, 0.0, width / 2.0], [0.0, fx, height / 2.0], [0.0, 0.0, 1.0]])
+    cx, cy = width / 2.0 - 0.5, height / 2.0 - 0.5  # pixel centres at integers
+    return np.array([[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]])
 
 
 def build_rig(config: RigConfig | None = None) -> list[CameraSpec]:

@@ -58,13 +58,14 @@ def test_cli_converts_appends_refuses_and_skips_corrupt(mcap_logs, tmp_path, cap
     frames = ds.frames
     validate(frames, ds.spec())
     assert frames[K.OBS_IMAGES].shape == (24, 6, 3, 16, 32)
-    # 64x32 -> 32x16 halves the intrinsics exactly (pixel-corner convention)
+    # 64x32 -> 32x16 halves fx, fy; OpenCV pixel centres: cx = (31.5 + 0.5) / 2 - 0.5 = 15.5
     from bevad.logs.reader import LogReader
 
     cam0 = LogReader(a).cameras[0]
-    np.testing.assert_allclose(
-        frames[K.OBS_INTRINSICS][0, 0].numpy(), cam0.intrinsics * [[0.5], [0.5], [1]], rtol=1e-6
-    )
+    half = cam0.intrinsics * [[0.5], [0.5], [1]]
+    half[:2, 2] = (cam0.intrinsics[:2, 2] + 0.5) * 0.5 - 0.5
+    np.testing.assert_allclose(frames[K.OBS_INTRINSICS][0, 0].numpy(), half, rtol=1e-6)
+    assert half[0, 2] == 15.5 and half[1, 2] == 7.5
     # synthetic ego drives straight at 5 m/s: the first trajectory pose is 1 m ahead
     torch.testing.assert_close(
         frames[K.TARGET_TRAJECTORY][0, 0], torch.tensor([1.0, 0.0, 0.0]), atol=1e-4, rtol=0

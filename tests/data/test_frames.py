@@ -42,14 +42,30 @@ def test_resized_intrinsics_project_to_the_same_relative_pixel():
     uv_dst, _, _ = project_points(
         point, td[K.OBS_INTRINSICS][0, 0].double().numpy(), cams[0].cam2ego
     )
-    np.testing.assert_allclose(uv_dst, uv_src * 0.25, atol=1e-4)
+    # OpenCV pixel centres: the image edges (u = -0.5, W - 0.5) scale, so u + 0.5 scales
+    np.testing.assert_allclose(uv_dst + 0.5, (uv_src + 0.5) * 0.25, atol=1e-4)
 
 
-def test_scale_intrinsics_is_exact_corner_convention():
+def test_scale_intrinsics_is_exact_opencv_convention():
     K_ = np.array([[100.0, 0.0, 64.0], [0.0, 90.0, 32.0], [0.0, 0.0, 1.0]])
+    # cx' = (64 + 0.5) * 0.5 - 0.5, cy' = (32 + 0.5) * 2 - 0.5
     np.testing.assert_allclose(
-        scale_intrinsics(K_, 0.5, 2.0), [[50, 0, 32], [0, 180, 64], [0, 0, 1]]
+        scale_intrinsics(K_, 0.5, 2.0), [[50, 0, 31.75], [0, 180, 64.5], [0, 0, 1]]
     )
+
+
+def test_scale_intrinsics_matches_cv2_resize():
+    """A one-pixel dot at (u, v) = (9, 5) of a 20 x 12 image lands at the scaled centre."""
+    import cv2
+
+    img = np.zeros((12, 20), np.float32)
+    img[5, 9] = 1.0
+    K_ = np.array([[10.0, 0.0, 9.0], [0.0, 10.0, 5.0], [0.0, 0.0, 1.0]])  # principal point on it
+    big = cv2.resize(img, (80, 48), interpolation=cv2.INTER_LINEAR)
+    rows, cols = np.mgrid[0:48, 0:80]
+    centre = ((cols * big).sum() / big.sum(), (rows * big).sum() / big.sum())
+    K4 = scale_intrinsics(K_, 4.0, 4.0)
+    np.testing.assert_allclose(centre, (K4[0, 2], K4[1, 2]), atol=1e-6)
 
 
 def test_resize_area_averages_blocks():

@@ -61,17 +61,41 @@ def test_projected_box_corners_land_on_drawn_box(pose, x, y, yaw):
             continue  # this camera sees the box partly or not at all
         hits += 1
         rows, cols = np.nonzero(mask)
-        # pixel (row i, col j) covers u in [j, j + 1): the extent is [min, max + 1)
+        # OpenCV pixels: pixel (row i, col j) covers u in [j - 0.5, j + 0.5)
         np.testing.assert_allclose(
-            [cols.min(), cols.max() + 1, rows.min(), rows.max() + 1],
+            [cols.min() - 0.5, cols.max() + 0.5, rows.min() - 0.5, rows.max() + 0.5],
             [uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()],
             atol=1.0,
         )
         # every projected corner has a drawn pixel within one pixel of it
         for u, v in uv:
-            r0, c0 = int(v), int(u)
+            r0, c0 = round(v), round(u)
             assert mask[max(r0 - 1, 0) : r0 + 2, max(c0 - 1, 0) : c0 + 2].any()
     assert hits >= 1
+
+
+def test_projected_corner_lands_on_the_drawn_pixel_to_sub_pixel():
+    """OpenCV pixel centres end to end: the projected corner's nearest pixel is the drawn edge.
+
+    The box face 9.3 m ahead of the front camera spans u in (46.30, 75.79), v from 26.68 down.
+    Pixel j covers u in [j - 0.5, j + 0.5); cv2 fills every pixel the face overlaps, so columns
+    round(46.30) = 46 to round(75.79) = 76 and rows from round(26.68) = 27. With the old
+    pixel-corner intrinsics (cx = W / 2) the corner would read u = 46.80, pixel 47: one off.
+    """
+    cams = _rig()
+    renderer = Renderer(cams, EMPTY)
+    box = _box(1, "block", 12.0, 0.25, (2.0, 3.0, 2.0), 0.0, "static_object")
+    pose = np.zeros(3)
+    mask = _changed(renderer.render(pose, [])[0], renderer.render(pose, [box])[0])
+    corners = np.array([[11.0, 1.75, 2.0], [11.0, -1.25, 2.0]])  # near face, top left / right
+    uv, _, _ = project_points(corners, cams[0].intrinsics, cams[0].cam2ego)
+    np.testing.assert_allclose(uv, [[46.301, 26.684], [75.785, 26.684]], atol=1e-3)
+    row = mask[30]  # a row through the face
+    assert list(np.nonzero(row)[0]) == list(range(46, 77))
+    assert round(uv[0, 0]) == 46 and round(uv[1, 0]) == 76
+    col = mask[:, 60]
+    assert np.nonzero(col)[0].min() == 27  # the top edge at v = 26.68
+    assert cams[0].intrinsics[0, 2] == W / 2 - 0.5
 
 
 def test_clip_polygon_near_hand_computed():

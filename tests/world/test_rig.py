@@ -31,7 +31,8 @@ def test_default_rig_is_six_nuscenes_cameras():
 
 def test_intrinsics_from_fov_hand_computed():
     K = pinhole(200, 100, 90.0)
-    np.testing.assert_allclose(K, [[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]], atol=1e-12)
+    # OpenCV pixel centres: the principal point of a 200 x 100 image is (99.5, 49.5)
+    np.testing.assert_allclose(K, [[100.0, 0, 99.5], [0, 100.0, 49.5], [0, 0, 1]], atol=1e-12)
     rig = build_rig(RigConfig(width=640, height=360))
     assert rig[3].intrinsics[0, 0] == pytest.approx(320 / math.tan(math.radians(55)))
 
@@ -40,7 +41,8 @@ def test_a_point_on_the_image_edge_is_at_half_fov():
     cam = build_rig()[0]
     p = np.array([[1.7 + 10.0, -10.0 * math.tan(math.radians(35)), 1.51]])  # 35 deg right
     uv, _, ok = project_points(p, cam.intrinsics, cam.cam2ego)
-    assert ok[0] and uv[0, 0] == pytest.approx(256.0) and uv[0, 1] == pytest.approx(64.0)
+    # the image's right edge is u = W - 0.5 (pixel centres at integers); the horizon v = H/2 - 0.5
+    assert ok[0] and uv[0, 0] == pytest.approx(255.5) and uv[0, 1] == pytest.approx(63.5)
 
 
 def test_bad_rig_settings_are_named():
