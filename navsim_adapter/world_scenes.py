@@ -224,11 +224,17 @@ def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False)
     """Scenes of one world MCAP log (``bevad.logs.reader.LogReader``).
 
     The map comes from the log's map attachment, else from the built-in map named by
-    ``info.map_id``. ``cameras=True`` keeps the decoded images in the agent input.
+    ``info.map_id``. ``cameras=True`` keeps the decoded images in the agent input. A log that
+    cannot be read (damaged, cut, not a log) gives no scenes and the warning ``bevad convert``
+    gives for it, so one bad log does not stop scoring the others.
     """
-    from bevad.logs.reader import LogReader
+    from bevad.logs.reader import LogError, LogReader, skip_message
 
-    reader = LogReader(path, decode_images=cameras)
+    try:
+        reader = LogReader(path, decode_images=cameras)
+    except LogError as err:
+        log.warning(skip_message(path, err))
+        return []
     if reader.map_dict is not None:
         from bevad.world.lane_graph import RoadMap
 

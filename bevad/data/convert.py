@@ -13,6 +13,10 @@ every source log with its sha256, the conversion config and the software version
   the other logs still convert.
 * A log that cannot be read (corrupt, truncated, not MCAP) is reported and skipped; the rest
   convert. The command exits with status 1 when any log was skipped, 0 otherwise.
+* ``--recover`` converts what is intact of a damaged or cut log instead of skipping it
+  (:class:`bevad.logs.reader.LogReader` with ``recover=True``): the longest run of consecutive
+  intact frames becomes the episode (training targets come from the logged future, so a gap
+  cannot be bridged), and the report names the frames kept and lost. It still exits with 1.
 * ``--images mcap`` stores every column but the images and decodes the JPEGs from the source
   logs at sampling time (for data too large to decode up front); the logs must stay in place.
 * ``--workers N`` decodes N logs at a time in a process pool (forkserver: torch is imported
@@ -42,12 +46,14 @@ from tqdm.auto import tqdm
 from bevad.data.dataset import AlreadyConvertedError, BevADDataset, EpisodeRecord
 from bevad.data.frames import ConvertConfig, episode_to_tensordict
 from bevad.data.targets import TargetConfig
+from bevad.logs.reader import skip_message
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ConvertReport", "convert_logs", "expand_inputs", "read_mcap_episode", "sha256_file"]
 
-#: ``read(path) -> (EpisodeInfo, list[Frame])``; the default reads MCAP logs.
+#: ``read(path) -> (EpisodeInfo, list[Frame])`` or ``(info, frames, note)`` where ``note`` says
+#: what a recovering read left out; the default reads MCAP logs.
 ReadFn = Callable[[str], tuple]
 
 
@@ -60,12 +66,40 @@ def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
     return digest.hexdigest()
 
 
-def read_mcap_episode(path: str, decode_images: bool = True) -> tuple:
-    """``(EpisodeInfo, list[Frame])`` of one MCAP log, images decoded (RGB uint8) if asked."""
-    from bevad.logs.reader import LogReader
+def read_mcap_episode(path: str, decode_images: bool = True, recover: bool = False) -> tuple:
+    """``(EpisodeInfo, list[Frame], note)`` of one MCAP log, images decoded (RGB uint8) if asked.
 
-    reader = LogReader(path, decode_images=decode_images)
-    return reader.info, list(reader.frames())
+    With ``recover`` a damaged or cut log gives its longest run of consecutive intact frames, and
+    ``note`` says which frames were kept and which lost (None for a complete log).
+    """
+    from bevad.logs.reader import LogError, LogReader
+
+    reader = LogReader(path, decode_images=decode_images, recover=recover)
+    if reader.complete:
+        return reader.info, list(reader.frames()), None
+    frames = list(reader.frames())
+    runs: list[list] = []
+    for f in frames:
+        if runs and f.index == runs[-1][-1].index + 1:
+            runs[-1].append(f)
+        else:
+            runs.append([f])
+    if not runs:
+        raise LogError(f"{path}: no intact frame to recover ({reader._lost_text()})")
+    best = max(runs, key=len)
+    total = reader.num_frames
+    note = (
+        f"recovered frames {best[0].index}-{best[-1].index} ({len(best)} of "
+        f"{total if total is not None else 'an unknown number of'} frames; "
+        f"lost {reader._lost_text()}"
+        + (
+            f"; {len(frames) - len(best)} intact frame(s) outside the longest run left out"
+            if len(runs) > 1
+            else ""
+        )
+        + ")"
+    )
+    return reader.info, best, note
 
 
 def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
@@ -96,38 +130,42 @@ class ConvertReport:
     converted: list[EpisodeRecord] = field(default_factory=list)
     refused: list[tuple[str, str]] = field(default_factory=list)
     failed: list[tuple[str, str]] = field(default_factory=list)
+    recovered: list[tuple[str, str]] = field(default_factory=list)
     frames: int = 0
     seconds: float = 0.0
 
     @property
     def ok(self) -> bool:
-        return not self.refused and not self.failed
+        return not self.refused and not self.failed and not self.recovered
 
     def summary(self) -> str:
         rate = self.frames / self.seconds if self.seconds > 0 else 0.0
         lines = [
             f"converted {len(self.converted)} log(s), {self.frames} frames in {self.seconds:.1f} s "
             f"({rate:.1f} frames/s); refused {len(self.refused)}; failed {len(self.failed)}"
+            + (f"; recovered {len(self.recovered)}" if self.recovered else "")
         ]
+        lines += [f"  recovered {p}: {m}" for p, m in self.recovered]
         lines += [f"  refused {p}: {m}" for p, m in self.refused]
         lines += [f"  failed  {p}: {m}" for p, m in self.failed]
         return "\n".join(lines)
 
 
-def _convert_one(path: str, cfg: ConvertConfig, read: ReadFn) -> tuple[object, TensorDict]:
-    info, frames = read(path)
-    return info, episode_to_tensordict(info, frames, cfg)
+def _convert_one(path: str, cfg: ConvertConfig, read: ReadFn) -> tuple:
+    """``(info, rows, note)`` of one log (``note``: what a recovering read left out, or None)."""
+    info, frames, *note = read(path)
+    return info, episode_to_tensordict(info, frames, cfg), (note[0] if note else None)
 
 
 def _stage_worker(path: str, cfg: ConvertConfig, read: ReadFn, stage: str) -> tuple:
-    """Pool worker: convert one log into a staged memmap. Returns ``(path, info, dir, error)``."""
+    """Pool worker: one log into a staged memmap. Returns ``(path, info, dir, note, error)``."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        info, rows = _convert_one(path, cfg, read)
+        info, rows, note = _convert_one(path, cfg, read)
         rows.memmap(stage, num_threads=0)
-        return path, info, stage, None
+        return path, info, stage, note, None
     except Exception as err:  # any reader/decoder failure is reported per log
-        return path, None, None, f"{type(err).__name__}: {err}"
+        return path, None, None, None, f"{type(err).__name__}: {err}"
 
 
 def convert_logs(
@@ -139,6 +177,7 @@ def convert_logs(
     read: ReadFn | None = None,
     progress: bool = True,
     start_method: str = "forkserver",
+    recover: bool = False,
 ) -> ConvertReport:
     """Convert logs into the dataset at ``out`` (created, or appended to).
 
@@ -155,6 +194,8 @@ def convert_logs(
         progress: show a tqdm bar.
         start_method: multiprocessing start method of the pool. The default forkserver imports
             torch once and forks the workers from it; ``"spawn"`` imports it in every worker.
+        recover: convert the intact part of damaged or cut logs (the default reader only; see
+            :func:`read_mcap_episode`); each is listed in ``report.recovered``.
 
     Returns:
         A :class:`ConvertReport`.
@@ -167,7 +208,7 @@ def convert_logs(
         raise ValueError(f"--workers must be >= 1, got {workers}")
     cfg = cfg or ConvertConfig()
     if read is None:
-        read = partial(read_mcap_episode, decode_images=cfg.images == "decoded")
+        read = partial(read_mcap_episode, decode_images=cfg.images == "decoded", recover=recover)
     # Absolute sources: an images="mcap" dataset reopens them at sampling time.
     paths = [p.resolve() for p in expand_inputs(inputs)]
     ds = BevADDataset.create(out, cfg, exist_ok=True)
@@ -193,12 +234,15 @@ def convert_logs(
             seen[digest] = str(p)
             todo.append((str(p), digest))
 
-    def _append(path: str, digest: str, info, rows) -> None:
+    def _append(path: str, digest: str, info, rows, note) -> None:
         try:
             rec = ds.append(rows, info, source=path, sha256=digest)
         except AlreadyConvertedError as err:  # another process appended it meanwhile
             report.refused.append((path, str(err)))
             return
+        if note is not None:
+            report.recovered.append((path, note))
+            log.warning("%s: %s", path, note)
         report.converted.append(rec)
         report.frames += rec.length
 
@@ -206,12 +250,12 @@ def convert_logs(
     if workers == 1 or len(todo) <= 1:
         for path, digest in todo:
             try:
-                info, rows = _convert_one(path, cfg, read)
+                info, rows, note = _convert_one(path, cfg, read)
             except Exception as err:  # report and go on with the next log
                 report.failed.append((path, f"{type(err).__name__}: {err}"))
-                log.warning("skipping %s: %s", path, err)
+                log.warning(skip_message(path, err))
             else:
-                _append(path, digest, info, rows)
+                _append(path, digest, info, rows, note)
             bar.update(1)
     else:
         staging = Path(out) / ".staging"
@@ -228,15 +272,16 @@ def convert_logs(
                 }
                 for fut in as_completed(futures):
                     try:
-                        path, info, stage, error = fut.result()
+                        path, info, stage, note, error = fut.result()
                     except Exception as err:  # a worker died (e.g. out of memory)
-                        path, info, stage = futures[fut], None, None
+                        path, info, stage, note = futures[fut], None, None, None
                         error = f"worker failed: {type(err).__name__}: {err}"
                     if error is not None:
                         report.failed.append((path, error))
                         log.warning("skipping %s: %s", path, error)
                     else:
-                        _append(path, digests[path], info, TensorDict.load_memmap(stage))
+                        rows = TensorDict.load_memmap(stage)
+                        _append(path, digests[path], info, rows, note)
                         shutil.rmtree(stage, ignore_errors=True)
                     bar.update(1)
         finally:
@@ -266,7 +311,14 @@ def run(args: argparse.Namespace) -> int:
     cfg = ConvertConfig(
         image_height=args.height, image_width=args.width, images=args.images, targets=TargetConfig()
     )
-    report = convert_logs(args.logs, args.out, cfg, workers=args.workers, progress=not args.quiet)
+    report = convert_logs(
+        args.logs,
+        args.out,
+        cfg,
+        workers=args.workers,
+        progress=not args.quiet,
+        recover=args.recover,
+    )
     print(report.summary(), file=sys.stdout if report.ok else sys.stderr)
     print(f"dataset: {args.out} ({len(BevADDataset(args.out))} frames)")
     return 0 if report.ok else 1
@@ -288,6 +340,11 @@ def add_parser(subparsers) -> None:
         choices=("decoded", "mcap"),
         default="decoded",
         help="store decoded images (default) or decode them from the logs at sampling time",
+    )
+    p.add_argument(
+        "--recover",
+        action="store_true",
+        help="convert the intact frames of damaged or cut logs instead of skipping them",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

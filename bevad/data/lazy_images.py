@@ -41,7 +41,9 @@ class _OpenLog:
         from bevad.logs import schema as S
         from bevad.logs.reader import LogReader
 
-        cameras = LogReader(path, decode_images=False).cameras
+        reader = LogReader(path, decode_images=False)
+        cameras = reader.cameras
+        self.time_offset = reader.log_time_offset_ns  # MCAP time = offset + frame timestamp
         self.topics = {S.camera_image_topic(c.name): i for i, c in enumerate(cameras)}
         self.file = open(path, "rb")
         self.reader = make_reader(self.file)
@@ -112,9 +114,11 @@ class McapImageStorage(SnippetStorage):
 
         h, w = self._shape[2:]
         for _, channel, message in log.reader.iter_messages(
-            topics=list(log.topics), starting_at=int(stamps.min()), ending_at=int(stamps.max())
+            topics=list(log.topics),
+            starting_at=log.time_offset + int(stamps.min()),
+            ending_at=log.time_offset + int(stamps.max()),
         ):
-            row = where.get(int(message.log_time))
+            row = where.get(int(message.log_time) - log.time_offset)
             if row is None:
                 continue
             cam = log.topics[channel.topic]

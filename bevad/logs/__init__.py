@@ -9,6 +9,7 @@ from bevad.logs.reader import (
     LogReader,
     LogTruncatedError,
     frame_to_tensordict,
+    skip_message,
 )
 from bevad.logs.schema import SCHEMA_VERSION
 from bevad.logs.writer import LogWriteError, LogWriter, write_episode
@@ -22,5 +23,6 @@ __all__ = [
     "LogWriteError",
     "LogWriter",
     "frame_to_tensordict",
+    "skip_message",
     "write_episode",
 ]

@@ -8,15 +8,18 @@ the frame's ``timestamp_ns``; static messages are written at the first frame's t
 =============================  ============================  ====================================
 topic                          schema                        content
 =============================  ============================  ====================================
-/camera/<CAM>/image_compressed foxglove.CompressedImage      JPEG, frame_id <CAM>, every frame
+/camera/<CAM>/image_compressed foxglove.CompressedImage      JPEG (4:4:4), frame_id <CAM>, every frame
 /camera/<CAM>/camera_info      foxglove.CameraCalibration    K, P, size; first frame, then 1 Hz
-/tf_static                     foxglove.FrameTransforms      base_link -> <CAM> mounts, once
+/tf_static                     foxglove.FrameTransforms      base_link -> <CAM> mounts; with camera_info
 /tf                            foxglove.FrameTransforms      map -> base_link ego pose (rear axle)
-/objects/boxes                 foxglove.SceneUpdate          one CubePrimitive per object, id=track
-/objects/state                 bevad.ObjectStates (JSON)     class, kind, track id, box, velocity
+/objects/boxes                 foxglove.SceneUpdate          one cube per object (id=track, class, kind)
+/objects/state                 bevad.ObjectStates (JSON)     track id, yaw, velocity, static flag
 /ego/state                     bevad.EgoState (JSON)         pose, speed, velocity, accel, yaw rate
+/ego/box                       foxglove.SceneUpdate          the ego's box in base_link, once
 /ego/command                   bevad.Command (JSON)          CARLA and NAVSIM commands
 /traffic_lights                bevad.TrafficLights (JSON)    state, head, connectors, stop line
+/traffic_lights/marker         foxglove.SceneUpdate          a sphere per head in its state's colour
+/map/marker                    foxglove.SceneUpdate          map areas, markings, lane centres; once
 /route                         bevad.Route (JSON)            route polyline and lane ids, once
 /route/marker                  foxglove.SceneUpdate          the route as a line, once
 /expert/plan                   foxglove.PosesInFrame         expert poses in base_link, 0.2 s apart
@@ -24,8 +27,19 @@ topic                          schema                        content
 =============================  ============================  ====================================
 
 Metadata records: ``episode`` (scenario, abilities, parameters, map id, seed, software version,
-cameras with exact calibration, schema version; written first so a truncated log keeps it) and
-``outcome`` (written last). Attachment ``map.json``: ``{"schema_version", "map_id", "map"}``.
+cameras, schema version, JPEG quality and chroma sampling, the log-time offset; written first so a
+truncated log keeps it) and ``outcome`` (written last). Attachment ``map.json.zst``: zstd-compressed
+``{"schema_version", "map_id", "map"}`` (version 1: uncompressed ``map.json``).
+
+Times: ``log_time = log_time_offset_ns + Frame.timestamp_ns``; the offset (episode metadata) puts
+the log at a real, per-episode date (:func:`log_time_offset_ns`) and the reader subtracts it.
+Chunks: one per :data:`FRAMES_PER_CHUNK` frames, so damage costs about a second of frames.
+Calibration: the reader takes it from the CRC-covered ``camera_info`` and ``/tf_static``
+messages and refuses a log whose (unchecked) ``episode`` metadata disagrees.
+
+Version history: 1 (first logs); 2 (4:4:4 JPEG, 1 s chunks, data CRC, boxes only in
+``/objects/boxes``, compressed map, epoch times, OpenCV pixel-centre intrinsics ``cx = W/2 - 0.5``;
+the reader shifts version-1 intrinsics by -0.5 px).
 """
 
 from __future__ import annotations
@@ -38,6 +52,9 @@ import numpy as np
 
 __all__ = [
     "ATTACHMENT_MAP",
+    "ATTACHMENT_MAP_V1",
+    "FRAMES_PER_CHUNK",
+    "LOG_EPOCH_NS",
     "CAMERA_IMAGE",
     "CAMERA_INFO",
     "FRAME_BASE",
@@ -49,6 +66,8 @@ __all__ = [
     "TOPIC_COMMAND",
     "TOPIC_CONTROL",
     "TOPIC_EGO",
+    "TOPIC_EGO_BOX",
+    "TOPIC_MAP_MARKER",
     "TOPIC_OBJECTS",
     "TOPIC_OBJECT_BOXES",
     "TOPIC_PLAN",
@@ -57,15 +76,25 @@ __all__ = [
     "TOPIC_TF",
     "TOPIC_TF_STATIC",
     "TOPIC_TRAFFIC_LIGHTS",
+    "TOPIC_TRAFFIC_LIGHT_MARKERS",
     "camera_image_topic",
     "camera_info_topic",
+    "channel_topics",
     "dumps",
+    "log_time_offset_ns",
     "quat_from_yaw",
     "yaw_from_quat",
 ]
 
 #: bump when a topic, field or meaning changes; the reader refuses newer major versions.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+
+#: frames per MCAP chunk (1 s at 10 Hz): a damaged chunk loses about a second of frames
+FRAMES_PER_CHUNK = 10
+
+#: 2026-01-01T00:00:00Z, the first log date; episodes are spread over minutes after it by seed
+LOG_EPOCH_NS = 1_767_225_600 * 1_000_000_000
+_EPOCH_SLOTS = 1_000_000  # one minute apart: about 1.9 years of distinct start minutes
 
 FRAME_MAP = "map"
 FRAME_BASE = "base_link"
@@ -75,6 +104,9 @@ CAMERA_INFO = "/camera/{name}/camera_info"
 TOPIC_TF_STATIC = "/tf_static"
 TOPIC_TF = "/tf"
 TOPIC_OBJECT_BOXES = "/objects/boxes"
+TOPIC_EGO_BOX = "/ego/box"
+TOPIC_TRAFFIC_LIGHT_MARKERS = "/traffic_lights/marker"
+TOPIC_MAP_MARKER = "/map/marker"
 TOPIC_OBJECTS = "/objects/state"
 TOPIC_EGO = "/ego/state"
 TOPIC_COMMAND = "/ego/command"
@@ -86,10 +118,35 @@ TOPIC_CONTROL = "/expert/control"
 
 METADATA_EPISODE = "episode"
 METADATA_OUTCOME = "outcome"
-ATTACHMENT_MAP = "map.json"
+ATTACHMENT_MAP = "map.json.zst"
+ATTACHMENT_MAP_V1 = "map.json"
 
 #: the per-frame JSON topics the reader needs to rebuild a Frame
 FRAME_JSON_TOPICS = (TOPIC_EGO, TOPIC_COMMAND, TOPIC_OBJECTS, TOPIC_TRAFFIC_LIGHTS, TOPIC_CONTROL)
+
+
+def channel_topics(camera_names: list[str]) -> list[str]:
+    """Every topic in the writer's registration order: channel ``i + 1`` carries topic ``i``.
+
+    The order is part of the schema (version 2), so a reader can map channel ids to topics
+    even when the chunk that held the channel records is lost and the summary is cut off.
+    """
+    cams = [t for name in camera_names for t in (camera_image_topic(name), camera_info_topic(name))]
+    scene = [TOPIC_OBJECT_BOXES, TOPIC_EGO_BOX, TOPIC_TRAFFIC_LIGHT_MARKERS, TOPIC_MAP_MARKER]
+    return [*cams, TOPIC_TF_STATIC, TOPIC_TF, *scene, TOPIC_ROUTE_MARKER, TOPIC_PLAN, *JSON_TOPICS]
+
+
+def log_time_offset_ns(seed: int) -> int:
+    """The log-time offset of an episode: :data:`LOG_EPOCH_NS` plus a minute slot per seed.
+
+    Deterministic (the same episode gives the same bytes) and distinct for seeds that differ
+    modulo 10**6.
+
+    Examples:
+        >>> log_time_offset_ns(0) == LOG_EPOCH_NS, log_time_offset_ns(3) - log_time_offset_ns(2)
+        (True, 60000000000)
+    """
+    return LOG_EPOCH_NS + (int(seed) % _EPOCH_SLOTS) * 60 * 1_000_000_000
 
 
 def camera_image_topic(name: str) -> str:
@@ -109,19 +166,16 @@ def _vec(n: int | None = None) -> dict:
     return out
 
 
+#: version 2: the box (centre, size) and class live in ``/objects/boxes``; this keeps the rest
 _OBJECT = {
     "type": "object",
     "properties": {
         "track_id": {"type": "integer"},
-        "category": {"type": "string"},
-        "kind": {"type": "string"},
-        "center": _vec(3),
-        "size": _vec(3),
         "yaw": {"type": "number"},
         "velocity": _vec(2),
         "is_static": {"type": "boolean"},
     },
-    "required": ["track_id", "category", "kind", "center", "size", "yaw", "velocity"],
+    "required": ["track_id", "yaw", "velocity"],
 }
 
 #: schema name -> JSON schema (draft 2020-12) of each custom message

@@ -5,6 +5,14 @@ so a complete ``.mcap`` is never half-written; an exception inside ``with LogWri
 the partial file. The content is deterministic: timestamps come from the frames, JSON is written
 with sorted keys and no wall-clock time enters the file, so the same episode gives the same bytes.
 
+Chunks: the writer closes a chunk every ``frames_per_chunk`` frames (1 s; the mcap writer's
+``flush``), so a damaged chunk costs about a second of frames and the chunks align with frames. The
+mcap data-section CRC is on, next to the per-chunk, attachment and summary CRCs.
+
+Images: JPEG with 4:4:4 chroma (default): 4:2:0 subsampling halves the colour resolution and
+washes a 4-px red lamp out to grey-violet; 4:4:4 keeps it red for about a fifth more bytes
+(``docs/benchmarks.md``). Quality and sampling are recorded in the episode metadata.
+
 Compression: one file per episode with zstd chunks (default). At the rig's small images the
 measured write cost of zstd equals LZ4's and of no compression (the JPEG encode dominates), and it
 gives the smallest files (telemetry JSON and the flat-shaded images' JPEG streams compress); see
@@ -42,12 +50,15 @@ from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 import bevad
+from bevad.geometry import PACIFICA_REAR_AXLE_TO_CENTER
+from bevad.logs import foxglove_map
 from bevad.logs import schema as S
-from bevad.world.types import CameraSpec, EpisodeInfo, Frame
+from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
 from tensordict_specs.keys import CARLA_COMMANDS, NAVSIM_COMMANDS
 
 __all__ = ["LogWriteError", "LogWriter", "write_episode"]
@@ -70,10 +81,32 @@ _CLASS_COLOURS = {
 }
 _CALIBRATION_EVERY = 10  # frames between camera_info repeats (1 Hz at 10 Hz logging)
 _BOX_LIFETIME_NS = 200_000_000  # a box outlives one 10 Hz update, then Foxglove drops it
+#: OpenCV's JPEG chroma sampling flags by name (4:4:4 keeps full colour resolution)
+JPEG_SAMPLING = {
+    "444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+    "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
+    "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
+}
+#: the ego box drawn in Foxglove: nuPlan's Pacifica (length, width, height), centre ahead of the axle
+_EGO_SIZE = (5.176, 2.297, 1.777)
+_LIGHT_COLOURS = {"red": (1.0, 0.1, 0.1), "yellow": (1.0, 0.85, 0.1), "green": (0.1, 1.0, 0.2)}
 
 
 class LogWriteError(ValueError):
     """A frame or episode cannot be logged (names the field, what was expected, what arrived)."""
+
+
+def _proto_type(topic: str):
+    """The Foxglove message class of a protobuf topic."""
+    if topic.endswith("/image_compressed"):
+        return CompressedImage
+    if topic.endswith("/camera_info"):
+        return CameraCalibration
+    if topic in (S.TOPIC_TF, S.TOPIC_TF_STATIC):
+        return FrameTransforms
+    if topic == S.TOPIC_PLAN:
+        return PosesInFrame
+    return SceneUpdate
 
 
 def _stamp(msg_ts, ns: int) -> None:
@@ -107,10 +140,19 @@ class LogWriter:
     Args:
         path: the final ``.mcap`` path; it must not exist (logs are never overwritten).
         info: the episode's facts (scenario, seed, cameras, route, ...).
-        map_dict: the map as a JSON-able dict, stored once as the ``map.json`` attachment.
+        map_dict: the map as a JSON-able dict, stored once as the ``map.json.zst`` attachment
+            (its lane centre lines also go into the ``/map/marker`` scene).
+
+    Keyword Args:
+        scene: the map as the renderer draws it (areas and markings), for the ``/map/marker``
+            scene in Foxglove; optional.
         jpeg_quality: JPEG quality of the camera images (1-100).
+        jpeg_sampling: JPEG chroma sampling, ``444`` (default), ``422`` or ``420``.
         compression: chunk compression, ``zstd`` (default), ``lz4`` or ``none``.
-        chunk_size: target chunk size in bytes.
+        frames_per_chunk: frames per MCAP chunk (default 10 = 1 s).
+        chunk_size: upper bound of a chunk in bytes (a chunk closes early when it grows past it).
+        log_time_offset_ns: added to every frame timestamp for the MCAP times (default: a real
+            date per episode, :func:`bevad.logs.schema.log_time_offset_ns` of ``info.seed``).
     """
 
     def __init__(
@@ -119,9 +161,13 @@ class LogWriter:
         info: EpisodeInfo,
         map_dict: dict | None = None,
         *,
+        scene: StaticScene | None = None,
         jpeg_quality: int = 90,
+        jpeg_sampling: str = "444",
         compression: str = "zstd",
-        chunk_size: int = 4 << 20,
+        frames_per_chunk: int = S.FRAMES_PER_CHUNK,
+        chunk_size: int = 8 << 20,
+        log_time_offset_ns: int | None = None,
     ) -> None:
         self.path = Path(path)
         if self.path.exists():
@@ -130,14 +176,39 @@ class LogWriter:
             raise LogWriteError(f"compression {compression!r}: use one of {sorted(_COMPRESSION)}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise LogWriteError(f"jpeg_quality must be in [1, 100], got {jpeg_quality}")
+        if jpeg_sampling not in JPEG_SAMPLING:
+            raise LogWriteError(
+                f"jpeg_sampling {jpeg_sampling!r}: use one of {sorted(JPEG_SAMPLING)}"
+            )
+        if int(frames_per_chunk) < 1:
+            raise LogWriteError(f"frames_per_chunk must be >= 1, got {frames_per_chunk}")
         if not info.cameras:
             raise LogWriteError("EpisodeInfo.cameras is empty: a log needs the camera rig")
         self.info = info
         self.jpeg_quality = int(jpeg_quality)
+        self.jpeg_sampling = jpeg_sampling
+        self._jpeg_params = [
+            cv2.IMWRITE_JPEG_QUALITY,
+            self.jpeg_quality,
+            cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+            JPEG_SAMPLING[jpeg_sampling],
+        ]
+        self.frames_per_chunk = int(frames_per_chunk)
+        self.log_time_offset_ns = (
+            S.log_time_offset_ns(info.seed)
+            if log_time_offset_ns is None
+            else int(log_time_offset_ns)
+        )
+        self._scene = scene
         self.temp_path = self.path.with_name(self.path.name + ".partial")
         self.temp_path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.temp_path, "wb")
-        self._w = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        self._w = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=_COMPRESSION[compression],
+            enable_data_crcs=True,
+        )
         self._w.start(profile="", library=f"bevad {bevad.__version__}")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -161,6 +232,9 @@ class LogWriter:
             "cameras": S.dumps(cameras_to_dict(info.cameras)).decode(),
             "route": S.dumps(np.asarray(info.route, float).reshape(-1, 2)).decode(),
             "route_lane_ids": S.dumps([int(i) for i in info.route_lane_ids]).decode(),
+            "jpeg_quality": str(self.jpeg_quality),
+            "jpeg_sampling": self.jpeg_sampling,
+            "log_time_offset_ns": str(self.log_time_offset_ns),
         }
 
     def _proto_channel(self, topic: str, cls) -> None:
@@ -178,16 +252,14 @@ class LogWriter:
         self._channels[topic] = self._w.register_channel(topic, "json", self._schemas[name])
 
     def _register_all(self) -> None:
-        for cam in self.info.cameras:
-            self._proto_channel(S.camera_image_topic(cam.name), CompressedImage)
-            self._proto_channel(S.camera_info_topic(cam.name), CameraCalibration)
-        self._proto_channel(S.TOPIC_TF_STATIC, FrameTransforms)
-        self._proto_channel(S.TOPIC_TF, FrameTransforms)
-        self._proto_channel(S.TOPIC_OBJECT_BOXES, SceneUpdate)
-        self._proto_channel(S.TOPIC_ROUTE_MARKER, SceneUpdate)
-        self._proto_channel(S.TOPIC_PLAN, PosesInFrame)
-        for topic in S.JSON_TOPICS:
-            self._json_channel(topic)
+        topics = S.channel_topics([c.name for c in self.info.cameras])
+        for i, topic in enumerate(topics, 1):
+            if topic in S.JSON_TOPICS:
+                self._json_channel(topic)
+            else:
+                self._proto_channel(topic, _proto_type(topic))
+            if self._channels[topic] != i:  # pragma: no cover - the mcap writer numbers 1, 2, ...
+                raise LogWriteError(f"channel {topic} got id {self._channels[topic]}, not {i}")
 
     def _put(self, topic: str, ns: int, data: bytes, seq: int) -> None:
         self._w.add_message(
@@ -196,6 +268,7 @@ class LogWriter:
 
     # --- static, once --------------------------------------------------------------------------
     def _write_static(self, ns: int) -> None:
+        """Once, at the first frame's time ``ns`` (log time): map, route, ego box."""
         if self._map_dict is not None:
             blob = S.dumps(
                 {
@@ -204,17 +277,11 @@ class LogWriter:
                     "map": self._map_dict,
                 }
             )
-            self._w.add_attachment(ns, ns, S.ATTACHMENT_MAP, "application/json", blob)
-        tfs = FrameTransforms()
-        for cam in self.info.cameras:
-            T = np.asarray(cam.cam2ego, float)
-            tf = tfs.transforms.add()
-            _stamp(tf.timestamp, ns)
-            tf.parent_frame_id, tf.child_frame_id = S.FRAME_BASE, cam.name
-            tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
-            q = S.quat_from_matrix(T[:3, :3])
-            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
-        self._put(S.TOPIC_TF_STATIC, ns, tfs.SerializeToString(), 0)
+            packed = zstd_compress(blob)
+            self._w.add_attachment(ns, ns, S.ATTACHMENT_MAP, "application/zstd", packed)
+        update = foxglove_map.map_scene_update(self._scene, self._map_dict, ns)
+        self._put(S.TOPIC_MAP_MARKER, ns, update.SerializeToString(), 0)
+        self._put(S.TOPIC_EGO_BOX, ns, _ego_box(ns).SerializeToString(), 0)
         route = np.asarray(self.info.route, float).reshape(-1, 2)
         self._put(
             S.TOPIC_ROUTE,
@@ -235,6 +302,19 @@ class LogWriter:
             p.x, p.y, p.z = float(x), float(y), 0.05
         line.color.r, line.color.g, line.color.b, line.color.a = 0.1, 0.9, 0.3, 0.8
         self._put(S.TOPIC_ROUTE_MARKER, ns, update.SerializeToString(), 0)
+
+    def _write_mounts(self, ns: int, seq: int) -> None:
+        """The camera mounts; repeated with the calibration so a lost chunk does not lose them."""
+        tfs = FrameTransforms()
+        for cam in self.info.cameras:
+            T = np.asarray(cam.cam2ego, float)
+            tf = tfs.transforms.add()
+            _stamp(tf.timestamp, ns)
+            tf.parent_frame_id, tf.child_frame_id = S.FRAME_BASE, cam.name
+            tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
+            q = S.quat_from_matrix(T[:3, :3])
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+        self._put(S.TOPIC_TF_STATIC, ns, tfs.SerializeToString(), seq)
 
     def _write_calibration(self, ns: int, seq: int) -> None:
         for cam in self.info.cameras:
@@ -265,16 +345,15 @@ class LogWriter:
             )
         self._check_images(frame)
         seq = self._frames
+        frame_ns = ns
+        ns = self.log_time_offset_ns + frame_ns  # the MCAP time: a real date
         if self._frames == 0:
             self._write_static(ns)
         if self._frames % _CALIBRATION_EVERY == 0:
             self._write_calibration(ns, seq // _CALIBRATION_EVERY)
+            self._write_mounts(ns, seq // _CALIBRATION_EVERY)
         for cam, rgb in zip(self.info.cameras, frame.images, strict=False):
-            ok, buf = cv2.imencode(
-                ".jpg",
-                np.ascontiguousarray(rgb[..., ::-1]),
-                [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality],
-            )
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), self._jpeg_params)
             if not ok:  # pragma: no cover - cv2 only fails on invalid arrays, checked above
                 raise LogWriteError(f"{self.path}: JPEG encoding failed for camera {cam.name}")
             msg = CompressedImage(frame_id=cam.name, data=buf.tobytes(), format="jpeg")
@@ -282,7 +361,9 @@ class LogWriter:
             self._put(S.camera_image_topic(cam.name), ns, msg.SerializeToString(), seq)
         self._write_telemetry(frame, ns, seq)
         self._frames += 1
-        self._last_ts = ns
+        self._last_ts = frame_ns
+        if self._frames % self.frames_per_chunk == 0:
+            self._w.flush()  # close the chunk: chunks hold whole frames
 
     def _check_images(self, frame: Frame) -> None:
         n = len(self.info.cameras)
@@ -344,13 +425,9 @@ class LogWriter:
         objects, update = [], SceneUpdate()
         for o in frame.objects:
             center, size = np.asarray(o.center, float), np.asarray(o.size, float)
-            objects.append(
+            objects.append(  # the box and class are in the SceneUpdate only (schema 2)
                 {
                     "track_id": int(o.track_id),
-                    "category": o.category,
-                    "kind": o.kind,
-                    "center": center,
-                    "size": size,
                     "yaw": float(o.yaw),
                     "velocity": np.asarray(o.velocity, float),
                     "is_static": bool(o.is_static),
@@ -388,6 +465,12 @@ class LogWriter:
             for t in frame.traffic_lights
         ]
         self._put(S.TOPIC_TRAFFIC_LIGHTS, ns, S.dumps({"lights": lights}), seq)
+        self._put(
+            S.TOPIC_TRAFFIC_LIGHT_MARKERS,
+            ns,
+            _light_markers(frame.traffic_lights, ns).SerializeToString(),
+            seq,
+        )
         plan = PosesInFrame(frame_id=S.FRAME_BASE)
         _stamp(plan.timestamp, ns)
         for x, y, h in np.asarray(frame.expert_plan, float).reshape(-1, 3):
@@ -447,6 +530,48 @@ class LogWriter:
             self.close()
         else:
             self.abort()
+
+
+def zstd_compress(data: bytes) -> bytes:
+    """zstd (level 19: written once per log, read rarely) of ``data``."""
+    import zstandard
+
+    return zstandard.ZstdCompressor(level=19).compress(data)
+
+
+def _ego_box(ns: int) -> SceneUpdate:
+    """The ego's box in ``base_link`` (frame-locked, so it follows ``/tf``)."""
+    update = SceneUpdate()
+    ent = update.entities.add()
+    _stamp(ent.timestamp, ns)
+    ent.frame_id, ent.id, ent.frame_locked = S.FRAME_BASE, "ego", True
+    length, width, height = _EGO_SIZE
+    cube = CubePrimitive(
+        pose=_pose((PACIFICA_REAR_AXLE_TO_CENTER, 0.0, height / 2), (0.0, 0.0, 0.0, 1.0)),
+        color=Color(r=0.95, g=0.95, b=0.95, a=0.5),
+    )
+    cube.size.x, cube.size.y, cube.size.z = length, width, height
+    ent.cubes.append(cube)
+    return update
+
+
+def _light_markers(lights, ns: int) -> SceneUpdate:
+    """A sphere per signal head, coloured by its state."""
+    update = SceneUpdate()
+    for t in lights:
+        ent = update.entities.add()
+        _stamp(ent.timestamp, ns)
+        ent.frame_id, ent.id = S.FRAME_MAP, f"light_{int(t.light_id)}"
+        ent.lifetime.FromNanoseconds(_BOX_LIFETIME_NS)
+        ent.metadata.append(KeyValuePair(key="state", value=t.state))
+        r, g, b = _LIGHT_COLOURS.get(t.state, (0.5, 0.5, 0.5))
+        sphere = SpherePrimitive(
+            pose=_pose(np.asarray(t.position, float), (0.0, 0.0, 0.0, 1.0)),
+            color=Color(r=r, g=g, b=b, a=1.0),
+        )
+        sphere.size.x = sphere.size.y = sphere.size.z = 0.8
+        ent.spheres.append(sphere)
+    return update
 
 
 def write_episode(

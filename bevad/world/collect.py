@@ -316,6 +316,7 @@ def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) ->
         path,
         episode.info,
         episode.map_dict,
+        scene=episode.scene,  # the map areas and markings for Foxglove's /map/marker
         jpeg_quality=cfg.jpeg_quality,
         compression=cfg.compression,
     ) as writer:

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from bevad.geometry import se2_to_se3
 from bevad.logs.reader import (
@@ -27,10 +28,15 @@ def episode():
 @pytest.fixture(scope="module")
 def log_path(episode, tmp_path_factory):
     info, frames = episode
-    # small chunks so a cut file still holds whole chunks to recover
+    # two frames per chunk: six chunks, so damage costs two frames
     return write_episode(
-        tmp_path_factory.mktemp("logs") / "ep.mcap", info, frames, {}, chunk_size=20_000
+        tmp_path_factory.mktemp("logs") / "ep.mcap", info, frames, {}, frames_per_chunk=2
     )
+
+
+def _chunks(path):
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary().chunk_indexes
 
 
 def test_truncated_log_names_the_file_and_recovers(log_path, tmp_path, episode):
@@ -43,7 +49,7 @@ def test_truncated_log_names_the_file_and_recovers(log_path, tmp_path, episode):
     reader = LogReader(cut, recover=True)
     assert not reader.complete and reader.info.outcome == {} and reader.num_frames is None
     got = list(reader.frames())
-    assert 0 < len(got) < N
+    assert 0 < len(got) < N and reader.lost_frames == []  # a cut loses the tail: unknown count
     for a, b in zip(got, frames, strict=False):
         assert a.timestamp_ns == b.timestamp_ns
         np.testing.assert_array_equal(a.ego.pose, b.ego.pose)
@@ -60,17 +66,79 @@ def test_garbage_file_is_named(tmp_path):
         LogReader(tmp_path / "missing.mcap")
 
 
-def test_corrupt_chunk_fails_strict_and_recovers_the_frames_before(log_path, tmp_path):
+def _flip(path, out, offset):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x5A
+    out.write_bytes(bytes(data))
+    return out
+
+
+def test_damaged_chunk_costs_only_its_frames(log_path, tmp_path):
+    """A flipped byte inside chunk 2 of 6: strict refuses, recovery reads the other five."""
+    c = _chunks(log_path)[1]
+    bad = _flip(log_path, tmp_path / "bad.mcap", c.chunk_start_offset + c.chunk_length // 2)
+    with pytest.raises(
+        LogCorruptError, match=r"bad\.mcap: damaged at byte .*frames lost: 2 \(2-3\)"
+    ):
+        LogReader(bad)
+    reader = LogReader(bad, recover=True)
+    assert [f.index for f in reader.frames()] == [0, 1, *range(4, N)]
+    assert reader.lost_frames == [2, 3] and not reader.complete and reader.num_frames == N
+
+
+def test_damaged_first_chunk_keeps_the_rest_through_the_summary(log_path, tmp_path):
+    c = _chunks(log_path)[0]
+    bad = _flip(log_path, tmp_path / "first.mcap", c.chunk_start_offset + c.chunk_length - 20)
+    reader = LogReader(bad, recover=True)
+    assert [f.index for f in reader.frames()] == list(range(2, N))
+    assert reader.lost_frames == [0, 1] and not reader.complete
+
+
+def test_scan_finds_the_chunks_after_damage_without_a_summary(log_path, tmp_path):
+    """Damaged chunk length (framing broken) and no summary: resume at the next valid chunk."""
+    chunks = _chunks(log_path)
     data = bytearray(log_path.read_bytes())
-    pos = int(len(data) * 0.5)
-    data[pos : pos + 64] = bytes(64)  # zero a stretch inside a chunk: its CRC no longer matches
-    bad = tmp_path / "bad.mcap"
+    at = chunks[1].chunk_start_offset
+    data[at + 1 : at + 9] = (10**9).to_bytes(8, "little")  # the record length: nonsense
+    cut = bytes(data[: chunks[4].chunk_start_offset + 10])  # cut inside chunk 5: no summary
+    path = tmp_path / "scan.mcap"
+    path.write_bytes(cut)
+    reader = LogReader(path, recover=True)
+    assert [f.index for f in reader.frames()] == [0, 1, 4, 5, 6, 7]
+    assert reader.lost_frames == [2, 3] and reader.num_frames is None
+
+
+def test_flipped_calibration_metadata_is_refused_or_overridden(log_path, episode, tmp_path):
+    """The episode metadata has no CRC of its own: its calibration must match the messages'."""
+    info, _ = episode
+    fx = repr(float(info.cameras[0].intrinsics[0, 0])).encode()
+    data = bytearray(log_path.read_bytes())
+    at = data.find(fx)  # the first copy is the metadata's JSON text (camera_info is binary)
+    assert at > 0
+    data[at] = ord("9") if data[at] != ord("9") else ord("8")
+    bad = tmp_path / "fx.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises(LogError, match=r"bad\.mcap"):
-        list(LogReader(bad).frames())
-    got = list(LogReader(bad, recover=True).frames())
-    assert 0 < len(got) < N
-    assert [f.index for f in got] == list(range(len(got)))
+    with pytest.raises(
+        LogCorruptError, match=r"fx\.mcap: camera CAM_FRONT: the episode metadata disagrees"
+    ):
+        LogReader(bad)
+    reader = LogReader(bad, recover=True)
+    assert reader.cameras[0].intrinsics[0, 0] == info.cameras[0].intrinsics[0, 0]
+    assert not reader.complete  # the data-section CRC caught the flip too
+
+
+def test_damaged_map_attachment_names_the_file(episode, tmp_path):
+    info, frames = episode
+    path = write_episode(tmp_path / "m.mcap", info, frames[:3], {"lanes": [], "pad": "x" * 500})
+    with open(path, "rb") as f:
+        index = make_reader(f).get_summary().attachment_indexes[0]
+    bad = _flip(path, tmp_path / "map.mcap", index.offset + index.length - 40)
+    with pytest.raises(
+        LogCorruptError, match=r"map\.mcap: damaged map attachment 'map\.json\.zst'.*CRC"
+    ):
+        LogReader(bad)
+    reader = LogReader(bad, recover=True)
+    assert reader.map_dict is None and len(list(reader.frames())) == 3 and not reader.complete
 
 
 def test_frame_to_tensordict_matches_the_contract(log_path, episode):
@@ -109,7 +177,7 @@ def test_logged_calibration_projects_onto_the_logged_image(log_path, episode):
     centre = transform_points(world2ego, car.center[None])
     cam = reader.cameras[0]
     uv, _, ok = project_points(centre, cam.intrinsics, cam.cam2ego)
-    u, v = (int(x) for x in uv[0])
+    u, v = (round(x) for x in uv[0])  # OpenCV pixels: the nearest pixel centre
     assert ok[0] and 0 <= u < 64 and 0 <= v < 32
     drawn = frame.images[0, v, u].astype(int)
     # without the car the same pixel shows the road: the car is drawn where the calibration says

@@ -2,12 +2,14 @@ import json
 
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from bevad.logs.reader import LogReader
+from bevad.logs.schema import LOG_EPOCH_NS, log_time_offset_ns
 from bevad.logs.testing import synthetic_episode
-from bevad.logs.writer import LogWriteError, LogWriter, write_episode
+from bevad.logs.writer import JPEG_SAMPLING, LogWriteError, LogWriter, write_episode
 
 MAP = {"lanes": [{"id": 11, "centerline": [[0.0, 0.0], [10.0, 0.0]]}], "name": "synthetic"}
 
@@ -52,7 +54,7 @@ def test_round_trip_every_value(episode, log_path):
     np.testing.assert_array_equal(got.route, info.route)
     for a, b in zip(got.cameras, info.cameras, strict=False):
         _same_record(a, b)
-    assert reader.map_dict == MAP and reader.map_schema_version == 1
+    assert reader.map_dict == MAP and reader.map_schema_version == 2
     read = list(reader.frames())
     assert len(read) == len(frames)
     for a, b in zip(read, frames, strict=False):
@@ -127,7 +129,9 @@ def test_plain_mcap_reader_sees_foxglove_schemas(episode, log_path):
         cube = boxes.entities[0].cubes[0]
         assert (cube.size.x, cube.size.y, cube.size.z) == tuple(frames[0].objects[0].size)
         assert first["/expert/plan"][1].frame_id == "base_link"
-        assert first["/tf"][0].log_time == frames[0].timestamp_ns
+        # MCAP times are real dates: the episode's offset plus the frame time
+        offset = log_time_offset_ns(info.seed)
+        assert first["/tf"][0].log_time == offset + frames[0].timestamp_ns
         # JSON channels are plain JSON
         ego = next(m for _, c, m in reader.iter_messages(topics=["/ego/state"]))
         assert json.loads(ego.data)["speed"] == frames[0].ego.speed
@@ -136,9 +140,13 @@ def test_plain_mcap_reader_sees_foxglove_schemas(episode, log_path):
         assert json.loads(meta["episode"]["abilities"]) == info.abilities
         assert meta["episode"]["seed"] == str(info.seed)
         assert json.loads(meta["outcome"]["outcome"]) == info.outcome
+        assert meta["episode"]["jpeg_sampling"] == "444" and meta["episode"]["jpeg_quality"] == "90"
         attachments = list(reader.iter_attachments())
-        assert [a.name for a in attachments] == ["map.json"]
-        assert json.loads(attachments[0].data)["schema_version"] == 1
+        assert [(a.name, a.media_type) for a in attachments] == [
+            ("map.json.zst", "application/zstd")
+        ]
+        blob = json.loads(zstandard.ZstdDecompressor().decompress(attachments[0].data))
+        assert blob["schema_version"] == 2 and blob["map"] == MAP
 
 
 def test_same_episode_gives_same_bytes(episode, tmp_path):
@@ -185,3 +193,102 @@ def test_bad_frames_are_rejected_with_the_field(episode, tmp_path):
     with pytest.raises(LogWriteError, match="no frames"):
         LogWriter(tmp_path / "y.mcap", info).close()
     assert not (tmp_path / "y.mcap").exists()
+
+
+def _jpeg_sampling(jpeg: bytes) -> list[int]:
+    """The per-component sampling bytes of a baseline JPEG's SOF0 segment (0x11 = 1x1)."""
+    at = jpeg.find(b"\xff\xc0")
+    n = jpeg[at + 9]
+    return [jpeg[at + 10 + 3 * i + 1] for i in range(n)]
+
+
+def test_chunks_crc_and_444_colour(episode, tmp_path):
+    """One chunk per frames_per_chunk frames, a data CRC, and 4:4:4 JPEGs (4:2:0 on request)."""
+    info, frames = episode
+    path = write_episode(tmp_path / "c.mcap", info, frames, MAP, frames_per_chunk=3)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) == len(frames) // 3
+        jpeg = next(
+            m for _, _, m in reader.iter_messages(topics=["/camera/CAM_FRONT/image_compressed"])
+        )
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.records import DataEnd
+    from mcap.stream_reader import StreamReader
+
+    assert _jpeg_sampling(CompressedImage.FromString(jpeg.data).data) == [0x11, 0x11, 0x11]
+    with open(path, "rb") as f:  # the library checks the data CRC while streaming
+        records = list(StreamReader(f, validate_crcs=True).records)
+    data_end = [r for r in records if isinstance(r, DataEnd)]
+    assert data_end[0].data_section_crc != 0
+    sub = write_episode(tmp_path / "s.mcap", info, frames[:1], MAP, jpeg_sampling="420")
+    with open(sub, "rb") as f:
+        m = next(
+            m
+            for _, _, m in make_reader(f).iter_messages(
+                topics=["/camera/CAM_FRONT/image_compressed"]
+            )
+        )
+    assert _jpeg_sampling(CompressedImage.FromString(m.data).data) == [0x22, 0x11, 0x11]
+    assert LogReader(sub).jpeg_sampling == "420"
+    with pytest.raises(LogWriteError, match="jpeg_sampling '411'"):
+        LogWriter(tmp_path / "x.mcap", info, jpeg_sampling="411")
+
+
+def test_red_lamp_stays_red_with_444():
+    """A 2 x 2 px red lamp across chroma blocks: 4:2:0 greys it out, 4:4:4 keeps it red."""
+    import cv2
+
+    img = np.full((16, 16, 3), 40, np.uint8)
+    img[7:9, 7:9] = (255, 40, 30)  # RGB, straddling the 2 x 2 chroma blocks of 4:2:0
+    out = {}
+    for name in ("420", "444"):
+        flag = JPEG_SAMPLING[name]
+        params = [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, flag]
+        ok, buf = cv2.imencode(".jpg", img[..., ::-1], params)
+        out[name] = cv2.imdecode(buf, cv2.IMREAD_COLOR)[7:9, 7:9, ::-1].astype(int)
+    red = lambda px: (px[..., 0] > 200) & (px[..., 1] < 90) & (px[..., 2] < 90)  # noqa: E731
+    assert red(out["444"]).all() and not red(out["420"]).any()
+
+
+def test_log_times_are_real_dates_per_episode(tmp_path):
+    a = log_time_offset_ns(1)
+    assert a != log_time_offset_ns(2) and a >= LOG_EPOCH_NS
+    info, frames = synthetic_episode(num_frames=2, width=32, height=16, seed=1)
+    path = write_episode(tmp_path / "t.mcap", info, frames, None)
+    with open(path, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert stats.message_start_time == a + frames[0].timestamp_ns
+    reader = LogReader(path)  # the reader gives the frame times back
+    assert [f.timestamp_ns for f in reader.frames()] == [f.timestamp_ns for f in frames]
+
+
+def test_foxglove_scene_map_ego_and_lights(episode, tmp_path):
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from bevad.logs.testing import synthetic_scene
+
+    info, frames = episode
+    path = write_episode(tmp_path / "f.mcap", info, frames[:2], MAP, scene=synthetic_scene())
+    got = {}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(
+            topics=["/map/marker", "/ego/box", "/traffic_lights/marker", "/objects/state"]
+        ):
+            got.setdefault(ch.topic, m.data)
+    ent = SceneUpdate.FromString(got["/map/marker"]).entities[0]
+    assert ent.frame_id == "map" and len(ent.triangles) >= 4  # road, junction, crosswalk, ...
+    assert all(len(t.points) % 3 == 0 and t.points for t in ent.triangles)
+    centre = [ln for ln in ent.lines if abs(ln.color.b - 1.0) < 1e-6 and len(ln.points) == 2]
+    assert [(p.x, p.y) for p in centre[0].points] == [(0.0, 0.0), (10.0, 0.0)]
+    ego = SceneUpdate.FromString(got["/ego/box"]).entities[0]
+    assert ego.frame_id == "base_link" and ego.frame_locked
+    lights = SceneUpdate.FromString(got["/traffic_lights/marker"]).entities
+    states = {e.id: e.metadata[0].value for e in lights}
+    assert states == {f"light_{t.light_id}": t.state for t in frames[0].traffic_lights}
+    red = next(e for e in lights if e.metadata[0].value == "red").spheres[0].color
+    assert red.r > 0.9 and red.g < 0.2
+    # the boxes are logged once: the JSON states keep only what the cubes lack
+    obj = json.loads(got["/objects/state"])["objects"][0]
+    assert sorted(obj) == ["is_static", "track_id", "velocity", "yaw"]
