@@ -5,7 +5,10 @@ Areas (road, junction, crosswalk, parking, sidewalk, shoulder) come from the ren
 triangulation, so concave outlines stay exact), painted markings (lane boundaries, stop lines,
 kerbs) as lines, and the lane centre lines and stop-line segments from the map dict
 (``RoadMap.to_dict``) as thin lines. Everything sits a few centimetres above z = 0, areas below
-markings, and lives forever (one message per log).
+markings, and lives forever (one message per log). To keep it small (it is written into every
+log) outlines are simplified to 5 cm (invisible at Foxglove's zoom), points carry x and y only
+(a primitive's pose carries its height, and protobuf does not store zeros), and every centre
+line goes into one line list.
 
 Examples:
     >>> import numpy as np
@@ -49,13 +52,14 @@ _MARKINGS = {
     "kerb": (0.7, 0.7, 0.65, 0.2),
 }
 _CENTRE = (0.3, 0.6, 1.0, 0.06)
+_TOLERANCE = 0.05  # m: outline simplification
 
 
 def _triangles(poly: np.ndarray) -> np.ndarray:
     """``[T, 3, 2]`` triangles covering a simple polygon ``[K, 2]`` (empty if degenerate)."""
     import shapely
 
-    shape = shapely.make_valid(shapely.Polygon(poly))
+    shape = shapely.make_valid(shapely.Polygon(poly)).simplify(_TOLERANCE)
     tris = shapely.get_parts(shapely.constrained_delaunay_triangles(shape))
     out = [np.asarray(t.exterior.coords)[:3] for t in tris if t.area > 1e-9]
     return np.asarray(out, float).reshape(-1, 3, 2)
@@ -65,15 +69,25 @@ def _colour(r, g, b, a=1.0) -> Color:
     return Color(r=float(r), g=float(g), b=float(b), a=float(a))
 
 
+def _simplified(xy) -> np.ndarray:
+    import shapely
+
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    if len(xy) < 3:
+        return xy
+    return np.asarray(shapely.LineString(xy).simplify(_TOLERANCE).coords)
+
+
 def _line(ent, points: np.ndarray, rgb, thickness: float, z: float, kind) -> None:
     line = ent.lines.add()
     line.type = kind
     line.thickness, line.scale_invariant = float(thickness), False
     line.pose.orientation.w = 1.0
+    line.pose.position.z = z
     line.color.CopyFrom(_colour(*rgb))
     for x, y in np.asarray(points, float).reshape(-1, 2):
         p = line.points.add()
-        p.x, p.y, p.z = float(x), float(y), z
+        p.x, p.y = float(x), float(y)
 
 
 def map_scene_update(scene: StaticScene | None, map_dict: dict | None, ns: int) -> SceneUpdate:
@@ -98,16 +112,17 @@ def map_scene_update(scene: StaticScene | None, map_dict: dict | None, ns: int) 
             r, g, b, a, z = _AREAS[surface]
             tri = TriangleListPrimitive(color=_colour(r, g, b, a))
             tri.pose.orientation.w = 1.0
+            tri.pose.position.z = z
             for x, y in np.concatenate(parts).reshape(-1, 2):
                 p = tri.points.add()
-                p.x, p.y, p.z = float(x), float(y), z
+                p.x, p.y = float(x), float(y)
             ent.triangles.append(tri)
         for xy, style in scene.lines:
             if style in _MARKINGS:
                 r, g, b, width = _MARKINGS[style]
-                _line(ent, xy, (r, g, b), width, 0.04, LinePrimitive.LINE_STRIP)
+                _line(ent, _simplified(xy), (r, g, b), width, 0.04, LinePrimitive.LINE_STRIP)
     lanes = (map_dict or {}).get("lanes", [])
-    centres = [np.asarray(ln["centerline"], float) for ln in lanes if "centerline" in ln]
+    centres = [_simplified(ln["centerline"]) for ln in lanes if "centerline" in ln]
     if centres:  # one line list (segment pairs) for every centre line: compact
         pairs = np.concatenate([np.stack([c[:-1], c[1:]], 1).reshape(-1, 2) for c in centres])
         _line(ent, pairs, _CENTRE[:3], _CENTRE[3], 0.05, LinePrimitive.LINE_LIST)

@@ -6,7 +6,8 @@ the partial file. The content is deterministic: timestamps come from the frames,
 with sorted keys and no wall-clock time enters the file, so the same episode gives the same bytes.
 
 Chunks: the writer closes a chunk every ``frames_per_chunk`` frames (1 s; the mcap writer's
-``flush``), so a damaged chunk costs about a second of frames and the chunks align with frames. The
+``flush``), so a damaged chunk costs about a second of frames and the chunks align with frames;
+the static messages (map scene, route, ego box) get a chunk of their own before the first frame. The
 mcap data-section CRC is on, next to the per-chunk, attachment and summary CRCs.
 
 Images: JPEG with 4:4:4 chroma (default): 4:2:0 subsampling halves the colour resolution and
@@ -349,6 +350,7 @@ class LogWriter:
         ns = self.log_time_offset_ns + frame_ns  # the MCAP time: a real date
         if self._frames == 0:
             self._write_static(ns)
+            self._w.flush()  # the static scene in its own chunk: damage there costs no frame
         if self._frames % _CALIBRATION_EVERY == 0:
             self._write_calibration(ns, seq // _CALIBRATION_EVERY)
             self._write_mounts(ns, seq // _CALIBRATION_EVERY)

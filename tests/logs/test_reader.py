@@ -28,7 +28,7 @@ def episode():
 @pytest.fixture(scope="module")
 def log_path(episode, tmp_path_factory):
     info, frames = episode
-    # two frames per chunk: six chunks, so damage costs two frames
+    # two frames per chunk: six frame chunks after the static one, so damage costs two frames
     return write_episode(
         tmp_path_factory.mktemp("logs") / "ep.mcap", info, frames, {}, frames_per_chunk=2
     )
@@ -74,8 +74,8 @@ def _flip(path, out, offset):
 
 
 def test_damaged_chunk_costs_only_its_frames(log_path, tmp_path):
-    """A flipped byte inside chunk 2 of 6: strict refuses, recovery reads the other five."""
-    c = _chunks(log_path)[1]
+    """A flipped byte inside frame chunk 2 of 6: strict refuses, recovery reads the others."""
+    c = _chunks(log_path)[2]
     bad = _flip(log_path, tmp_path / "bad.mcap", c.chunk_start_offset + c.chunk_length // 2)
     with pytest.raises(
         LogCorruptError, match=r"bad\.mcap: damaged at byte .*frames lost: 2 \(2-3\)"
@@ -86,21 +86,27 @@ def test_damaged_chunk_costs_only_its_frames(log_path, tmp_path):
     assert reader.lost_frames == [2, 3] and not reader.complete and reader.num_frames == N
 
 
-def test_damaged_first_chunk_keeps_the_rest_through_the_summary(log_path, tmp_path):
-    c = _chunks(log_path)[0]
+def test_damaged_first_chunks_keep_the_rest_through_the_summary(log_path, tmp_path):
+    """Chunk 1 holds the channels and the static scene, chunk 2 frames 0-1."""
+    c = _chunks(log_path)[1]
     bad = _flip(log_path, tmp_path / "first.mcap", c.chunk_start_offset + c.chunk_length - 20)
     reader = LogReader(bad, recover=True)
     assert [f.index for f in reader.frames()] == list(range(2, N))
     assert reader.lost_frames == [0, 1] and not reader.complete
+    c = _chunks(log_path)[0]
+    bad = _flip(log_path, tmp_path / "static.mcap", c.chunk_start_offset + c.chunk_length // 2)
+    reader = LogReader(bad, recover=True)  # the channels come from the summary
+    assert [f.index for f in reader.frames()] == list(range(N))
+    assert reader.lost_frames == [] and not reader.complete and reader.damage
 
 
 def test_scan_finds_the_chunks_after_damage_without_a_summary(log_path, tmp_path):
     """Damaged chunk length (framing broken) and no summary: resume at the next valid chunk."""
     chunks = _chunks(log_path)
     data = bytearray(log_path.read_bytes())
-    at = chunks[1].chunk_start_offset
+    at = chunks[2].chunk_start_offset  # frames 2-3
     data[at + 1 : at + 9] = (10**9).to_bytes(8, "little")  # the record length: nonsense
-    cut = bytes(data[: chunks[4].chunk_start_offset + 10])  # cut inside chunk 5: no summary
+    cut = bytes(data[: chunks[5].chunk_start_offset + 10])  # cut inside frames 8-9: no summary
     path = tmp_path / "scan.mcap"
     path.write_bytes(cut)
     reader = LogReader(path, recover=True)

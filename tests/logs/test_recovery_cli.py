@@ -62,7 +62,7 @@ def test_convert_recover_gives_a_third_of_a_half_cut_log(long_log, tmp_path, cap
 
 def test_convert_recover_keeps_the_longest_intact_run(long_log, tmp_path, capsys):
     with open(long_log, "rb") as f:
-        c = make_reader(f).get_summary().chunk_indexes[3]  # frames 30-39
+        c = make_reader(f).get_summary().chunk_indexes[4]  # after the static chunk: frames 30-39
     data = bytearray(long_log.read_bytes())
     data[c.chunk_start_offset + c.chunk_length // 2] ^= 0xFF
     bad = tmp_path / "hole.mcap"

@@ -209,7 +209,7 @@ def test_chunks_crc_and_444_colour(episode, tmp_path):
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert len(summary.chunk_indexes) == len(frames) // 3
+        assert len(summary.chunk_indexes) == 1 + len(frames) // 3  # + the static scene's
         jpeg = next(
             m for _, _, m in reader.iter_messages(topics=["/camera/CAM_FRONT/image_compressed"])
         )
