@@ -85,13 +85,13 @@ def read_mcap_episode(path: str, decode_images: bool = True, recover: bool = Fal
         else:
             runs.append([f])
     if not runs:
-        raise LogError(f"{path}: no intact frame to recover ({reader._lost_text()})")
+        raise LogError(f"{path}: no intact frame to recover ({reader.describe_lost()})")
     best = max(runs, key=len)
     total = reader.num_frames
     note = (
         f"recovered frames {best[0].index}-{best[-1].index} ({len(best)} of "
         f"{total if total is not None else 'an unknown number of'} frames; "
-        f"lost {reader._lost_text()}"
+        f"lost {reader.describe_lost()}"
         + (
             f"; {len(frames) - len(best)} intact frame(s) outside the longest run left out"
             if len(runs) > 1

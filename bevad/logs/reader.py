@@ -154,7 +154,7 @@ class LogReader:
             raise LogCorruptError(
                 f"{self.path}: damaged at {self.damage[0]}"
                 + (f" (and {len(self.damage) - 1} more)" if len(self.damage) > 1 else "")
-                + f"; frames lost: {self._lost_text()}. {_RECOVER_HINT}"
+                + f"; frames lost: {self.describe_lost()}. {_RECOVER_HINT}"
             )
         self.complete = self._outcome is not None and not self.damage and not self.lost_frames
         if self.damage:
@@ -162,7 +162,7 @@ class LogReader:
                 "%s: recovered %d frame(s); lost %s; damage: %s",
                 self.path,
                 len(self._frames),
-                self._lost_text(),
+                self.describe_lost(),
                 "; ".join(map(str, self.damage)),
             )
 
@@ -391,7 +391,8 @@ class LogReader:
                     )
                 )
 
-    def _lost_text(self) -> str:
+    def describe_lost(self) -> str:
+        """The lost frames in words: a count and index ranges, and whether the end is lost."""
         lost = self.lost_frames
         text = "none known" if not lost else f"{len(lost)} ({_ranges(lost)})"
         if self._outcome is None:
