@@ -62,7 +62,7 @@ from bevad.logs import schema as S
 from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
 from tensordict_specs.keys import CARLA_COMMANDS, NAVSIM_COMMANDS
 
-__all__ = ["LogWriteError", "LogWriter", "write_episode"]
+__all__ = ["JPEG_SAMPLING", "LogWriteError", "LogWriter", "encode_jpeg", "write_episode"]
 
 log = logging.getLogger(__name__)
 
@@ -188,12 +188,6 @@ class LogWriter:
         self.info = info
         self.jpeg_quality = int(jpeg_quality)
         self.jpeg_sampling = jpeg_sampling
-        self._jpeg_params = [
-            cv2.IMWRITE_JPEG_QUALITY,
-            self.jpeg_quality,
-            cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-            JPEG_SAMPLING[jpeg_sampling],
-        ]
         self.frames_per_chunk = int(frames_per_chunk)
         self.log_time_offset_ns = (
             S.log_time_offset_ns(info.seed)
@@ -355,10 +349,8 @@ class LogWriter:
             self._write_calibration(ns, seq // _CALIBRATION_EVERY)
             self._write_mounts(ns, seq // _CALIBRATION_EVERY)
         for cam, rgb in zip(self.info.cameras, frame.images, strict=False):
-            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), self._jpeg_params)
-            if not ok:  # pragma: no cover - cv2 only fails on invalid arrays, checked above
-                raise LogWriteError(f"{self.path}: JPEG encoding failed for camera {cam.name}")
-            msg = CompressedImage(frame_id=cam.name, data=buf.tobytes(), format="jpeg")
+            data = encode_jpeg(rgb, self.jpeg_quality, self.jpeg_sampling)
+            msg = CompressedImage(frame_id=cam.name, data=data, format="jpeg")
             _stamp(msg.timestamp, ns)
             self._put(S.camera_image_topic(cam.name), ns, msg.SerializeToString(), seq)
         self._write_telemetry(frame, ns, seq)
@@ -532,6 +524,20 @@ class LogWriter:
             self.close()
         else:
             self.abort()
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90, sampling: str = "444") -> bytes:
+    """One RGB ``uint8 [H, W, 3]`` image as the log stores it (OpenCV JPEG, chroma ``sampling``)."""
+    params = [
+        cv2.IMWRITE_JPEG_QUALITY,
+        int(quality),
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+        JPEG_SAMPLING[sampling],
+    ]
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), params)
+    if not ok:  # pragma: no cover - cv2 only fails on invalid arrays, checked by the writer
+        raise LogWriteError("JPEG encoding failed")
+    return buf.tobytes()
 
 
 def zstd_compress(data: bytes) -> bytes:

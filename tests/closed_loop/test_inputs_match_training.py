@@ -97,12 +97,11 @@ def test_closed_loop_inputs_equal_training_inputs(both_paths, key):
 
 def _jpeg_round_trip(images: torch.Tensor, quality: int = 90) -> torch.Tensor:
     """``[N_cam, 3, H, W]`` uint8 through the log's JPEG encode (LogWriter) and decode (LogReader)."""
+    from bevad.logs.writer import encode_jpeg
+
     out = []
     for rgb in images.permute(0, 2, 3, 1).numpy():
-        ok, buf = cv2.imencode(
-            ".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality]
-        )
-        assert ok
+        buf = np.frombuffer(encode_jpeg(rgb, quality), np.uint8)
         out.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy())
     return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2)
 
