@@ -131,6 +131,9 @@ class PlanningHeadConfig:
             (reference ``cfg_p_uncond = 0.5``).
         ego_status_at_inference: add the ego-speed embedding at inference. ``None`` follows the
             reference: off for diffusion planners, on for the point estimator.
+        zero_init: adaLN-Zero (the paper): modulation layers start at zero, so every block starts
+            as the identity and the plan ignores command and speed until the gates open. False:
+            the reference's init (adaLN with gates, Xavier like every linear).
     """
 
     num_layers: int = 8
@@ -143,6 +146,7 @@ class PlanningHeadConfig:
     bev_points: int = 16
     ego_dropout: float = 0.5
     ego_status_at_inference: bool | None = None
+    zero_init: bool = True
 
     def __post_init__(self) -> None:
         _positive(self, "num_layers", "d_model", "num_heads", "ffn_dim", "bev_heads", "bev_points")

@@ -122,6 +122,7 @@ class _PlannerBase(nn.Module):
             head.num_layers, d, head.num_heads, head.ffn_dim, head.dropout,
             bev_channels=scene.bev_channels, bev_attention=head.bev_attention,
             bev_heads=head.bev_heads, bev_points=head.bev_points, bev_range=scene.bev_range,
+            zero_init=head.zero_init,
         )  # fmt: skip
         self.query_pos = nn.Parameter(torch.randn(1, self.representation.num_queries, d) * 0.02)
         self.decoders = nn.ModuleDict(

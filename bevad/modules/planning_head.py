@@ -14,7 +14,9 @@ adaLN-Zero modulation of the conditioning vector ``c``:
 Deviation from the reference: the reference never zero-initialises its modulation layers (adaLN
 with gates). We follow the paper (adaLN-Zero): :meth:`PlanningHead.initialize_weights` zeroes every
 ``adaLN_modulation`` output and the deformable layer's output projection, so a fresh block is the
-identity (``tests/modules/test_planning_head.py`` checks it).
+identity (``tests/modules/test_planning_head.py`` checks it). ``zero_init=False``
+(``PlanningHeadConfig.zero_init``) initialises them like every other linear, as the reference
+does: then command and ego speed condition the plan from the first step (``docs/study.md``).
 
 Notation: B batch, N_q planning queries, N_tok scene tokens, D model width, C BEV channels.
 """
@@ -414,9 +416,11 @@ class PlanningHead(nn.Module):
         bev_heads: int = 8,
         bev_points: int = 16,
         bev_range: float = 40.0,
+        zero_init: bool = True,
     ):
         super().__init__()
         self.d_model = d_model
+        self.zero_init = bool(zero_init)
         self.blocks = nn.ModuleList(
             PlanningBlock(
                 d_model,
@@ -439,7 +443,8 @@ class PlanningHead(nn.Module):
         return self.blocks[-1].bev_attention is not None
 
     def initialize_weights(self) -> None:
-        """Xavier linears, then zero every modulation and the BEV output: blocks start as identity."""
+        """Xavier linears, then (``zero_init``, the paper's adaLN-Zero) zero every modulation and
+        the BEV output, so blocks start as the identity."""
 
         def _basic_init(module: nn.Module) -> None:
             if isinstance(module, nn.Linear):
@@ -448,6 +453,8 @@ class PlanningHead(nn.Module):
                     nn.init.zeros_(module.bias)
 
         self.apply(_basic_init)
+        if not self.zero_init:  # the reference: adaLN with gates, Xavier like every linear
+            return
         for block in self.blocks:
             nn.init.zeros_(block.adaLN_modulation[-1].weight)
             nn.init.zeros_(block.adaLN_modulation[-1].bias)

@@ -47,6 +47,23 @@ def test_fresh_blocks_are_identity():
     assert aux.shape == (2, 4, 2)
 
 
+def test_reference_init_conditions_from_the_first_step():
+    """zero_init=False (the reference): fresh blocks already depend on c and on the scene."""
+    kw = dict(num_layers=2, d_model=32, num_heads=4, ffn_dim=64)
+    torch.manual_seed(0)
+    head = PlanningHead(**kw, zero_init=False).eval()
+    x, c, tok, mask, pos = _inputs()
+    out, _ = head(x, c, tok, mask, pos)
+    assert not torch.allclose(out, F.layer_norm(x, (32,), eps=1e-6), atol=1e-3)
+    assert not torch.allclose(head(x, c + 1.0, tok, mask, pos)[0], out, atol=1e-3)
+    assert not torch.allclose(head(x, c, tok + 1.0, mask, pos)[0], out, atol=1e-3)
+    for block in head.blocks:
+        assert block.adaLN_modulation[-1].weight.abs().sum() > 0
+    # the paper's adaLN-Zero ignores c at init
+    zero = PlanningHead(**kw).eval()
+    assert torch.equal(zero(x, c, tok, mask, pos)[0], zero(x, c + 1.0, tok, mask, pos)[0])
+
+
 def test_nonzero_modulation_changes_output_and_mask_is_respected():
     torch.manual_seed(0)
     block = PlanningBlock(32, 4, 64, dropout=0.0).eval()
