@@ -305,9 +305,7 @@ def score_results(
     if routes is not None:
         seen = {route_key(r.route_id) for r in records}
         summary.missing = [rid for rid in routes if rid not in seen]
-    for line in summary.notes():
-        log.info(line)
-    return summary
+    return summary  # summary.notes() says what was odd about the input; table() prints them
 
 
 def _apply_routes(
