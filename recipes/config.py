@@ -81,6 +81,9 @@ class DataConfig:
             ``DATASET/bev_cache/`` or a path) instead of images: the perception and detection
             stages do not run. Needs ``freeze_bev=true`` and the cache's perception weights
             (``init_from`` the checkpoint it was built from); empty: no cache.
+        shards: disjoint episode streams the global batch is drawn from (0: one per rank). Set
+            it (a multiple of the rank count) to make the data, and so the losses of
+            deterministic configs, the same on any number of processes or nodes.
     """
 
     dataset: str = "runs/demo/data"
@@ -93,6 +96,7 @@ class DataConfig:
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     prefetch: int = 0
     bev_cache: str = ""
+    shards: int = 0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "snippet_length"):
@@ -100,6 +104,7 @@ class DataConfig:
         _require("data.prefetch", self.prefetch, self.prefetch >= 0, ">= 0 (0: no prefetching)")
         _require("data.val_fraction", self.val_fraction, 0 <= self.val_fraction < 1, "in [0, 1)")
         _require("data.dataset", self.dataset, bool(self.dataset.strip()), "a directory")
+        _require("data.shards", self.shards, self.shards >= 0, ">= 0 (0: one per rank)")
 
 
 @dataclass

@@ -39,7 +39,12 @@ from bevad.train import (
     optimizer_mode,
     save_checkpoint,
 )
-from bevad.train.checkpoint import CheckpointError, config_differences, set_rng_state
+from bevad.train.checkpoint import (
+    CheckpointError,
+    config_differences,
+    rng_state,
+    set_rng_state,
+)
 from recipes.config import TrainConfig, config_warnings, load_train_config
 from recipes.run_dir import check_run_dir, clear_run, trim_logs_after
 from recipes.validation import L2_METRICS, open_loop_metrics
@@ -112,6 +117,7 @@ class ILRecipe:
             d.dataset,
             seed=self.cfg.seed,
             split=d.split,
+            shards=d.shards or None,
             augment=d.augmentation if d.augment else False,
             prefetch=d.prefetch or None,
             bev_cache=d.bev_cache or None,
@@ -278,10 +284,20 @@ class ILRecipe:
         extra = ck.get("extra", {})
         self.policy.load_state_dict(extra.get("train_weights", ck["model_state"]))
         self.optimizer.load_state_dict(ck["optimizer"])
-        self.buffer.sampler.load_state_dict(extra["sampler"])
-        if extra.get("transform") is not None and self.buffer.transform is not None:
-            self.buffer.transform.load_state_dict(extra["transform"])
-        set_rng_state(ck["rng"])
+        # checkpoints before per-rank streams hold rank 0's only
+        ranks = extra.get("ranks") or [
+            {"sampler": extra["sampler"], "transform": extra.get("transform"), "rng": ck["rng"]}
+        ]
+        if len(ranks) != self.dist.world_size:
+            raise CheckpointError(
+                f"checkpoint {ck['dir']} was written by {len(ranks)} rank(s), this run has "
+                f"{self.dist.world_size}: resume with the same number of processes"
+            )
+        mine = ranks[self.dist.rank]
+        self.buffer.sampler.load_state_dict(mine["sampler"])
+        if mine.get("transform") is not None and self.buffer.transform is not None:
+            self.buffer.transform.load_state_dict(mine["transform"])
+        set_rng_state(mine["rng"])
         self.step = ck["step"]
         self.metrics.history = list(extra.get("metrics_history", []))
         self.metrics.load_window_state(extra.get("metrics_window"))
@@ -331,8 +347,12 @@ class ILRecipe:
         clip = self.cfg.optim.grad_clip
         grad_norm = torch.nn.utils.clip_grad_norm_(self.trainable, clip if clip > 0 else math.inf)
         self.optimizer.step()
-        scalars = {f"train/{k}": float(v.detach()) for k, v in losses.items()}
-        scalars["train/loss"] = float(loss.detach())
+        # The global batch's losses: each rank's mean, averaged like DDP averages the gradients.
+        names = sorted(str(k) for k in losses.keys())
+        local = torch.stack([losses[k].detach().float() for k in names] + [loss.detach().float()])
+        values = self.dist.all_reduce_mean(local).tolist()
+        scalars = {f"train/{k}": v for k, v in zip(names, values[:-1], strict=True)}
+        scalars["train/loss"] = values[-1]
         scalars["train/grad_norm"] = float(grad_norm)
         scalars["train/lr"] = self.optimizer.param_groups[-1]["lr"]
         return scalars
@@ -424,13 +444,21 @@ class ILRecipe:
 
     def save_checkpoint(self) -> Path | None:
         """Write ``checkpoints/<step>`` (rank 0 only) with everything ``--resume`` needs."""
-        self.dist.barrier()
-        if not self.dist.is_main:
-            return None
         transform = self.buffer.transform
+        # Each rank draws its own snippets, augmentations and dropout: rank 0 writes the
+        # checkpoint with every rank's streams, so that each resumes its own.
+        ranks = self.dist.gather_object(
+            {
+                "sampler": self.buffer.sampler.state_dict(),
+                "transform": transform.state_dict() if transform is not None else None,
+                "rng": rng_state(),
+            }
+        )
+        if not self.dist.is_main:
+            self.dist.barrier()  # the checkpoint is complete when the barrier opens
+            return None
         extra = {
-            "sampler": self.buffer.sampler.state_dict(),
-            "transform": transform.state_dict() if transform is not None else None,
+            "ranks": ranks,
             "metrics_history": self.metrics.history,
             # A checkpoint inside a logging window: resume continues the window's means exactly.
             "metrics_window": self.metrics.window_state(),
@@ -452,6 +480,7 @@ class ILRecipe:
                 model_config=self.policy.config.to_dict(),
             )
         log.info("saved %s", path)
+        self.dist.barrier()
         return path
 
     def cleanup(self) -> None:

@@ -74,6 +74,8 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         val_fraction: fraction of episodes in ``val``.
         rank: this process's rank (default: torch.distributed's, else 0).
         world_size: number of ranks (same default rule, else 1).
+        shards: disjoint episode streams (default: one per rank); fixing it makes the global
+            batch independent of the number of processes (see :class:`StreamSampler`).
         prefetch: batches prepared ahead in background threads.
         order: ``"random"`` (training) or ``"sequential"`` (evaluation: each non-overlapping
             snippet once per epoch, see :class:`StreamSampler`).
@@ -101,6 +103,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         val_fraction: float = 0.1,
         rank: int | None = None,
         world_size: int | None = None,
+        shards: int | None = None,
         prefetch: int | None = None,
         order: str = "random",
         reuse_buffers: bool = True,
@@ -127,6 +130,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
             seed=seed,
             rank=rank,
             world_size=world_size,
+            shards=shards,
             order=order,
         )
         transforms: list[Transform] = []

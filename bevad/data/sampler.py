@@ -12,8 +12,12 @@ previous frame's BEV instead of recomputing it. :class:`StreamSampler` is a Torc
   read the done flags, then the buffer gathers them again; see ``docs/benchmarks.md``);
 * ``is_init`` comes back True at each snippet's first frame only (through the sample info, which
   :class:`~torchrl.data.TensorDictReplayBuffer` writes into the batch);
-* with ``world_size > 1`` each rank owns a disjoint set of whole episodes (greedy balance by
-  snippet count), so no two ranks ever draw the same frame;
+* the episodes are dealt into ``shards`` disjoint sets of whole episodes (greedy balance by
+  snippet count), each with its own generator; rank ``r`` of ``world_size`` owns shards
+  ``r, r + world_size, ...`` and draws an equal share of its batch from each. So no two ranks
+  ever draw the same frame, and the global batch depends on ``shards`` alone, not on how many
+  processes or nodes share it: one process with ``shards=2`` and batch ``2B`` draws the same
+  snippets as two ranks (on one node or two) with batch ``B`` each (default: one shard a rank);
 * ``state_dict()`` / ``load_state_dict()`` save and restore the generator for exact resume.
 
 Examples:
@@ -118,6 +122,8 @@ class StreamSampler(Sampler):
         seed: seed of the sampler's own generator (the global RNG is not touched).
         rank: this process's rank; defaults to torch.distributed's when initialised, else 0.
         world_size: number of ranks; same default rule, else 1.
+        shards: disjoint episode sets with their own generators (default ``world_size``); a
+            multiple of ``world_size``. Fix it to make a run's data independent of its topology.
         episode_key: column with the episode id.
         frame_key: column with the frame index.
         order: ``"random"`` (training: uniform over every valid start, with replacement) or
@@ -126,8 +132,9 @@ class StreamSampler(Sampler):
             is filled up from the start of the next so batches keep their shape).
 
     Raises:
-        SamplerError: on a bad length or rank, or (at the first sample) when there are fewer
-            episodes with a full snippet than ranks, or no valid snippet at all.
+        SamplerError: on a bad length, rank or shard count, or (at the first sample) when there
+            are fewer episodes with a full snippet than shards, or no valid snippet at all, or
+            the batch does not split evenly over this rank's shards.
     """
 
     def __init__(
@@ -138,6 +145,7 @@ class StreamSampler(Sampler):
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
+        shards: int | None = None,
         episode_key: str = K.EPISODE,
         frame_key: str = K.FRAME,
         order: str = "random",
@@ -153,9 +161,20 @@ class StreamSampler(Sampler):
         self.episodes = None if episodes is None else sorted(int(e) for e in episodes)
         self.seed = int(seed)
         self.rank, self.world_size = distributed_rank(rank, world_size)
+        self.shards = self.world_size if shards is None else int(shards)
+        if self.shards < 1 or self.shards % self.world_size:
+            raise SamplerError(
+                f"shards={shards} must be a positive multiple of world_size={self.world_size}"
+            )
+        #: the shards this rank draws from, each with its own generator
+        self.own_shards = list(range(self.rank, self.shards, self.world_size))
         self.episode_key, self.frame_key = episode_key, frame_key
-        self._generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.rank)
+        self._generators = [
+            torch.Generator().manual_seed(self.seed * 1_000_003 + k) for k in self.own_shards
+        ]
         self._starts: torch.Tensor | None = None
+        self._shard_of_start: torch.Tensor | None = None
+        self._positions: list[torch.Tensor] | None = None
         self._built_for = -1
         self.num_batches = 0
 
@@ -171,26 +190,32 @@ class StreamSampler(Sampler):
         if self.episodes is not None:
             keep = torch.isin(start_ep, torch.tensor(self.episodes, dtype=episode.dtype))
             starts, start_ep = starts[keep], start_ep[keep]
-        if self.world_size > 1:
+        shard = torch.zeros(starts.numel(), dtype=torch.int64)
+        if self.shards > 1:
             ids, counts = torch.unique(start_ep, return_counts=True)
-            if len(ids) < self.world_size:
+            if len(ids) < self.shards:
                 raise SamplerError(
                     f"{len(ids)} episode(s) have a full {self.snippet_length}-frame snippet, "
-                    f"fewer than world_size={self.world_size}: each rank needs its own episodes"
+                    f"fewer than shards={self.shards} (world_size={self.world_size}): each "
+                    f"shard needs its own episodes"
                 )
             parts = _partition_episodes(
-                dict(zip(ids.tolist(), counts.tolist(), strict=True)), self.world_size
+                dict(zip(ids.tolist(), counts.tolist(), strict=True)), self.shards
             )
-            mine = torch.isin(start_ep, torch.tensor(parts[self.rank], dtype=episode.dtype))
-            starts = starts[mine]
+            for k, part in enumerate(parts):
+                shard[torch.isin(start_ep, torch.tensor(part, dtype=episode.dtype))] = k
+            mine = torch.isin(shard, torch.tensor(self.own_shards))
+            starts, shard = starts[mine], shard[mine]
         if self.order == "sequential" and starts.numel():
             starts = self._non_overlapping(starts, episode[starts])
+            shard = torch.zeros(starts.numel(), dtype=torch.int64)  # one stream in storage order
         if starts.numel() == 0:
             raise SamplerError(
                 f"no episode{' in the split' if self.episodes is not None else ''} has "
                 f"{self.snippet_length} consecutive frames; lower snippet_length"
             )
-        self._starts, self._built_for = starts, n_rows
+        self._starts, self._shard_of_start, self._built_for = starts, shard, n_rows
+        self._positions = None  # per own shard, filled at the first draw
         return starts
 
     def _non_overlapping(self, starts: torch.Tensor, start_ep: torch.Tensor) -> torch.Tensor:
@@ -236,12 +261,33 @@ class StreamSampler(Sampler):
             if self._ran_out:  # the next epoch continues where the fill-up stopped
                 self._cursor %= starts.numel()
         else:
-            pick = torch.randint(starts.numel(), (b,), generator=self._generator)
+            pick = self._draw(b)
         index = starts[pick][:, None] + torch.arange(n)
         is_init = torch.zeros(*index.shape, 1, dtype=torch.bool)
         is_init[:, 0] = True
         self.num_batches += 1
         return index, {K.IS_INIT: is_init}
+
+    def _draw(self, b: int) -> torch.Tensor:
+        """``b`` positions into :attr:`_starts`: an equal share from each own shard, in order."""
+        per = len(self.own_shards)
+        if b % per:
+            raise SamplerError(
+                f"{b} snippets per batch do not split evenly over this rank's {per} shards "
+                f"(shards={self.shards}, world_size={self.world_size})"
+            )
+        picks = []
+        if self._positions is None:
+            self._positions = [
+                torch.nonzero(self._shard_of_start == k).reshape(-1) for k in self.own_shards
+            ]
+        for k, gen, positions in zip(
+            self.own_shards, self._generators, self._positions, strict=True
+        ):
+            if positions.numel() == 0:
+                raise SamplerError(f"shard {k} has no snippet of {self.snippet_length} frames")
+            picks.append(positions[torch.randint(positions.numel(), (b // per,), generator=gen)])
+        return torch.cat(picks)
 
     # --- state ----------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -250,15 +296,19 @@ class StreamSampler(Sampler):
             "seed": self.seed,
             "rank": self.rank,
             "world_size": self.world_size,
+            "shards": self.shards,
             "episodes": self.episodes,
             "num_batches": self.num_batches,
             "order": self.order,
             "cursor": self._cursor,
-            "generator": self._generator.get_state(),
+            "generators": [g.get_state() for g in self._generators],
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        for name in ("snippet_length", "rank", "world_size", "episodes", "order"):
+        state_dict = {"shards": self.world_size, **state_dict}  # saved before shards existed
+        if "generator" in state_dict:
+            state_dict["generators"] = [state_dict["generator"]]
+        for name in ("snippet_length", "rank", "world_size", "shards", "episodes", "order"):
             if state_dict.get(name) != getattr(self, name):
                 raise SamplerError(
                     f"checkpoint sampler has {name}={state_dict.get(name)!r}, this one "
@@ -267,28 +317,30 @@ class StreamSampler(Sampler):
         self.seed = int(state_dict["seed"])
         self.num_batches = int(state_dict["num_batches"])
         self._cursor = int(state_dict.get("cursor", 0))
-        self._generator.set_state(state_dict["generator"])
+        for gen, state in zip(self._generators, state_dict["generators"], strict=True):
+            gen.set_state(state)
 
     def _empty(self) -> None:
-        self._starts, self._built_for = None, -1
+        self._starts, self._shard_of_start, self._built_for = None, None, -1
         self._cursor, self._ran_out = 0, False
 
     def dumps(self, path: str | Path) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         state = self.state_dict()
-        torch.save(state.pop("generator"), path / "sampler_generator.pt")
+        torch.save(state.pop("generators"), path / "sampler_generator.pt")
         (path / "sampler_state.json").write_text(json.dumps(state))
 
     def loads(self, path: str | Path) -> None:
         path = Path(path)
         state = json.loads((path / "sampler_state.json").read_text())
-        state["generator"] = torch.load(path / "sampler_generator.pt")
+        generators = torch.load(path / "sampler_generator.pt")
+        state["generators"] = generators if isinstance(generators, list) else [generators]
         self.load_state_dict(state)
 
     def __repr__(self) -> str:
         split = "all" if self.episodes is None else f"{len(self.episodes)} episodes"
         return (
             f"{type(self).__name__}(snippet_length={self.snippet_length}, {split}, seed={self.seed}, "
-            f"rank={self.rank}/{self.world_size})"
+            f"rank={self.rank}/{self.world_size}, shards={self.shards})"
         )

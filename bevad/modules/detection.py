@@ -26,6 +26,7 @@ from torch import nn
 
 from bevad.modules.configuration_bevad import DetectionConfig
 from bevad.modules.deformable import DeformableAttention
+from bevad.modules.loss_reduction import mean_denominator
 from tensordict_specs import keys as K
 from tensordict_specs.validate import ContractError
 
@@ -287,7 +288,7 @@ def detection_losses(
     if velocity is None:
         weights = weights * weights.new_tensor([1.0] * 8 + [0.0, 0.0])
     target_codes = boxes_to_codes(boxes, velocity)
-    num_gt = max(int(box_mask.sum()), 1)
+    num_gt = mean_denominator(box_mask.sum()).to(layer_logits)  # boxes over all ranks
     cls_terms, box_terms = [], []
     for layer in range(n_layers):
         cls_loss = layer_logits.new_zeros(())

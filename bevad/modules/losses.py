@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from bevad.modules.configuration_bevad import DetectionConfig, LossConfig
 from bevad.modules.detection import detection_losses
+from bevad.modules.loss_reduction import mean_denominator
 from bevad.modules.representations import PlanRepresentation
 from tensordict_specs import keys as K
 from tensordict_specs.validate import ContractError
@@ -57,7 +58,7 @@ def masked_smooth_l1(
     if valid is None:
         return per_point.mean()
     valid = valid.to(per_point.dtype)
-    return (per_point * valid).sum() / valid.sum().clamp(min=1.0)
+    return (per_point * valid).sum() / mean_denominator(valid.sum()).to(per_point)
 
 
 class BevADLoss(TensorDictModuleBase):

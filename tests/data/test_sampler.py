@@ -98,7 +98,7 @@ def test_split_restriction_and_errors(small_dataset):
         rb.sampler.sample(rb.storage, 7)
     with pytest.raises(SamplerError, match="no episode in the split has 20 consecutive frames"):
         _rb(small_dataset, n=20, b=1, episodes=[3]).sample()
-    with pytest.raises(SamplerError, match="fewer than world_size=8"):
+    with pytest.raises(SamplerError, match=r"fewer than shards=8 \(world_size=8\)"):
         _rb(small_dataset, n=5, b=1, rank=0, world_size=8).sample()
     with pytest.raises(SamplerError, match="rank 2 is not in"):
         StreamSampler(5, rank=2, world_size=2)
@@ -127,3 +127,42 @@ def test_sequential_order_visits_non_overlapping_snippets_once_per_epoch(small_d
     assert not rb.sampler.ran_out
     with pytest.raises(SamplerError, match="order must be 'random' or 'sequential'"):
         StreamSampler(5, order="shuffled")
+
+
+def test_shards_make_the_global_batch_independent_of_the_rank_count(small_dataset):
+    one = _rb(small_dataset, n=5, b=4, seed=3, rank=0, world_size=1, shards=2)
+    two = [_rb(small_dataset, n=5, b=2, seed=3, rank=r, world_size=2, shards=2) for r in (0, 1)]
+    for _ in range(6):
+        whole = one.sample()
+        halves = [rb.sample() for rb in two]
+        # one process draws shard 0's share, then shard 1's: exactly what the two ranks draw
+        assert torch.equal(whole[K.FRAME], torch.cat([h[K.FRAME] for h in halves]))
+        assert torch.equal(whole[K.EPISODE], torch.cat([h[K.EPISODE] for h in halves]))
+    eps = [set(torch.cat([rb.sample()[K.EPISODE][:, 0] for _ in range(20)]).tolist()) for rb in two]
+    assert eps[0] and eps[1] and not eps[0] & eps[1]
+
+
+def test_default_shards_keep_the_per_rank_streams(small_dataset):
+    for r in (0, 1):
+        plain = _rb(small_dataset, n=5, b=2, seed=4, rank=r, world_size=2)
+        sharded = _rb(small_dataset, n=5, b=2, seed=4, rank=r, world_size=2, shards=2)
+        for _ in range(3):
+            assert torch.equal(plain.sample()[K.FRAME], sharded.sample()[K.FRAME])
+
+
+def test_shard_errors_and_state(small_dataset, tmp_path):
+    with pytest.raises(SamplerError, match="shards=3 must be a positive multiple of world_size=2"):
+        StreamSampler(5, rank=0, world_size=2, shards=3)
+    rb = _rb(small_dataset, n=5, b=3, rank=0, world_size=1, shards=2)
+    with pytest.raises(SamplerError, match="3 snippets per batch do not split evenly over"):
+        rb.sample()
+    rb = _rb(small_dataset, n=5, b=4, seed=9, rank=0, world_size=1, shards=2)
+    rb.sample()
+    rb.sampler.dumps(tmp_path)
+    want = rb.sample()[K.FRAME]
+    fresh = _rb(small_dataset, n=5, b=4, seed=9, rank=0, world_size=1, shards=2)
+    fresh.sampler.loads(tmp_path)
+    assert torch.equal(fresh.sample()[K.FRAME], want)
+    other = StreamSampler(5, seed=9, rank=0, world_size=1, shards=1)
+    with pytest.raises(SamplerError, match="checkpoint sampler has shards=2, this one 1"):
+        other.load_state_dict(rb.sampler.state_dict())
