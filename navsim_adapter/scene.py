@@ -11,7 +11,6 @@ Examples:
     >>> import numpy as np
     >>> from shapely.geometry import box
     >>> from navsim_adapter.map_api import MapAPI
-from navsim_adapter.simulation import PACIFICA
     >>> scene = Scene(
     ...     token="t0", log_name="log", map_api=MapAPI("m", {"ROADBLOCK": {"1": box(-10, -5, 90, 5)}}),
     ...     ego=EgoInit(pose=np.zeros(3), velocity=np.array([5.0, 0.0]), acceleration=np.zeros(2)),
