@@ -541,10 +541,11 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90, sampling: str = "444") -> by
 
 
 def zstd_compress(data: bytes) -> bytes:
-    """zstd (level 19: written once per log, read rarely) of ``data``."""
+    """zstd level 9 of ``data``: on a built-in map's 412 kB JSON 109 kB in 0.03 s CPU (level 19:
+    89 kB in 0.45 s, a tenth of a 200-frame episode's logging time)."""
     import zstandard
 
-    return zstandard.ZstdCompressor(level=19).compress(data)
+    return zstandard.ZstdCompressor(level=9).compress(data)
 
 
 def _ego_box(ns: int) -> SceneUpdate:
