@@ -9,6 +9,10 @@
 3. Logs the same episodes through :func:`bevad.world.collect.collect` with 1 and then 2 worker
    processes, side by side, for the speed-up (logging only, the frames are replayed).
 4. Optionally (``--mosaic PATH``) saves one frame of all six cameras as a 2 x 3 mosaic.
+
+``--sampling`` instead compares JPEG chroma sampling side by side (zstd chunks, the same rendered
+frames, 4:2:0 and 4:4:4 interleaved twice): encode + write frames/s, kB/frame, and how many
+pixels of the lit red lamps stay red after decoding.
 """
 
 from __future__ import annotations
@@ -119,6 +123,54 @@ def _workers(args, episodes, n_frames: int) -> None:
     print(f"load average after: {os.getloadavg()[0]:.1f}")
 
 
+def _red(rgb: np.ndarray) -> np.ndarray:
+    """Pixels a red lamp is drawn with (meshes.LAMP_ON['red'] and its shading), as a mask."""
+    r, g, b = (rgb[..., i].astype(int) for i in range(3))
+    return (r > 180) & (g < 90) & (b < 90)
+
+
+def _sampling(args, episodes, cameras) -> None:
+    """4:2:0 vs 4:4:4: write speed, size and red-lamp colour, on the same rendered frames."""
+    rendered = []
+    for info, map_dict, scene, frames in episodes:
+        renderer = Renderer(cameras, scene)
+        imgs = [renderer.render_frame(f) for f in frames]
+        rendered.append((info, map_dict, frames, imgs))
+    n_frames = sum(len(e[2]) for e in rendered)
+    stats = {"420": [0.0, 0, 0, 0], "444": [0.0, 0, 0, 0]}  # cpu s, bytes, red px, red kept
+    with tempfile.TemporaryDirectory() as d:
+        for rep in range(2):
+            for sampling in ("420", "444"):
+                for i, (info, map_dict, frames, imgs) in enumerate(rendered):
+                    path = Path(d) / f"{rep}_{sampling}_{i}.mcap"
+                    t = time.process_time()
+                    with LogWriter(
+                        path, replace(info, cameras=cameras), map_dict, jpeg_sampling=sampling
+                    ) as w:
+                        for f, img in zip(frames, imgs, strict=True):
+                            f.images = img
+                            w.write_frame(f)
+                            f.images = None
+                    stats[sampling][0] += time.process_time() - t
+                    if rep == 0:
+                        stats[sampling][1] += path.stat().st_size
+                        from bevad.logs.reader import LogReader
+
+                        for f, img in zip(LogReader(path).frames(), imgs, strict=True):
+                            lamp = _red(img)
+                            stats[sampling][2] += int(lamp.sum())
+                            stats[sampling][3] += int((lamp & _red(f.images)).sum())
+    for sampling, (cpu, size, red, kept) in stats.items():
+        print(
+            f"[zstd, JPEG {sampling}] encode+write {2 * n_frames / cpu:6.1f} frames/s per core | "
+            f"{size / n_frames / 1e3:.1f} kB/frame | red lamp pixels kept red: "
+            f"{kept}/{red} = {100 * kept / max(red, 1):.1f} %"
+        )
+    ratio = stats["444"][1] / stats["420"][1]
+    speed = stats["420"][0] / stats["444"][0]
+    print(f"4:4:4 vs 4:2:0: {ratio:.3f}x bytes, {speed:.3f}x write speed")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=4)
@@ -129,6 +181,7 @@ def main() -> None:
     ap.add_argument("--mosaic", type=Path, default=None, help="save a 2x3 camera mosaic here")
     ap.add_argument("--mosaic-frame", type=int, default=40)
     ap.add_argument("--skip-single", action="store_true", help="only the 1 vs 2 workers part")
+    ap.add_argument("--sampling", action="store_true", help="only JPEG 4:2:0 vs 4:4:4")
     args = ap.parse_args()
 
     cameras = build_rig(RigConfig(width=args.width, height=args.height))
@@ -144,6 +197,8 @@ def main() -> None:
 
     if args.skip_single:
         return _workers(args, episodes, n_frames)
+    if args.sampling:
+        return _sampling(args, episodes, cameras)
     # in-process, one core: render | encode + write | total, in CPU time of this process (the
     # per-core rate; the shared machine's wall clock is noisy) and in wall time
     print(f"load average before: {os.getloadavg()[0]:.1f}")
