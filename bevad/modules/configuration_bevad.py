@@ -132,8 +132,8 @@ class PlanningHeadConfig:
         ego_status_at_inference: add the ego-speed embedding at inference. ``None`` follows the
             reference: off for diffusion planners, on for the point estimator.
         zero_init: adaLN-Zero (the paper): modulation layers start at zero, so every block starts
-            as the identity and the plan ignores command and speed until the gates open. False:
-            the reference's init (adaLN with gates, Xavier like every linear).
+            as the identity and the plan ignores command and speed until the gates open (a few
+            steps). False: the reference's init (adaLN with gates, Xavier like every linear).
     """
 
     num_layers: int = 8

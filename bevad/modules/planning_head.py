@@ -16,7 +16,8 @@ with gates). We follow the paper (adaLN-Zero): :meth:`PlanningHead.initialize_we
 ``adaLN_modulation`` output and the deformable layer's output projection, so a fresh block is the
 identity (``tests/modules/test_planning_head.py`` checks it). ``zero_init=False``
 (``PlanningHeadConfig.zero_init``) initialises them like every other linear, as the reference
-does: then command and ego speed condition the plan from the first step (``docs/study.md``).
+does: then command and ego speed condition the plan from the first step; on the planner alone
+the paper's init learned as fast and fitted better (``docs/study.md``).
 
 Notation: B batch, N_q planning queries, N_tok scene tokens, D model width, C BEV channels.
 """
