@@ -29,8 +29,26 @@ def venv_kernel(tmp_path, monkeypatch):
     return "bevad-test"
 
 
+#: what each notebook must print when it runs, and the pictures its stored copy shows.
+EXPECTED = {
+    "policy_tour": {"text": ["PointPlanner", "BEV unchanged: True"], "images": 0},
+    "scoring_tour": {"text": ["PDMS", "human (log)", "PDM-Closed"], "images": 2},
+}
+
+
 def test_notebooks_are_shipped():
-    assert [p.name for p in NOTEBOOKS] == ["policy_tour.ipynb"]
+    assert [p.stem for p in NOTEBOOKS] == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebooks_are_stored_executed(path):
+    # Stored with their outputs, so the pictures show where the repository is browsed.
+    nb = nbformat.read(path, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(c.execution_count is not None for c in code), "store it executed"
+    assert not [o for c in code for o in c.outputs if o.output_type == "error"]
+    images = [o for c in code for o in c.outputs if "image/png" in o.get("data", {})]
+    assert len(images) >= EXPECTED[path.stem]["images"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -48,4 +66,5 @@ def test_notebook_executes(path, venv_kernel):
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert sys.executable in text  # the kernel ran this venv's interpreter
-    assert "PointPlanner" in text and "BEV unchanged: True" in text
+    for expected in EXPECTED[path.stem]["text"]:
+        assert expected in text, expected
