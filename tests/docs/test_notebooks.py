@@ -31,7 +31,10 @@ def venv_kernel(tmp_path, monkeypatch):
 
 #: what each notebook must print when it runs, and the pictures its stored copy shows.
 EXPECTED = {
-    "policy_tour": {"text": ["PointPlanner", "BEV unchanged: True"], "images": 0},
+    "policy_tour": {
+        "text": ["PointPlanner", "BEV unchanged: True", "denoising steps recorded: 6"],
+        "images": 3,
+    },
     "scoring_tour": {"text": ["PDMS", "human (log)", "PDM-Closed"], "images": 2},
 }
 
