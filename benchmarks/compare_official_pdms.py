@@ -40,6 +40,7 @@ from bevad.geometry import local_to_world_poses
 from navsim_adapter.metric_cache import CachedMapAPI
 from navsim_adapter.pdms import ScorerConfig, score_batch
 from navsim_adapter.scene import EgoInit, Observation, Scene
+from navsim_adapter.simulation import LQRConfig
 
 KEYS = {
     "nc": "no_at_fault_collisions",
@@ -187,8 +188,10 @@ def export(scene: Scene, plans: list) -> dict:
     }
 
 
-def score_ours(scenes: list[Scene], plans: list[list], chunk: int) -> tuple[list[dict], float]:
-    cfg = ScorerConfig(version="v1.1")
+def score_ours(
+    scenes: list[Scene], plans: list[list], chunk: int, solver: str = "pinv"
+) -> tuple[list[dict], float]:
+    cfg = ScorerConfig(version="v1.1", lqr=LQRConfig(solver=solver))
     rows: list[dict] = []
     seconds = 0.0
     n_plans = len(plans[0])
@@ -215,6 +218,13 @@ def main() -> int:
     ap.add_argument("--plans", type=int, default=4)
     ap.add_argument("--chunk", type=int, default=64, help="scenes per score_batch call (ours)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--solver",
+        nargs="+",
+        default=["pinv"],
+        choices=["pinv", "solve"],
+        help="our LQR least-squares solver(s) to time and compare (pinv is the default)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the comparison as JSON here")
     args = ap.parse_args()
     ref_python = shutil.which(args.ref_python) if args.ref_python else None
@@ -242,29 +252,34 @@ def main() -> int:
         subprocess.run([ref_python, str(driver), str(src), str(dst)], check=True, env=env)
         official_wall = time.perf_counter() - wall
         official = json.loads(dst.read_text())
-    ours, our_seconds = score_ours(scenes, plans, args.chunk)
-    n = len(ours)
-    report = {"scorings": n, "official_numpy": official["numpy"], "columns": {}}
-    for key, col in KEYS.items():
-        a = np.array([r[key] for r in ours])
-        b = np.array([r[col] for r in official["rows"]])
-        diff = np.abs(a - b)
-        report["columns"][key] = {
-            "max_abs_diff": float(diff.max()),
-            "mismatches_1e-6": int((diff > 1e-6).sum()),
-            "distinct_values": int(len(np.unique(np.round(b, 6)))),
-            "mean_official": float(b.mean()),
-        }
-    report["official_scorings_per_s"] = n / official["seconds"]
-    report["ours_scorings_per_s"] = n / our_seconds
-    report["speed_ratio"] = report["ours_scorings_per_s"] / report["official_scorings_per_s"]
+    report: dict = {"scorings": len(scenes) * args.plans, "official_numpy": official["numpy"]}
+    report["official_scorings_per_s"] = report["scorings"] / official["seconds"]
     report["official_wall_s_incl_building"] = official_wall
-    bad = [
-        (i, {k: (ours[i][k], official["rows"][i][c]) for k, c in KEYS.items()})
-        for i in range(n)
-        if any(abs(ours[i][k] - official["rows"][i][c]) > 1e-6 for k, c in KEYS.items())
-    ]
-    report["first_mismatches"] = bad[:5]
+    bad = []
+    for solver in args.solver:
+        ours, our_seconds = score_ours(scenes, plans, args.chunk, solver)
+        n = len(ours)
+        part: dict = {"columns": {}}
+        for key, col in KEYS.items():
+            a = np.array([r[key] for r in ours])
+            b = np.array([r[col] for r in official["rows"]])
+            diff = np.abs(a - b)
+            part["columns"][key] = {
+                "max_abs_diff": float(diff.max()),
+                "mismatches_1e-6": int((diff > 1e-6).sum()),
+                "distinct_values": int(len(np.unique(np.round(b, 6)))),
+                "mean_official": float(b.mean()),
+            }
+        part["ours_scorings_per_s"] = n / our_seconds
+        part["speed_ratio"] = part["ours_scorings_per_s"] / report["official_scorings_per_s"]
+        mism = [
+            (i, {k: (ours[i][k], official["rows"][i][c]) for k, c in KEYS.items()})
+            for i in range(n)
+            if any(abs(ours[i][k] - official["rows"][i][c]) > 1e-6 for k, c in KEYS.items())
+        ]
+        part["first_mismatches"] = mism[:5]
+        bad += mism
+        report[f"ours_{solver}"] = part
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

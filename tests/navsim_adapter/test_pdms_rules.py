@@ -160,3 +160,46 @@ def test_reference_start_is_checked():
     scene = straight_scene(10.0, reference_poses=cv_plan(10.0), reference_start=np.zeros(2))
     with pytest.raises(SceneError, match="reference_start"):
         scene.validate()
+
+
+# -- the fast LQR solver changes no sub-score -----------------------------------------------------
+@pytest.mark.parametrize("version", ["v1.1", "v2"])
+def test_solve_and_pinv_give_the_same_rows_on_random_scenes(version):
+    # The least-squares normal matrices are far from singular, so np.linalg.solve and pinv agree
+    # to round-off: every discrete sub-score is identical and EP / score agree to 1e-9.
+    from navsim_adapter.simulation import LQRConfig
+
+    rng = np.random.default_rng(7)
+    scenes, plans = [], {}
+    for k in range(24):
+        tracks = [
+            agent(
+                str(rng.choice(["car", "pedestrian", "traffic_cone"])),
+                x=float(rng.uniform(-10, 40)),
+                y=float(rng.uniform(-4, 7)),
+                heading=float(rng.uniform(-np.pi, np.pi)),
+                vx=float(rng.choice([0.0, 0.02, rng.uniform(0, 10)])),
+            )
+            for _ in range(int(rng.integers(0, 6)))
+        ]
+        s = straight_scene(float(rng.uniform(0, 14)), tracks, token=f"r{k}")
+        s.reference_poses, s.reference_interval = cv_plan(float(rng.uniform(0, 14))), 0.5
+        scenes.append(s)
+        t = np.arange(1, 9) * 0.5
+        y = rng.uniform(-5, 8) * np.clip(t / 3, 0, 1)
+        plans[s.token] = np.stack([rng.uniform(0, 16) * t, y, np.zeros(8)], -1)
+    rows = {
+        solver: score_batch(
+            scenes, plans, ScorerConfig(version=version, lqr=LQRConfig(solver=solver))
+        )
+        for solver in ("pinv", "solve")
+    }
+    for a, b in zip(rows["pinv"], rows["solve"], strict=True):
+        for key, value in a.items():
+            if key in ("ep", "score"):
+                assert b[key] == pytest.approx(value, abs=1e-9, nan_ok=True)
+            elif isinstance(value, float) and np.isnan(value):
+                assert np.isnan(b[key])
+            else:
+                assert b[key] == value, key
+    assert len({r["score"] for r in rows["pinv"]}) > 5  # the scenes are not all alike
