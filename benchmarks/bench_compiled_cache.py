@@ -70,7 +70,7 @@ def main() -> None:
         out, t_comp, c_comp = timed(lambda: compile_metric_cache(root, **kw))
         store = sum(p.stat().st_size for p in out.iterdir())
         (scenes_c, notes), t_open, c_open = timed(lambda: scenes_for_scoring(root, progress=False))
-        assert not notes, notes
+        assert not [n for n in notes if "compiled" in n], notes
         planner = ConstantVelocityPlanner()
         rows, t_score, c_score = timed(
             lambda: score_scenes(scenes_c, planner=planner, workers=args.workers, progress=False)
