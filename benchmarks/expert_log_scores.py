@@ -1,0 +1,62 @@
+"""The expert's own log scored open loop: which scenes fail NC / DAC / DDC, per scenario.
+
+    nice -n 10 python benchmarks/expert_log_scores.py --episodes 48 --seed 1 --max-frames 150
+
+Plans the episodes as ``bevad collect --episodes N --seed S`` does, simulates them with the expert
+(without rendering: the human planner needs no images), turns each into scorer scenes as
+``bevad score --scenes LOGS --planner human`` does (``navsim_adapter.world_scenes``) and scores
+the logged ego future. Prints the mean NC, DAC, DDC and PDMS and every failing scene with its
+scenario and map. The same numbers come from collecting the logs and scoring them, only slower.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+
+import numpy as np
+
+from bevad.world.collect import WorldSource
+from bevad.world.lane_graph import RoadMap
+from bevad.world.sim import World
+from navsim_adapter.baselines import load_planner
+from navsim_adapter.runner import score_scenes
+from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
+
+METRICS = ("nc", "dac", "ddc")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=48)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--max-frames", type=int, default=150)
+    args = p.parse_args()
+    scenes, owner, apis = [], {}, {}
+    for task in WorldSource().plan(args.episodes, None, args.seed, None):
+        world = World(task.spec, seed=task.seed)
+        frames = [world.reset()]
+        while not world.done and len(frames) < args.max_frames:
+            frames.append(world.step())
+        mid = world.map.map_id
+        if mid not in apis:  # through the map dict, as a log's map attachment
+            apis[mid] = map_api_from_roadmap(RoadMap.from_dict(world.map.to_dict()))
+        for s in scenes_from_frames(frames, world.info, apis[mid], f"episode_{task.index:06d}"):
+            owner[s.token] = (task.scenario, mid)
+            scenes.append(s)
+    rows = score_scenes(scenes, planner=load_planner("human"), workers=1, progress=False)
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in (*METRICS, "score")}
+    print(f"{len(rows)} scenes: " + ", ".join(f"{k.upper()} {v:.4f}" for k, v in mean.items()))
+    failing = defaultdict(list)
+    for r in rows:
+        bad = {k: r[k] for k in METRICS if r[k] < 1}
+        if bad:
+            failing[owner[r["token"]]].append(f"{r['token']} {bad}")
+    for (scenario, mid), lines in sorted(failing.items()):
+        print(f"{scenario} ({mid}): {len(lines)} scenes")
+        for line in lines:
+            print(f"  {line}")
+
+
+if __name__ == "__main__":
+    main()
