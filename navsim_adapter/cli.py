@@ -155,7 +155,12 @@ def _add_score(subparsers) -> None:
     )
     p.add_argument("--leaderboard", help="also add the result to this leaderboard SQLite file")
     p.add_argument("--name", help="leaderboard entry name (default: planner or submission name)")
-    p.add_argument("--split", default="custom", help="leaderboard split label")
+    p.add_argument(
+        "--split",
+        default="custom",
+        help="leaderboard split label; worldtest[-vN] also scores exactly that shipped split's "
+        "curated tokens of the logs in --scenes (collected with bevad collect --split worldtest)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_score)
 
@@ -192,6 +197,29 @@ def _config(args) -> ScorerConfig:
     )
 
 
+def _suite(args: argparse.Namespace):
+    """``(suite, scene sources)``: a shipped worldtest split checks and narrows ``--scenes``."""
+    from bevad.suites.files import is_suite, load_suite
+
+    if not is_suite(args.split):
+        return None, args.scenes
+    suite = load_suite(args.split)
+    if suite.name != "worldtest":
+        raise ValueError(
+            f"--split {args.split} is the closed-loop benchmark: bevad drive --routes worldbench"
+        )
+    if args.metric_cache or not args.scenes:
+        raise ValueError(f"--split {args.split} scores world logs: give --scenes DIR, no cache")
+    if args.stride != suite.data["stride"]:
+        raise ValueError(
+            f"{suite.full_name} has scenes every {suite.data['stride']} frames, "
+            f"got --stride {args.stride}"
+        )
+    from bevad.suites.worldtest import log_paths
+
+    return suite, log_paths(args.scenes, suite)
+
+
 def run_score(args: argparse.Namespace) -> int:
     from navsim_adapter.baselines import load_planner
     from navsim_adapter.runner import format_summary, score_scenes, write_results_csv
@@ -210,6 +238,7 @@ def run_score(args: argparse.Namespace) -> int:
         provider = nuplan_map_provider(args.maps_root)
     if not args.scenes and not args.metric_cache:
         raise ValueError("give --scenes (logs, scene files) and/or --metric-cache DIR")
+    suite, sources = _suite(args)
     planner = plans = None
     if args.planner:
         planner = load_planner(args.planner)
@@ -233,9 +262,11 @@ def run_score(args: argparse.Namespace) -> int:
         for note in notes:
             print(f"metric cache: {note}", file=sys.stderr)
     else:
-        scenes = load_scenes(
-            args.scenes, stride=args.stride, map_provider=provider, cameras=cameras
-        )
+        scenes = load_scenes(sources, stride=args.stride, map_provider=provider, cameras=cameras)
+    if suite is not None:
+        from bevad.suites.worldtest import select_scenes
+
+        scenes = select_scenes(scenes, suite)
     if not scenes and args.metric_cache:
         raise ValueError(
             f"nothing to score: no readable token of --metric-cache {args.metric_cache} is in "
@@ -302,10 +333,11 @@ def run_score(args: argparse.Namespace) -> int:
             "navsim_exact": cfg.navsim_exact,
             "solver": args.solver,
         }
+        split = suite.full_name if suite is not None else args.split
         Leaderboard(args.leaderboard).add(
             name,
             results.version,
-            args.split,
+            split,
             results.metrics,
             num_scenes=results.num_scenes,
             scene_set=results.scene_set,

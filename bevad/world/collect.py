@@ -573,11 +573,19 @@ class WorldSource:
     def plan(self, episodes, split, seed, scenarios):
         from bevad.world import routes
 
-        if split is not None:
+        if split is not None and split.startswith("worldtest"):
+            from bevad.suites import load_suite
+
+            instances = load_suite(split).instances  # the shipped, versioned episode list
+            instances_i = [
+                (i, x) for i, x in enumerate(instances) if not scenarios or x.scenario in scenarios
+            ]
+        elif split is not None:
             m = _SPLIT.match(split)
             if m is None:
                 raise CollectError(
-                    f"unknown split {split!r}: use train_<n> (data-scaling splits) or heldout_<n>"
+                    f"unknown split {split!r}: use train_<n> (data-scaling splits), heldout_<n> "
+                    "or worldtest (the open-loop test set)"
                 )
             n = int(m.group(2))
             if m.group(1) == "train":
@@ -627,14 +635,20 @@ def add_parser(subparsers) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--episodes", type=int, help="number of episodes")
     what.add_argument(
-        "--split", help="train_<n> (data-scaling split, n episodes) or heldout_<n> (held-out maps)"
+        "--split",
+        help="train_<n> (data-scaling split, n episodes), heldout_<n> (held-out maps) or "
+        "worldtest[-vN] (the shipped open-loop test set, at its own image size)",
     )
     p.add_argument("--seed", type=int, default=0, help="sampler seed; episode seeds derive from it")
     p.add_argument(
         "--scenario", action="append", dest="scenarios", help="only this scenario type (repeatable)"
     )
-    p.add_argument("--width", type=int, default=256, help="camera image width (default 256)")
-    p.add_argument("--height", type=int, default=128, help="camera image height (default 128)")
+    p.add_argument(
+        "--width", type=int, help="camera image width (default 256; worldtest: its own, 128)"
+    )
+    p.add_argument(
+        "--height", type=int, help="camera image height (default 128; worldtest: its own, 64)"
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--backend", choices=BACKENDS, default="process", help="process pool or Ray")
     p.add_argument(
@@ -653,15 +667,31 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _image_size(args: argparse.Namespace) -> tuple[int, int]:
+    """``(width, height)``: as given, else the worldtest split's own size, else 256 x 128."""
+    if args.split and args.split.startswith("worldtest"):
+        from bevad.suites import load_suite
+
+        size = load_suite(args.split).data["images"]
+        if (args.width, args.height) not in ((None, None), (size["width"], size["height"])):
+            raise CollectError(
+                f"{args.split} is logged at {size['width']}x{size['height']}; leave out "
+                f"--width/--height (got {args.width}x{args.height})"
+            )
+        return size["width"], size["height"]
+    return args.width or 256, args.height or 128
+
+
 def run(args: argparse.Namespace) -> int:
+    width, height = _image_size(args)
     cfg = CollectConfig(
         out=args.out,
         episodes=args.episodes,
         split=args.split,
         seed=args.seed,
         scenarios=tuple(args.scenarios) if args.scenarios else None,
-        width=args.width,
-        height=args.height,
+        width=width,
+        height=height,
         workers=args.workers,
         backend=args.backend,
         ray_address=args.ray_address,

@@ -1,0 +1,249 @@
+"""Rebuild the shipped suite files after the world changes (maintenance; not run by users).
+
+    python -m bevad.suites.build worldbench --version v1
+    python -m bevad.suites.build worldtest-episodes --version v1
+    bevad collect --split worldtest-v1 --out runs/worldtest --workers 2
+    python -m bevad.suites.build worldtest-curate --version v1 --logs runs/worldtest
+    python -m bevad.suites.build ego-mlp --out runs/ego_mlp.safetensors
+
+``worldbench`` samples its routes on the held-out maps (uniform over scenarios, dealt in rounds,
+so ``--per-scenario`` routes of each) and writes ``worldbench-<version>.json``.
+``worldtest-episodes`` does the same for the worldtest episodes (another sampler seed, so the two
+suites do not share routes by construction) and writes the file without tokens; after the logs
+are collected, ``worldtest-curate`` scores every scene of them with constant velocity and the
+expert's log (one PDM-Closed reference per scene, shared), applies
+:func:`bevad.suites.worldtest.curate` and writes the kept tokens and the counts into the file.
+``ego-mlp`` fits NAVSIM's ego-status MLP on expert episodes of the *training* maps (simulated,
+not rendered), for the worldtest baseline. A changed world means a new version: the file name and
+the leaderboard label change with it, so old results are never compared with new ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from bevad.suites.files import SuiteError, load_suite, write_suite
+from bevad.suites.worldtest import CurationRule, curate
+
+log = logging.getLogger(__name__)
+
+WORLDBENCH_SEED = 20_000
+WORLDTEST_SEED = 30_000
+MLP_SEED = 40_000
+
+
+def _sample(per_scenario: int, seed: int) -> list:
+    from bevad.world.maps import EVAL_MAPS
+    from bevad.world.routes import heldout_split
+    from bevad.world.scenarios import scenario_names
+
+    n = per_scenario * len(scenario_names())
+    insts = heldout_split(n, seed=seed, maps=EVAL_MAPS)
+    counts = Counter(i.scenario for i in insts)
+    short = {s: counts.get(s, 0) for s in scenario_names() if counts.get(s, 0) < per_scenario}
+    if short:
+        raise SuiteError(f"scenarios with fewer than {per_scenario} routes on {EVAL_MAPS}: {short}")
+    return insts
+
+
+def _header(name: str, version: str, seed: int, per_scenario: int) -> dict:
+    from bevad.world.maps import EVAL_MAPS
+
+    return {
+        "name": name,
+        "version": version,
+        "maps": list(EVAL_MAPS),
+        "sampler": {"function": "bevad.world.routes.heldout_split", "seed": seed},
+        "per_scenario": per_scenario,
+    }
+
+
+def build_worldbench(version: str, per_scenario: int = 3, seed: int = WORLDBENCH_SEED) -> Path:
+    """Write ``worldbench-<version>.json`` (routes and their lengths)."""
+    from bevad.world.maps import make_map
+    from bevad.world.path import RoutePath
+
+    routes = []
+    for inst in _sample(per_scenario, seed):
+        length = RoutePath(
+            make_map(inst.map_id), inst.route_lanes, inst.start_s, inst.end_s, inst.change_at
+        ).length
+        routes.append({"instance": inst.to_dict(), "length_m": round(float(length), 1)})
+    data = _header("worldbench", version, seed, per_scenario)
+    data["criteria"] = {
+        "max_ticks": None,
+        "timeout": "300 s + route length / (0.1 * max speed limit on the route)",
+        "blocked_time_s": 60.0,
+    }
+    data["routes"] = routes
+    return write_suite(data)
+
+
+def build_worldtest_episodes(
+    version: str,
+    per_scenario: int = 12,
+    seed: int = WORLDTEST_SEED,
+    height: int = 64,
+    width: int = 128,
+) -> Path:
+    """Write ``worldtest-<version>.json`` with its episodes and no tokens yet."""
+    data = _header("worldtest", version, seed, per_scenario)
+    data.update(
+        {
+            "images": {"height": height, "width": width},
+            "stride": 5,
+            "curation": CurationRule().to_dict(),
+            "counts": None,
+            "episodes": [
+                {"log": f"episode_{i:06d}", "instance": inst.to_dict(), "tokens": []}
+                for i, inst in enumerate(_sample(per_scenario, seed))
+            ],
+        }
+    )
+    return write_suite(data)
+
+
+def score_rows(scenes: list, workers: int) -> tuple[dict, dict]:
+    """Constant-velocity and expert-log rows by token, sharing one PDM-Closed reference per scene."""
+    from navsim_adapter.baselines import ConstantVelocityPlanner, HumanPlanner
+    from navsim_adapter.pdm_closed import plan_pdm_closed_batch
+    from navsim_adapter.runner import score_scenes
+
+    t0 = time.perf_counter()
+    for start in range(0, len(scenes), 256):
+        chunk = scenes[start : start + 256]
+        for s, ref in zip(chunk, plan_pdm_closed_batch(chunk), strict=True):
+            s.reference_poses, s.reference_interval = ref, 0.1
+    log.info("PDM-Closed references for %d scenes: %.0f s", len(scenes), time.perf_counter() - t0)
+    out = []
+    for planner in (ConstantVelocityPlanner(), HumanPlanner()):
+        plans = dict(zip([s.token for s in scenes], planner.plan_batch(scenes), strict=True))
+        rows = score_scenes(scenes, plans=plans, workers=workers, progress=False)
+        out.append({r["token"]: r for r in rows})
+    return out[0], out[1]
+
+
+def curate_worldtest(version: str, logs: list[str], workers: int = 1) -> tuple[Path, dict]:
+    """Score the collected logs of ``worldtest-<version>``, curate, write the tokens and counts."""
+    from navsim_adapter.world_scenes import scenes_from_log
+
+    suite = load_suite(f"worldtest-{version}")
+    rule = CurationRule(**suite.data["curation"])
+    found = {p.stem: p for src in map(Path, logs) for p in sorted(src.rglob("*.mcap"))}
+    missing = [e["log"] for e in suite.entries if e["log"] not in found]
+    if missing:
+        raise SuiteError(f"logs missing for {len(missing)} episodes, e.g. {missing[:3]}")
+    per_episode, scenes = [], []
+    for e in suite.entries:
+        mine = scenes_from_log(found[e["log"]], stride=suite.data["stride"])
+        per_episode.append([s.token for s in mine])
+        scenes += mine
+    cv, human = score_rows(scenes, workers)
+    motion = {
+        s.token: (
+            float(np.linalg.norm(s.ego.velocity)),
+            float(np.linalg.norm(s.human_future[-1, :2])),
+        )
+        for s in scenes
+    }
+    fate, counts = curate([s.token for s in scenes], cv, human, motion, rule)
+    scenario_of = {}
+    for e, tokens in zip(suite.entries, per_episode, strict=True):
+        e["tokens"] = [t for t in tokens if fate[t] == "kept"]
+        for t in tokens:
+            scenario_of[t] = e["instance"]["scenario"]
+    per_scenario: dict[str, dict[str, int]] = {}
+    for t, reason in fate.items():
+        row = per_scenario.setdefault(
+            scenario_of[t], {"scenes": 0, **dict.fromkeys(fate.values(), 0)}
+        )
+        row["scenes"] += 1
+        row[reason] = row.get(reason, 0) + 1
+    counts["episodes"] = len(suite.entries)
+    counts["episodes_with_scenes"] = sum(bool(t) for t in per_episode)
+    counts["per_scenario"] = {k: per_scenario[k] for k in sorted(per_scenario)}
+    suite.data["counts"] = counts
+    return write_suite(suite.data), counts
+
+
+def fit_ego_mlp(out: Path, episodes: int = 96, seed: int = MLP_SEED, epochs: int = 50) -> dict:
+    """Fit the ego-status MLP on expert episodes of the training maps (simulated, no images)."""
+    import torch
+
+    from bevad.world.maps import TRAIN_MAPS
+    from bevad.world.routes import sample_instances
+    from bevad.world.sim import simulate_episode
+    from navsim_adapter.baselines import EgoStatusMLP, ego_status_features
+    from navsim_adapter.world_scenes import _builtin_map_api, scenes_from_frames
+
+    torch.manual_seed(seed)
+    feats, targets = [], []
+    for k, inst in enumerate(sample_instances(episodes, seed=seed, maps=TRAIN_MAPS)):
+        frames, info = simulate_episode(inst)
+        scenes = scenes_from_frames(
+            frames, info, _builtin_map_api(inst.map_id), f"train{k}", stride=2
+        )
+        feats += [ego_status_features(s.get_agent_input()) for s in scenes]
+        targets += [s.human_future for s in scenes]
+    model = EgoStatusMLP()
+    losses = model.fit(np.stack(feats), np.stack(targets), epochs=epochs, lr=1e-3, seed=seed)
+    model.save(out)
+    return {"episodes": episodes, "scenes": len(feats), "final_l1": losses[-1], "weights": str(out)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m bevad.suites.build", description=__doc__.split("\n\n")[0]
+    )
+    sub = p.add_subparsers(dest="what", required=True)
+    wb = sub.add_parser("worldbench", help="sample the worldbench routes")
+    wb.add_argument("--version", required=True)
+    wb.add_argument("--per-scenario", type=int, default=3)
+    wb.add_argument("--seed", type=int, default=WORLDBENCH_SEED)
+    we = sub.add_parser("worldtest-episodes", help="sample the worldtest episodes (no tokens)")
+    we.add_argument("--version", required=True)
+    we.add_argument("--per-scenario", type=int, default=12)
+    we.add_argument("--seed", type=int, default=WORLDTEST_SEED)
+    we.add_argument("--height", type=int, default=64)
+    we.add_argument("--width", type=int, default=128)
+    wc = sub.add_parser("worldtest-curate", help="score the collected logs and write the tokens")
+    wc.add_argument("--version", required=True)
+    wc.add_argument("--logs", nargs="+", required=True)
+    wc.add_argument("--workers", type=int, default=1)
+    em = sub.add_parser("ego-mlp", help="fit the ego-status MLP on training-map episodes")
+    em.add_argument("--out", type=Path, required=True)
+    em.add_argument("--episodes", type=int, default=96)
+    em.add_argument("--seed", type=int, default=MLP_SEED)
+    em.add_argument("--epochs", type=int, default=50)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    t0 = time.perf_counter()
+    if args.what == "worldbench":
+        print(build_worldbench(args.version, args.per_scenario, args.seed))
+    elif args.what == "worldtest-episodes":
+        print(
+            build_worldtest_episodes(
+                args.version, args.per_scenario, args.seed, args.height, args.width
+            )
+        )
+    elif args.what == "worldtest-curate":
+        path, counts = curate_worldtest(args.version, args.logs, args.workers)
+        print(path)
+        print({k: v for k, v in counts.items() if k != "per_scenario"})
+        for name, row in counts["per_scenario"].items():
+            print(f"  {name:28s} {row}")
+    else:
+        print(fit_ego_mlp(args.out, args.episodes, args.seed, args.epochs))
+    print(f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
