@@ -1,6 +1,8 @@
 """``bevad drive``: closed-loop routes in the built-in world, or scoring of CARLA results.
 
     bevad drive --agent expert --routes 50                      # the privileged expert
+    bevad drive --agent expert --routes worldbench --out runs/wb # the closed-loop benchmark
+    bevad drive --agent expert-plan --routes worldbench         # expert plans through the PID
     bevad drive --agent lane_follower --routes 50 --workers 2
     bevad drive --policy runs/bevad_s/checkpoint --routes 220 --out runs/drive
     bevad drive --agent expert --routes 4 --record-mcap --out runs/drive   # MCAP log per route
@@ -8,7 +10,8 @@
     bevad drive --score-results lb2.json --min-speed-penalty drop   # an LB 2.0 run by B2D's rule
 
 Routes come from the world's held-out split (maps never used for training):
-``heldout_split(--routes, seed=--route-seed)``. The results table shows DS, SR, RC, the penalty,
+``heldout_split(--routes, seed=--route-seed)``, or ``--routes worldbench`` drives the shipped
+closed-loop benchmark (full-length routes, no tick cap; ``bevad.suites.worldbench``). The results table shows DS, SR, RC, the penalty,
 IR_s, IR_d and the Bench2Drive abilities; ``--out`` also gets ``results.json`` in the CARLA
 Leaderboard 2.0 format.
 
@@ -119,6 +122,30 @@ def _contiguous(indices: list[int]) -> list[tuple[int, int]]:
     return runs
 
 
+def _routes_suite(args: argparse.Namespace):
+    """The worldbench suite ``--routes`` names, or None for a count of held-out routes."""
+    from bevad.suites.files import is_suite, load_suite
+
+    if is_suite(args.routes):
+        suite = load_suite(args.routes)
+        if suite.name != "worldbench":
+            raise ValueError(
+                f"--routes {args.routes} is the open-loop test set: bevad score --split worldtest"
+            )
+        if args.max_ticks is not None:
+            raise ValueError(f"{suite.full_name} routes are never cut: leave out --max-ticks")
+        return suite
+    try:
+        n = int(args.routes)
+    except ValueError:
+        raise ValueError(
+            f"--routes must be a number of held-out routes or worldbench[-vN], got {args.routes!r}"
+        ) from None
+    if n < 1:
+        raise ValueError(f"--routes must be >= 1, got {args.routes}")
+    return None
+
+
 def _drive(args: argparse.Namespace) -> int:
     from bevad.closed_loop.criteria import CriteriaConfig
     from bevad.closed_loop.driver import AgentSpec, drive_parallel
@@ -127,8 +154,7 @@ def _drive(args: argparse.Namespace) -> int:
     from bevad.closed_loop.results import write_results_json
     from bevad.world.routes import heldout_split
 
-    if args.routes < 1:
-        raise ValueError(f"--routes must be >= 1, got {args.routes}")
+    suite = _routes_suite(args)
     if args.workers < 1 or args.batch < 1:
         raise ValueError(f"--workers and --batch must be >= 1, got {args.workers} and {args.batch}")
     if args.record_mcap and not args.out:
@@ -140,6 +166,8 @@ def _drive(args: argparse.Namespace) -> int:
         kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device
     )
     criteria = CriteriaConfig.leaderboard() if args.leaderboard_criteria else CriteriaConfig()
+    if suite is not None:
+        criteria.max_ticks = None  # worldbench routes are never cut (their time-out still holds)
     if args.max_ticks is not None:
         if args.max_ticks < 1:
             raise ValueError(f"--max-ticks must be >= 1, got {args.max_ticks}")
@@ -152,7 +180,12 @@ def _drive(args: argparse.Namespace) -> int:
         record_dir=str(out / "logs") if (out and args.record_mcap) else None,
         wrong_lane_angle=None if args.no_wrong_lane else 120.0,
     )
-    routes = heldout_split(args.routes, seed=args.route_seed)
+    if suite is not None:
+        from bevad.suites.worldbench import worldbench_routes
+
+        routes = worldbench_routes(suite)
+    else:
+        routes = heldout_split(int(args.routes), seed=args.route_seed)
     kept = _completed_records(out, routes) if args.resume else {}
     todo = [i for i in range(len(routes)) if i not in kept]
     start = time.perf_counter()
@@ -228,9 +261,10 @@ def add_parser(subparsers) -> None:
     who = p.add_argument_group("agent")
     who.add_argument(
         "--agent",
-        choices=["expert", "lane_follower"],
+        choices=["expert", "expert-plan", "lane_follower"],
         default="expert",
-        help="baseline to drive (default: expert)",
+        help="baseline to drive (default: expert; expert-plan: the expert's plan through the "
+        "policies' decode, driver and PID controller)",
     )
     who.add_argument(
         "--policy",
@@ -246,7 +280,9 @@ def add_parser(subparsers) -> None:
     who.add_argument("--device", default="cpu", help="torch device of the policy")
     where = p.add_argument_group("routes")
     where.add_argument(
-        "--routes", type=int, default=20, help="held-out routes to drive (default 20)"
+        "--routes",
+        default="20",
+        help="held-out routes to drive (default 20), or worldbench[-vN] (the shipped benchmark)",
     )
     where.add_argument(
         "--route-seed", type=int, default=10_000, help="seed of the held-out route split"

@@ -14,6 +14,12 @@ An *agent* maps the env's observation tensordict to actions, one call per contro
 * :class:`ExpertAgent`: the world's privileged expert (the env runs in autopilot).
 * :class:`LaneFollowerAgent`: follows ``obs.route`` at a cruise speed slowed for curvature,
   blind to other actors and signals (a lower bound that exercises the controller).
+* ``expert-plan`` (:func:`expert_plan_agent`): the closed-loop sanity path. The expert plans as
+  usual but does not drive; its plan, in the shape a learned planner outputs (a path and a
+  distance profile), goes through the disentangled representation's ``decode``, the same
+  :class:`PlanningAgent` (5 Hz re-planning, plan re-read between calls) and PID controller as a
+  learned policy. Its driving score should match the privileged expert's; where it does not, the
+  controller or the driver loses what the planner got right.
 
 :func:`drive` runs agents over a list of routes with a batched :class:`ClosedLoopEnv` and returns
 one record per route; :func:`drive_parallel` splits the routes over worker processes.
@@ -33,7 +39,14 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from bevad.closed_loop.env import EXPERT_ACTION, INFO_ACTIVE, ClosedLoopEnv, EnvConfig
+from bevad.closed_loop.env import (
+    EXPERT_ACTION,
+    EXPERT_DISTANCE,
+    EXPERT_PATH,
+    INFO_ACTIVE,
+    ClosedLoopEnv,
+    EnvConfig,
+)
 from bevad.closed_loop.metrics import RouteRecord
 from bevad.control import ControllerConfig, PIDControl, trajectory_to_path
 from bevad.geometry import invert_se3, transform_points
@@ -47,6 +60,7 @@ __all__ = [
     "PlanningAgent",
     "drive",
     "drive_parallel",
+    "expert_plan_agent",
     "load_policy_agent",
     "make_agent",
 ]
@@ -66,6 +80,7 @@ class ExpertAgent:
 
     autopilot = True
     model_interval = 1
+    needs_images = False
 
     def reset(self) -> None:
         pass
@@ -85,6 +100,7 @@ class LaneFollowerAgent:
 
     autopilot = False
     model_interval = 1
+    needs_images = False
 
     def __init__(
         self,
@@ -126,6 +142,7 @@ class PlanningAgent:
         model_interval: control ticks per planner call (paper: 4, i.e. 5 Hz at 20 Hz control).
         controller: controller gains.
         control_dt: seconds per control tick.
+        needs_images: whether the planner reads the cameras (False: the env need not render).
     """
 
     autopilot = False
@@ -137,9 +154,11 @@ class PlanningAgent:
         model_interval: int = 4,
         controller: ControllerConfig | None = None,
         control_dt: float = 0.05,
+        needs_images: bool = True,
     ):
         if model_interval < 1:
             raise ValueError(f"model_interval must be >= 1, got {model_interval}")
+        self.needs_images = bool(needs_images)
         self.planner = planner
         self.model_interval = int(model_interval)
         self.control_dt = float(control_dt)
@@ -233,7 +252,7 @@ class AgentSpec:
     """A picklable description of an agent, so worker processes can build their own.
 
     Args:
-        kind: ``"expert"``, ``"lane_follower"`` or ``"policy"``.
+        kind: ``"expert"``, ``"expert-plan"``, ``"lane_follower"`` or ``"policy"``.
         checkpoint: directory of a saved policy (``BevADPolicy.save_pretrained``) for ``policy``.
         model_interval: control ticks per planner call.
         cruise_speed: lane follower cruise speed, m/s.
@@ -247,7 +266,42 @@ class AgentSpec:
     device: str = "cpu"
 
 
-AGENTS = ("expert", "lane_follower", "policy")
+AGENTS = ("expert", "expert-plan", "lane_follower", "policy")
+
+
+class ExpertPlanPlanner:
+    """A planner that outputs the expert's plan (``("expert", "path")`` / ``"distance"``) as a
+    learned path + speed planner would: encoded to the disentangled representation's normalised
+    groups and decoded by its :meth:`~bevad.modules.representations.PlanRepresentation.decode`,
+    so ``plan.speed`` comes from the same distance-to-speed step as a policy's."""
+
+    def __init__(self) -> None:
+        from bevad.modules.representations import DisentangledRepresentation
+
+        self.representation = DisentangledRepresentation()
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in (EXPERT_PATH, EXPERT_DISTANCE) if k not in td.keys(True)]
+        if missing:
+            raise KeyError(
+                f"expert-plan planner: missing {missing}; drive it with EnvConfig(expert_plan=True)"
+            )
+        groups = self.representation.encode(
+            {K.TARGET_PATH: td.get(EXPERT_PATH), K.TARGET_DISTANCE: td.get(EXPERT_DISTANCE)}
+        )
+        for key, value in self.representation.decode(groups).items():
+            td.set(key, value)
+        return td
+
+
+def expert_plan_agent(model_interval: int = 4) -> PlanningAgent:
+    """The closed-loop sanity agent: the expert's plan through decode, the driver and the PID."""
+    return PlanningAgent(
+        ExpertPlanPlanner(),
+        representation="path",
+        model_interval=model_interval,
+        needs_images=False,
+    )
 
 
 def load_policy_agent(
@@ -282,6 +336,8 @@ def make_agent(spec: AgentSpec) -> tuple[Any, dict[str, Any]]:
     """Build the agent of ``spec``; returns it and the env settings it needs."""
     if spec.kind == "expert":
         return ExpertAgent(), {"autopilot": True}
+    if spec.kind == "expert-plan":
+        return expert_plan_agent(spec.model_interval), {"autopilot": False, "expert_plan": True}
     if spec.kind == "lane_follower":
         return LaneFollowerAgent(cruise_speed=spec.cruise_speed), {"autopilot": False}
     if spec.kind == "policy":
@@ -322,7 +378,7 @@ def drive(
             scenario, map_id, seed, tick, error, traceback).
     """
     cfg = replace(config or EnvConfig(), autopilot=bool(getattr(agent, "autopilot", False)))
-    if getattr(agent, "autopilot", False) or isinstance(agent, LaneFollowerAgent):
+    if not getattr(agent, "needs_images", True):  # privileged agents: render only for logs
         cfg = replace(cfg, render=cfg.render and cfg.record_dir is not None)
     else:
         cfg = replace(cfg, render_interval=getattr(agent, "model_interval", 1))

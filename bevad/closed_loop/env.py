@@ -62,6 +62,10 @@ INFO_ACTIVE = ("info", "active")
 INFO_ROUTE = ("info", "route_index")
 INFO_COMPLETION = ("info", "route_completion")
 EXPERT_ACTION = ("expert", "action")  # [3] steer, throttle, brake the expert would apply
+# With EnvConfig.expert_plan: the expert's plan in the shape a path + speed planner outputs.
+EXPERT_PATH = ("expert", "path")  # [30, 2] its reference path 1 m apart from the ego, ego frame
+EXPERT_DISTANCE = ("expert", "distance")  # [15] distance it plans to travel by t = 0.2 k s, m
+EXPERT_PATH_POINTS, EXPERT_PLAN_STEPS = 30, 15
 
 
 def route_id_for(index: int, repetition: int = 0) -> str:
@@ -90,6 +94,9 @@ class EnvConfig:
         stop_distance: ... within this distance of the stop line, m (LB: 4).
         record_dir: write one MCAP log per route here (``route_<index>.mcap``; None: no logs).
         record_interval: control ticks between logged frames (2: 10 Hz, as ``bevad collect``).
+        expert_plan: the expert plans every tick while another agent drives, and its plan is
+            observed as ``("expert", "path")`` / ``("expert", "distance")`` (the closed-loop
+            sanity agent ``expert-plan`` drives it through the PID controller).
     """
 
     image_height: int = 128
@@ -106,6 +113,7 @@ class EnvConfig:
     stop_distance: float = 4.0
     record_dir: str | None = None
     record_interval: int = 2
+    expert_plan: bool = False
 
     def __post_init__(self) -> None:
         if self.render_interval < 1:
@@ -209,6 +217,9 @@ class ClosedLoopEnv(EnvBase):
             shape=(3,),
             dtype=torch.float32,
         )
+        if self.cfg.expert_plan:
+            obs[EXPERT_PATH] = Unbounded(shape=(EXPERT_PATH_POINTS, 2), dtype=torch.float32)
+            obs[EXPERT_DISTANCE] = Unbounded(shape=(EXPERT_PLAN_STEPS,), dtype=torch.float32)
         self.observation_spec = obs.expand(*b, *obs.shape).to(self.device)
         self.action_spec = action_spec().expand(*b).to(self.device)
         self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32, device=self.device)
@@ -261,6 +272,7 @@ class ClosedLoopEnv(EnvBase):
             stop_on_collision=False,
             timeout=1e9,  # the route criteria end the episode
             background_vehicles=self.cfg.background_vehicles,
+            expert_when_external=self.cfg.expert_plan,
         )
         slot.route_index, slot.active, slot.done = index, True, False
         slot.ticks = 0
@@ -456,6 +468,23 @@ class ClosedLoopEnv(EnvBase):
         poses = world.route.sample(s)
         return world_to_local_poses(poses, world.ego.pose)[:, :2]
 
+    def _expert_plan(self, slot: _Slot) -> tuple[np.ndarray, np.ndarray]:
+        """The expert's current plan as path ``[30, 2]`` + distance profile ``[15]`` (ego frame).
+
+        The path is its (offset) reference 1 ... 30 m ahead of its projection of the ego; the
+        distances are its planned poses (0.2 s apart) measured along themselves, starting from the
+        first pose's forward offset (the ego is not exactly on the reference).
+        """
+        expert, ego = slot.world.expert, slot.world.ego
+        ahead = expert.ref_pose(expert.s + np.arange(1.0, EXPERT_PATH_POINTS + 1.0))
+        path = world_to_local_poses(ahead, ego.pose)[:, :2]
+        plan = np.asarray(slot.frame.expert_plan, np.float64)[:EXPERT_PLAN_STEPS, :2]
+        if len(plan) < EXPERT_PLAN_STEPS:  # no plan (the world ended): stand still
+            return path, np.zeros(EXPERT_PLAN_STEPS)
+        steps = np.linalg.norm(np.diff(plan, axis=0), axis=1)
+        distance = max(float(plan[0, 0]), 0.0) + np.concatenate([[0.0], np.cumsum(steps)])
+        return path, distance
+
     def _observe(self, is_init: torch.Tensor) -> TensorDict:
         cfg, b = self.cfg, self.batch_size[0]
         n_cam, h, w = len(self.rig), cfg.image_height, cfg.image_width
@@ -472,6 +501,8 @@ class ClosedLoopEnv(EnvBase):
         index = np.full((b, 1), -1, np.int64)
         completion = np.zeros((b, 1), np.float32)
         expert = np.zeros((b, 3), np.float32)
+        expert_path = np.zeros((b, EXPERT_PATH_POINTS, 2), np.float32)
+        expert_distance = np.zeros((b, EXPERT_PLAN_STEPS), np.float32)
         command[:, K.CARLA_COMMANDS.index("lane_follow")] = True
         navsim[:, K.NAVSIM_COMMANDS.index("unknown")] = True
         for i, slot in enumerate(self.slots):
@@ -492,7 +523,10 @@ class ClosedLoopEnv(EnvBase):
             index[i, 0] = slot.route_index
             completion[i, 0] = slot.monitor.route_completion if slot.monitor else 0.0
             expert[i] = slot.expert_action
+            if cfg.expert_plan and slot.world is not None and slot.active:
+                expert_path[i], expert_distance[i] = self._expert_plan(slot)
         t = torch.as_tensor
+        extra = {EXPERT_PATH: t(expert_path), EXPERT_DISTANCE: t(expert_distance)}
         return TensorDict(
             {
                 K.OBS_IMAGES: t(images),
@@ -511,6 +545,7 @@ class ClosedLoopEnv(EnvBase):
                 INFO_ROUTE: t(index),
                 INFO_COMPLETION: t(completion),
                 EXPERT_ACTION: t(expert),
+                **(extra if cfg.expert_plan else {}),
             },
             batch_size=self.batch_size,
             device=self.device,
