@@ -215,6 +215,8 @@ def _suite(args: argparse.Namespace):
             f"{suite.full_name} has scenes every {suite.data['stride']} frames, "
             f"got --stride {args.stride}"
         )
+    if all(str(src).endswith(".scenes.pkl") for src in args.scenes):
+        return suite, args.scenes  # saved scenes (no logs to check); tokens are still checked
     from bevad.suites.worldtest import log_paths
 
     return suite, log_paths(args.scenes, suite)

@@ -110,42 +110,94 @@ def build_worldtest_episodes(
     return write_suite(data)
 
 
-def score_rows(scenes: list, workers: int) -> tuple[dict, dict]:
-    """Constant-velocity and expert-log rows by token, sharing one PDM-Closed reference per scene."""
+def score_rows(scenes: list) -> tuple[dict, dict]:
+    """Constant-velocity and expert-log rows by token, sharing one PDM-Closed reference per scene
+    (set as ``scene.reference_poses``, so later scorings of these scenes reuse it)."""
     from navsim_adapter.baselines import ConstantVelocityPlanner, HumanPlanner
     from navsim_adapter.pdm_closed import plan_pdm_closed_batch
-    from navsim_adapter.runner import score_scenes
+    from navsim_adapter.pdms import score_batch
 
-    t0 = time.perf_counter()
-    for start in range(0, len(scenes), 256):
-        chunk = scenes[start : start + 256]
-        for s, ref in zip(chunk, plan_pdm_closed_batch(chunk), strict=True):
+    if scenes:
+        for s, ref in zip(scenes, plan_pdm_closed_batch(scenes), strict=True):
             s.reference_poses, s.reference_interval = ref, 0.1
-    log.info("PDM-Closed references for %d scenes: %.0f s", len(scenes), time.perf_counter() - t0)
     out = []
     for planner in (ConstantVelocityPlanner(), HumanPlanner()):
-        plans = dict(zip([s.token for s in scenes], planner.plan_batch(scenes), strict=True))
-        rows = score_scenes(scenes, plans=plans, workers=workers, progress=False)
+        rows = score_batch(scenes, planner.plan_batch(scenes))
         out.append({r["token"]: r for r in rows})
     return out[0], out[1]
 
 
-def curate_worldtest(version: str, logs: list[str], workers: int = 1) -> tuple[Path, dict]:
-    """Score the collected logs of ``worldtest-<version>``, curate, write the tokens and counts."""
-    from navsim_adapter.world_scenes import scenes_from_log
+def _episode(job: tuple) -> tuple[list[dict], dict, dict]:
+    """One episode's scenes (as dicts), constant-velocity rows and expert-log rows.
+
+    ``job`` is ``(log name, instance dict, stride, log path or None)``: scenes from the collected
+    log, or from simulating the instance (the same frames without images: collect runs the same
+    world with the same seed; ``tests/suites`` checks they agree).
+    """
+    from bevad.world.scenarios import ScenarioInstance
+    from bevad.world.sim import simulate_episode
+    from navsim_adapter.scene_io import scene_to_dict
+    from navsim_adapter.world_scenes import _builtin_map_api, scenes_from_frames, scenes_from_log
+
+    name, inst, stride, path = job
+    if path is not None:
+        scenes = scenes_from_log(path, stride=stride)
+    else:
+        inst = ScenarioInstance.from_dict(inst)
+        frames, info = simulate_episode(inst)
+        scenes = scenes_from_frames(
+            frames, info, _builtin_map_api(inst.map_id), name, stride=stride
+        )
+    cv, human = score_rows(scenes)
+    return [scene_to_dict(s) for s in scenes], cv, human
+
+
+def curate_worldtest(
+    version: str,
+    logs: list[str] | None = None,
+    workers: int = 1,
+    scenes_out: Path | None = None,
+) -> tuple[Path, dict]:
+    """Score every scene of ``worldtest-<version>``, curate, write the tokens and counts.
+
+    Args:
+        version: the suite version (its file must list the episodes).
+        logs: directories with the collected logs; None simulates the episodes instead.
+        workers: processes (one episode per task).
+        scenes_out: also save every curated scene (with its PDM-Closed reference, no images) as
+            a ``.scenes.pkl`` file that ``bevad score --split worldtest`` accepts.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    from navsim_adapter.scene_io import save_scenes, scene_from_dict
+    from navsim_adapter.world_scenes import _builtin_map_api
 
     suite = load_suite(f"worldtest-{version}")
     rule = CurationRule(**suite.data["curation"])
-    found = {p.stem: p for src in map(Path, logs) for p in sorted(src.rglob("*.mcap"))}
-    missing = [e["log"] for e in suite.entries if e["log"] not in found]
-    if missing:
-        raise SuiteError(f"logs missing for {len(missing)} episodes, e.g. {missing[:3]}")
-    per_episode, scenes = [], []
-    for e in suite.entries:
-        mine = scenes_from_log(found[e["log"]], stride=suite.data["stride"])
+    found = {}
+    if logs is not None:
+        found = {p.stem: p for src in map(Path, logs) for p in sorted(src.rglob("*.mcap"))}
+        missing = [e["log"] for e in suite.entries if e["log"] not in found]
+        if missing:
+            raise SuiteError(f"logs missing for {len(missing)} episodes, e.g. {missing[:3]}")
+    jobs = [
+        (e["log"], e["instance"], suite.data["stride"], found.get(e["log"])) for e in suite.entries
+    ]
+    if workers > 1:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_episode, jobs))
+    else:
+        results = [_episode(j) for j in jobs]
+    maps = {m: _builtin_map_api(m) for m in {i.map_id for i in suite.instances}}
+    per_episode, scenes, cv, human = [], [], {}, {}
+    for dicts, c, h in results:
+        mine = [scene_from_dict(d, maps) for d in dicts]
         per_episode.append([s.token for s in mine])
         scenes += mine
-    cv, human = score_rows(scenes, workers)
+        cv.update(c)
+        human.update(h)
     motion = {
         s.token: (
             float(np.linalg.norm(s.ego.velocity)),
@@ -170,6 +222,8 @@ def curate_worldtest(version: str, logs: list[str], workers: int = 1) -> tuple[P
     counts["episodes_with_scenes"] = sum(bool(t) for t in per_episode)
     counts["per_scenario"] = {k: per_scenario[k] for k in sorted(per_scenario)}
     suite.data["counts"] = counts
+    if scenes_out is not None:
+        save_scenes([s for s in scenes if fate[s.token] == "kept"], scenes_out)
     return write_suite(suite.data), counts
 
 
@@ -215,8 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     we.add_argument("--width", type=int, default=128)
     wc = sub.add_parser("worldtest-curate", help="score the collected logs and write the tokens")
     wc.add_argument("--version", required=True)
-    wc.add_argument("--logs", nargs="+", required=True)
+    wc.add_argument("--logs", nargs="+", help="collected logs (default: simulate the episodes)")
     wc.add_argument("--workers", type=int, default=1)
+    wc.add_argument("--scenes-out", type=Path, help="save the curated scenes (.scenes.pkl)")
     em = sub.add_parser("ego-mlp", help="fit the ego-status MLP on training-map episodes")
     em.add_argument("--out", type=Path, required=True)
     em.add_argument("--episodes", type=int, default=96)
@@ -234,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     elif args.what == "worldtest-curate":
-        path, counts = curate_worldtest(args.version, args.logs, args.workers)
+        path, counts = curate_worldtest(args.version, args.logs, args.workers, args.scenes_out)
         print(path)
         print({k: v for k, v in counts.items() if k != "per_scenario"})
         for name, row in counts["per_scenario"].items():
