@@ -26,6 +26,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,11 +153,47 @@ def _episode(job: tuple) -> tuple[list[dict], dict, dict]:
     return [scene_to_dict(s) for s in scenes], cv, human
 
 
+def _run_cached(jobs: list[tuple], workers: int, cache: Path | None) -> list:
+    """``_episode`` over ``jobs`` in a spawn process pool, each result kept in ``cache``."""
+    import multiprocessing as mp
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    def path(job):
+        return None if cache is None else Path(cache) / f"{job[0]}.pkl"
+
+    results: dict[int, Any] = {}
+    for k, job in enumerate(jobs):
+        if path(job) is not None and path(job).is_file():
+            results[k] = pickle.loads(path(job).read_bytes())  # our own cache, written below
+    todo = [k for k in range(len(jobs)) if k not in results]
+    log.info("%d episodes cached, %d to score", len(results), len(todo))
+
+    def keep(k, res):
+        results[k] = res
+        if path(jobs[k]) is not None:
+            path(jobs[k]).parent.mkdir(parents=True, exist_ok=True)
+            path(jobs[k]).write_bytes(pickle.dumps(res))
+        log.info("episode %s scored (%d of %d)", jobs[k][0], len(results), len(jobs))
+
+    if workers > 1 and todo:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_episode, jobs[k]): k for k in todo}
+            for fut in as_completed(futures):
+                keep(futures[fut], fut.result())
+    else:
+        for k in todo:
+            keep(k, _episode(jobs[k]))
+    return [results[k] for k in range(len(jobs))]
+
+
 def curate_worldtest(
     version: str,
     logs: list[str] | None = None,
     workers: int = 1,
     scenes_out: Path | None = None,
+    cache: Path | None = None,
+    episodes: int | None = None,
 ) -> tuple[Path, dict]:
     """Score every scene of ``worldtest-<version>``, curate, write the tokens and counts.
 
@@ -166,13 +203,27 @@ def curate_worldtest(
         workers: processes (one episode per task).
         scenes_out: also save every curated scene (with its PDM-Closed reference, no images) as
             a ``.scenes.pkl`` file that ``bevad score --split worldtest`` accepts.
+        cache: keep each scored episode here (``<log>.pkl``), so a stopped build resumes where
+            it stopped (delete it after a world change).
+        episodes: keep only the file's first ``episodes`` episodes (a whole number of rounds
+            over the scenarios, so every scenario keeps the same count).
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     from navsim_adapter.scene_io import save_scenes, scene_from_dict
     from navsim_adapter.world_scenes import _builtin_map_api
 
     suite = load_suite(f"worldtest-{version}")
+    if episodes is not None:
+        from bevad.world.scenarios import scenario_names
+
+        rounds = len(scenario_names())
+        if episodes < rounds or episodes % rounds or episodes > len(suite.entries):
+            raise SuiteError(
+                f"--episodes {episodes}: a multiple of {rounds} (one round over the scenarios) "
+                f"up to {len(suite.entries)}"
+            )
+        suite.data["episodes"] = suite.entries[:episodes]
+        suite.instances = suite.instances[:episodes]
+        suite.data["per_scenario"] = episodes // rounds
     rule = CurationRule(**suite.data["curation"])
     found = {}
     if logs is not None:
@@ -183,13 +234,7 @@ def curate_worldtest(
     jobs = [
         (e["log"], e["instance"], suite.data["stride"], found.get(e["log"])) for e in suite.entries
     ]
-    if workers > 1:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_episode, jobs))
-    else:
-        results = [_episode(j) for j in jobs]
+    results = _run_cached(jobs, workers, cache)
     maps = {m: _builtin_map_api(m) for m in {i.map_id for i in suite.instances}}
     per_episode, scenes, cv, human = [], [], {}, {}
     for dicts, c, h in results:
@@ -272,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     wc.add_argument("--logs", nargs="+", help="collected logs (default: simulate the episodes)")
     wc.add_argument("--workers", type=int, default=1)
     wc.add_argument("--scenes-out", type=Path, help="save the curated scenes (.scenes.pkl)")
+    wc.add_argument("--cache", type=Path, help="keep scored episodes here (resumable)")
+    wc.add_argument("--episodes", type=int, help="keep only the first N episodes (whole rounds)")
     em = sub.add_parser("ego-mlp", help="fit the ego-status MLP on training-map episodes")
     em.add_argument("--out", type=Path, required=True)
     em.add_argument("--episodes", type=int, default=96)
@@ -289,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     elif args.what == "worldtest-curate":
-        path, counts = curate_worldtest(args.version, args.logs, args.workers, args.scenes_out)
+        path, counts = curate_worldtest(
+            args.version, args.logs, args.workers, args.scenes_out, args.cache, args.episodes
+        )
         print(path)
         print({k: v for k, v in counts.items() if k != "per_scenario"})
         for name, row in counts["per_scenario"].items():
