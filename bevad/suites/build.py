@@ -194,6 +194,7 @@ def curate_worldtest(
     scenes_out: Path | None = None,
     cache: Path | None = None,
     episodes: int | None = None,
+    cached_rounds: bool = False,
 ) -> tuple[Path, dict]:
     """Score every scene of ``worldtest-<version>``, curate, write the tokens and counts.
 
@@ -207,6 +208,9 @@ def curate_worldtest(
             it stopped (delete it after a world change).
         episodes: keep only the file's first ``episodes`` episodes (a whole number of rounds
             over the scenarios, so every scenario keeps the same count).
+        cached_rounds: keep only the rounds (16 consecutive episodes, one per scenario) whose
+            episodes are all in ``cache`` (a build stopped early; the rest is dropped from the
+            file, never left half-scored).
     """
     from navsim_adapter.scene_io import save_scenes, scene_from_dict
     from navsim_adapter.world_scenes import _builtin_map_api
@@ -224,6 +228,21 @@ def curate_worldtest(
         suite.data["episodes"] = suite.entries[:episodes]
         suite.instances = suite.instances[:episodes]
         suite.data["per_scenario"] = episodes // rounds
+    if cached_rounds:
+        from bevad.world.scenarios import scenario_names
+
+        if cache is None:
+            raise SuiteError("cached_rounds needs the cache directory")
+        n = len(scenario_names())
+        keep = [
+            k
+            for r in range(0, len(suite.entries), n)
+            if all((Path(cache) / f"{e['log']}.pkl").is_file() for e in suite.entries[r : r + n])
+            for k in range(r, min(r + n, len(suite.entries)))
+        ]
+        suite.data["episodes"] = [suite.entries[k] for k in keep]
+        suite.instances = [suite.instances[k] for k in keep]
+        suite.data["per_scenario"] = len(keep) // n
     rule = CurationRule(**suite.data["curation"])
     found = {}
     if logs is not None:
@@ -319,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     wc.add_argument("--scenes-out", type=Path, help="save the curated scenes (.scenes.pkl)")
     wc.add_argument("--cache", type=Path, help="keep scored episodes here (resumable)")
     wc.add_argument("--episodes", type=int, help="keep only the first N episodes (whole rounds)")
+    wc.add_argument(
+        "--cached-rounds", action="store_true", help="keep only the rounds complete in --cache"
+    )
     em = sub.add_parser("ego-mlp", help="fit the ego-status MLP on training-map episodes")
     em.add_argument("--out", type=Path, required=True)
     em.add_argument("--episodes", type=int, default=96)
@@ -337,7 +359,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     elif args.what == "worldtest-curate":
         path, counts = curate_worldtest(
-            args.version, args.logs, args.workers, args.scenes_out, args.cache, args.episodes
+            args.version,
+            args.logs,
+            args.workers,
+            args.scenes_out,
+            args.cache,
+            args.episodes,
+            args.cached_rounds,
         )
         print(path)
         print({k: v for k, v in counts.items() if k != "per_scenario"})

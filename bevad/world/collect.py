@@ -576,9 +576,11 @@ class WorldSource:
         if split is not None and split.startswith("worldtest"):
             from bevad.suites import load_suite
 
-            instances = load_suite(split).instances  # the shipped, versioned episode list
+            suite = load_suite(split)  # the shipped, versioned episode list
             instances_i = [
-                (i, x) for i, x in enumerate(instances) if not scenarios or x.scenario in scenarios
+                (int(e["log"].rsplit("_", 1)[1]), x)  # the index its log name and tokens carry
+                for e, x in zip(suite.entries, suite.instances, strict=True)
+                if not scenarios or x.scenario in scenarios
             ]
         elif split is not None:
             m = _SPLIT.match(split)

@@ -198,3 +198,32 @@ def test_simulated_scenes_equal_the_collected_logs_scenes(tmp_path):
         np.testing.assert_allclose(a.human_future, b.human_future, atol=1e-4)
         np.testing.assert_allclose(a.ego.pose, b.ego.pose, atol=1e-4)
         np.testing.assert_allclose(a.observation.xy, b.observation.xy, atol=1e-4)
+
+
+def test_build_keeps_only_rounds_complete_in_the_cache(tmp_path, monkeypatch):
+    """A build stopped early keeps whole rounds (one episode per scenario each), and collect then
+    writes exactly those episodes under the indices their tokens carry."""
+    import pickle
+
+    from bevad.suites.build import curate_worldtest
+    from bevad.world.collect import WorldSource
+
+    real = load_suite("worldtest")
+    data = json.loads(json.dumps(real.data))
+    data["version"] = "v98"
+    monkeypatch.setattr(files, "DATA_DIR", tmp_path / "data")
+    files.write_suite(data)
+    n = len(scenario_names())
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    done = [*range(0, n), *range(2 * n, 3 * n), 3 * n]  # rounds 0 and 2, one episode of round 3
+    for k in done:
+        (cache / f"episode_{k:06d}.pkl").write_bytes(pickle.dumps(([], {}, {})))
+    _, counts = curate_worldtest("v98", cache=cache, cached_rounds=True)
+    suite = load_suite("worldtest-v98")
+    assert [e["log"] for e in suite.entries] == [f"episode_{k:06d}" for k in done[:-1]]
+    assert Counter(i.scenario for i in suite.instances) == Counter({s: 2 for s in scenario_names()})
+    assert counts["episodes"] == 2 * n and suite.data["per_scenario"] == 2
+    tasks = WorldSource().plan(None, "worldtest-v98", 0, None)
+    assert [t.index for t in tasks] == done[:-1]
+    assert [t.seed for t in tasks] == [i.seed for i in suite.instances]
