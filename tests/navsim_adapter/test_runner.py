@@ -1,3 +1,5 @@
+import sys
+
 import numpy as np
 import pytest
 
@@ -54,14 +56,8 @@ def test_argument_errors():
         score_scenes(scenes(), plans={}, backend="mpi", progress=False)
 
 
-def test_ray_backend_without_ray_is_a_clear_error():
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        with pytest.raises(ValueError, match="needs ray"):
-            score_scenes(scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False)
-    else:  # pragma: no cover - only where ray is installed
-        rows = score_scenes(
-            scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False
-        )
-        assert all(r["valid"] for r in rows)
+def test_ray_backend_without_ray_is_a_clear_error(monkeypatch):
+    # import ray -> ImportError, as when absent (the Ray path itself: tests/scaleout/test_ray.py)
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(ValueError, match="needs ray"):
+        score_scenes(scenes(), planner=ConstantVelocityPlanner(), backend="ray", progress=False)

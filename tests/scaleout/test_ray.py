@@ -5,11 +5,13 @@ would be) and the code under test connects to its address; nothing reaches beyon
 """
 
 import dataclasses
+import fcntl
 import os
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +36,12 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A two-CPU Ray head on loopback; yields its address, stops it afterwards."""
+    """A two-CPU Ray head on loopback; yields its address, stops it afterwards.
+
+    `ray stop` stops every Ray on the machine, so pytest-xdist workers take turns: each holds a
+    lock for as long as its cluster lives."""
+    lock = open(Path(tempfile.gettempdir()) / "bevad-ray-tests.lock", "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
     ray_bin = Path(sys.executable).with_name("ray")
     port = _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
@@ -44,12 +51,15 @@ def cluster(tmp_path_factory):
     done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     address = f"127.0.0.1:{port}"
+    if ray.is_initialized():  # another test's session in this process: use our cluster
+        ray.shutdown()
     try:
         yield address
     finally:
         if ray.is_initialized():
             ray.shutdown()
         subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        lock.close()  # releases the lock
 
 
 def _cfg(out, **kw):
@@ -73,7 +83,8 @@ def test_ray_collect_gives_the_process_pools_bytes(cluster, pool_logs, tmp_path)
     result = collect(_cfg(tmp_path, backend="ray", ray_address=cluster), SyntheticSource(3))
     assert [e.index for e in result.episodes] == [0, 1, 2, 3, 4]
     assert _files(tmp_path) == _files(pool_logs)
-    assert ray.is_initialized() and ray.get_runtime_context().gcs_address == cluster
+    # connected to the test's own head (Ray may spell the host as the machine's address)
+    assert ray.get_runtime_context().gcs_address.endswith(":" + cluster.rsplit(":", 1)[1])
 
 
 def test_a_ray_worker_killed_midway_is_retried_nothing_lost_or_doubled(
