@@ -25,8 +25,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import shapely
@@ -34,7 +36,8 @@ import shapely
 from navsim_adapter.metric_cache import (
     CachedMapAPI,
     find_cache_files,
-    load_metric_cache_scenes,
+    iter_metric_cache_scenes,
+    link_previous,
 )
 from navsim_adapter.scene import OBJECT_TYPES, EgoInit, Observation, Scene
 
@@ -76,126 +79,178 @@ def _source_entries(root: Path, files: dict[str, Path], with_hash: bool) -> dict
 
 
 # -- writing ---------------------------------------------------------------------------------
-class _Columns:
-    """Per-token pieces appended to flat lists, with offsets."""
+#: Per-token pieces of any length, stored flat with ``<name>_off`` offsets: (trailing shape, dtype).
+_RAGGED = {
+    "reference": ((3,), np.float64),
+    "reference_start": ((3,), np.float64),
+    "human_future": ((3,), np.float64),
+    "centerline": ((2,), np.float64),
+    "human_past": ((3,), np.float64),
+    "human_past_dyn": ((4,), np.float64),
+    "human_past_t": ((), np.int64),
+    "track_token": ((), np.int64),
+    "track_type": ((), np.int8),
+    "track_size": ((2,), np.float64),
+    "track_present": ((), bool),
+    "track_xy": ((2,), np.float64),
+    "track_heading": ((), np.float64),
+    "track_velocity": ((2,), np.float64),
+    "row_id": ((), np.int64),
+    "row_type": ((), np.int8),
+    "row_poly": ((), np.int64),
+    "light_id": ((), np.int64),
+    "light_poly": ((), np.int64),
+    "light_red": ((), bool),
+}
+#: One row per token.
+_FIXED = {
+    "ego": ((7,), np.float64),
+    "timestamp_us": ((), np.int64),
+    "obs_steps": ((), np.int64),
+    "light_steps": ((), np.int64),
+    "past_flags": ((2,), bool),
+}
 
-    def __init__(self) -> None:
-        self.cols: dict[str, list] = {}
 
-    def add(self, name: str, value) -> None:
-        self.cols.setdefault(name, []).append(np.asarray(value))
+class _ColumnFile:
+    """One column appended to a raw file piece by piece, turned into ``.npy`` at the end."""
 
-    def flat(self, name: str, empty_shape, dtype) -> tuple[np.ndarray, np.ndarray]:
-        parts = self.cols.get(name, [])
-        sizes = [len(p) for p in parts]
-        off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        data = np.concatenate(parts) if parts and off[-1] else np.zeros((0, *empty_shape))
-        return data.astype(dtype).reshape(-1, *empty_shape), off
+    def __init__(self, out: Path, name: str, shape: tuple, dtype, offsets: str | None) -> None:
+        self.out, self.name, self.shape, self.dtype = out, name, shape, np.dtype(dtype)
+        self.offsets = offsets  # name of the offsets column, None for one row per token
+        self.raw = out / f"{name}.raw"
+        self.file = open(self.raw, "wb")  # closed in finish()
+        self.sizes: list[int] = []
+
+    def append(self, value) -> None:
+        arr = np.ascontiguousarray(np.asarray(value).astype(self.dtype).reshape(-1, *self.shape))
+        self.file.write(arr.tobytes())
+        self.sizes.append(len(arr))
+
+    def finish(self) -> dict[str, Path]:
+        """Write ``<name>.npy`` (and the offsets column); returns the files by column name."""
+        self.file.close()
+        path = self.out / f"{self.name}.npy"
+        header = {
+            "descr": np.lib.format.dtype_to_descr(self.dtype),
+            "fortran_order": False,
+            "shape": (sum(self.sizes), *self.shape),
+        }
+        with open(path, "wb") as f, open(self.raw, "rb") as raw:
+            np.lib.format.write_array_header_1_0(f, header)
+            shutil.copyfileobj(raw, f, 1 << 20)
+        self.raw.unlink()
+        files = {self.name: path}
+        if self.offsets is not None:
+            off = np.concatenate([[0], np.cumsum(self.sizes, dtype=np.int64)]).astype(np.int64)
+            files[self.offsets] = self.out / f"{self.offsets}.npy"
+            np.save(files[self.offsets], off, allow_pickle=False)
+        return files
 
 
-def _scene_columns(scenes: Sequence[Scene]) -> tuple[dict[str, np.ndarray], dict]:
-    c = _Columns()
-    strings: list[str] = []
-    string_idx: dict[str, int] = {}
-    polys: list[bytes] = []
-    poly_idx: dict[bytes, int] = {}
+class _StoreWriter:
+    """Appends converted scenes to the store's columns; only the current chunk is in memory.
 
-    def sid(s: str) -> int:
-        if s not in string_idx:
-            string_idx[s] = len(strings)
-            strings.append(s)
-        return string_idx[s]
+    Strings and polygons are de-duplicated across the whole cache (a polygon by the sha1 of
+    its WKB, so the index holds digests, not geometry); ids, logs and routes are small lists.
+    """
 
-    def pid(geom) -> int:
+    def __init__(self, out: Path) -> None:
+        self.columns = {
+            name: _ColumnFile(out, name, shape, dtype, f"{name}_off")
+            for name, (shape, dtype) in _RAGGED.items()
+        }
+        self.columns.update(
+            {
+                name: _ColumnFile(out, name, shape, dtype, None)
+                for name, (shape, dtype) in _FIXED.items()
+            }
+        )
+        self.columns["poly_wkb"] = _ColumnFile(out, "poly_wkb", (), np.uint8, "poly_off")
+        self.strings: list[str] = []
+        self._string_idx: dict[str, int] = {}
+        self._poly_idx: dict[bytes, int] = {}
+        self.meta: dict[str, list] = {"token": [], "log_name": [], "map_name": [], "route": []}
+        self.links: list[SimpleNamespace] = []  # what previous-token linking needs, per token
+
+    def _sid(self, text: str) -> int:
+        if text not in self._string_idx:
+            self._string_idx[text] = len(self.strings)
+            self.strings.append(text)
+        return self._string_idx[text]
+
+    def _pid(self, geom) -> int:
         wkb = shapely.to_wkb(geom)
-        if wkb not in poly_idx:
-            poly_idx[wkb] = len(polys)
-            polys.append(wkb)
-        return poly_idx[wkb]
+        key = hashlib.sha1(wkb).digest()
+        if key not in self._poly_idx:
+            self._poly_idx[key] = len(self._poly_idx)
+            self.columns["poly_wkb"].append(np.frombuffer(wkb, dtype=np.uint8))
+        return self._poly_idx[key]
 
-    meta = {"token": [], "log_name": [], "previous_token": [], "map_name": [], "route": []}
-    ego, ts, obs_steps, light_steps = [], [], [], []
-    past_flags = []
-    for s in scenes:
+    def add(self, s: Scene) -> None:
         if not isinstance(s.map_api, CachedMapAPI):
             raise TypeError(f"scene {s.token!r}: only metric-cache scenes can be compiled")
-        meta["token"].append(s.token)
-        meta["log_name"].append(s.log_name)
-        meta["previous_token"].append(s.previous_token)
-        meta["map_name"].append(s.map_api.name)
-        meta["route"].append(list(s.route_lane_ids))
-        ego.append(np.r_[s.ego.pose, s.ego.velocity, s.ego.acceleration])
-        ts.append(s.timestamp_us)
-        c.add("reference", s.reference_poses)
         if s.reference_start is None or s.reference_poses is None:
             raise TypeError(f"scene {s.token!r}: a metric-cache scene has its reference and start")
-        c.add("reference_start", [s.reference_start])
-        c.add("human_future", s.human_future)
-        c.add("centerline", s.centerline[:, :2])
-        has_past = s.human_past is not None
-        has_t = s.human_past_times_us is not None
-        past_flags.append((has_past, has_t))
-        c.add("human_past", s.human_past if has_past else np.zeros((0, 3)))
-        c.add("human_past_dyn", s.human_past_dynamics if has_past else np.zeros((0, 4)))
-        c.add("human_past_t", s.human_past_times_us if has_t else np.zeros(0, np.int64))
         o = s.observation
-        obs_steps.append(o.num_steps)
-        c.add("track_token", [sid(t) for t in o.tokens])
-        c.add("track_type", [OBJECT_TYPES.index(t) for t in o.types])
-        c.add("track_size", o.size.reshape(-1, 2))
-        # Per-step values only where the track is present (T-major within each track).
-        pres = o.present.T  # [N, T]
-        c.add("track_present", pres.reshape(-1))
-        c.add("track_xy", o.xy.transpose(1, 0, 2)[pres])
-        c.add("track_heading", o.heading.T[pres])
         # A cache holds each track's first-seen velocity only (the scene repeats it per step).
         if not np.array_equal(o.velocity, np.broadcast_to(o.velocity[:1], o.velocity.shape)):
             raise TypeError(f"scene {s.token!r}: per-step velocities are not a metric cache's")
-        c.add("track_velocity", o.velocity[0].reshape(-1, 2))
+        add = lambda name, value: self.columns[name].append(value)  # noqa: E731
+        self.meta["token"].append(s.token)
+        self.meta["log_name"].append(s.log_name)
+        self.meta["map_name"].append(s.map_api.name)
+        self.meta["route"].append(list(s.route_lane_ids))
+        self.links.append(
+            SimpleNamespace(
+                token=s.token,
+                log_name=s.log_name,
+                timestamp_us=s.timestamp_us,
+                previous_token=s.previous_token,
+            )
+        )
+        add("ego", np.r_[s.ego.pose, s.ego.velocity, s.ego.acceleration])
+        add("timestamp_us", s.timestamp_us)
+        add("reference", s.reference_poses)
+        add("reference_start", [s.reference_start])
+        add("human_future", s.human_future)
+        add("centerline", s.centerline[:, :2])
+        has_past = s.human_past is not None
+        has_t = s.human_past_times_us is not None
+        add("past_flags", [has_past, has_t])
+        add("human_past", s.human_past if has_past else np.zeros((0, 3)))
+        add("human_past_dyn", s.human_past_dynamics if has_past else np.zeros((0, 4)))
+        add("human_past_t", s.human_past_times_us if has_t else np.zeros(0, np.int64))
+        add("obs_steps", o.num_steps)
+        add("track_token", [self._sid(t) for t in o.tokens])
+        add("track_type", [OBJECT_TYPES.index(t) for t in o.types])
+        add("track_size", o.size.reshape(-1, 2))
+        # Per-step values only where the track is present (T-major within each track).
+        pres = o.present.T  # [N, T]
+        add("track_present", pres.reshape(-1))
+        add("track_xy", o.xy.transpose(1, 0, 2)[pres])
+        add("track_heading", o.heading.T[pres])
+        add("track_velocity", o.velocity[0].reshape(-1, 2))
         rows = s.map_api._rows
-        c.add("row_id", [sid(i) for i, _, _ in rows])
-        c.add("row_type", [_LAYERS.index(t) for _, t, _ in rows])
-        c.add("row_poly", [pid(p) for _, _, p in rows])
+        add("row_id", [self._sid(i) for i, _, _ in rows])
+        add("row_type", [_LAYERS.index(t) for _, t, _ in rows])
+        add("row_poly", [self._pid(p) for _, _, p in rows])
         lights = list(s.traffic_light_ids)
-        c.add("light_id", [sid(i) for i in lights])
-        c.add("light_poly", [pid(s.map_api.get_polygon(i, "LANE_CONNECTOR")) for i in lights])
-        light_steps.append(len(s.traffic_light_red))
-        c.add("light_red", s.traffic_light_red.reshape(-1))
-    arrays: dict[str, np.ndarray] = {
-        "ego": np.asarray(ego, dtype=np.float64).reshape(-1, 7),
-        "timestamp_us": np.asarray(ts, dtype=np.int64),
-        "obs_steps": np.asarray(obs_steps, dtype=np.int64),
-        "light_steps": np.asarray(light_steps, dtype=np.int64),
-        "past_flags": np.asarray(past_flags, dtype=bool).reshape(-1, 2),
-    }
-    specs = {
-        "reference": ((3,), np.float64),
-        "reference_start": ((3,), np.float64),
-        "human_future": ((3,), np.float64),
-        "centerline": ((2,), np.float64),
-        "human_past": ((3,), np.float64),
-        "human_past_dyn": ((4,), np.float64),
-        "human_past_t": ((), np.int64),
-        "track_token": ((), np.int64),
-        "track_type": ((), np.int8),
-        "track_size": ((2,), np.float64),
-        "track_present": ((), bool),
-        "track_xy": ((2,), np.float64),
-        "track_heading": ((), np.float64),
-        "track_velocity": ((2,), np.float64),
-        "row_id": ((), np.int64),
-        "row_type": ((), np.int8),
-        "row_poly": ((), np.int64),
-        "light_id": ((), np.int64),
-        "light_poly": ((), np.int64),
-        "light_red": ((), bool),
-    }
-    for name, (shape, dtype) in specs.items():
-        arrays[name], arrays[f"{name}_off"] = c.flat(name, shape, dtype)
-    arrays["poly_off"] = np.concatenate([[0], np.cumsum([len(p) for p in polys])]).astype(np.int64)
-    arrays["poly_wkb"] = np.frombuffer(b"".join(polys), dtype=np.uint8)
-    meta["strings"] = strings
-    return arrays, meta
+        add("light_id", [self._sid(i) for i in lights])
+        add("light_poly", [self._pid(s.map_api.get_polygon(i, "LANE_CONNECTOR")) for i in lights])
+        add("light_steps", len(s.traffic_light_red))
+        add("light_red", s.traffic_light_red.reshape(-1))
+
+    def finish(self) -> tuple[dict[str, Path], dict]:
+        """Close every column; the files by column name and the strings / meta record."""
+        files: dict[str, Path] = {}
+        for column in self.columns.values():
+            files.update(column.finish())
+        link_previous(self.links)  # EC pairs need the whole log, so they are linked at the end
+        meta = dict(self.meta)
+        meta["previous_token"] = [r.previous_token for r in self.links]
+        meta["strings"] = self.strings
+        return files, meta
 
 
 def compile_metric_cache(
@@ -207,6 +262,9 @@ def compile_metric_cache(
     progress: bool = True,
 ) -> Path:
     """Decode every token of ``cache_dir`` once and write the compiled store.
+
+    The scenes are streamed into the columns as they are decoded (at most a few chunks of
+    scenes in memory, whatever the cache's size).
 
     Args:
         cache_dir: an official metric-cache directory.
@@ -223,22 +281,27 @@ def compile_metric_cache(
     out = Path(out_dir) if out_dir is not None else root / COMPILED_DIR
     files = find_cache_files(root)
     source = _source_entries(root, files, with_hash=True)
-    scenes, errors = load_metric_cache_scenes(
-        root, extra_modules=extra_modules, progress=progress, workers=workers
-    )
-    arrays, strings = _scene_columns(list(scenes.values()))
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest_path.unlink(missing_ok=True)  # an interrupted compile leaves no valid store
-    columns = {}
-    for name, arr in arrays.items():
-        path = out / f"{name}.npy"
-        np.save(path, np.ascontiguousarray(arr), allow_pickle=False)
-        columns[name] = {"file": path.name, "sha256": _sha256(path)}
+    writer = _StoreWriter(out)
+    errors: dict[str, str] = {}
+    for token, value in iter_metric_cache_scenes(
+        root, extra_modules=extra_modules, progress=progress, workers=workers
+    ):
+        if isinstance(value, str):
+            log.warning("%s", value)
+            errors[token] = value
+        else:
+            writer.add(value)
+    column_files, strings = writer.finish()
+    columns = {
+        name: {"file": path.name, "sha256": _sha256(path)} for name, path in column_files.items()
+    }
     (out / "strings.json").write_text(json.dumps(strings))
     manifest = {
         "format": FORMAT,
-        "tokens": len(scenes),
+        "tokens": len(strings["token"]),
         "columns": columns,
         "strings": {"file": "strings.json", "sha256": _sha256(out / "strings.json")},
         "source": {"root": str(root.resolve()), "files": source},

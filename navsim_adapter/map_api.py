@@ -26,7 +26,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 from shapely.strtree import STRtree
 
-__all__ = ["DrivableMap", "MapAPI", "MapError", "MapLayer"]
+__all__ = ["DrivableMap", "MapAPI", "MapError", "MapLayer", "RowFlags"]
 
 
 class MapError(ValueError):
@@ -212,9 +212,35 @@ class MapAPI:
 #: Layer codes of :class:`DrivableMap` rows.
 DRIVABLE_TYPES = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_AREA)
 LANE_TYPES = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
+#: Bits of :attr:`RowFlags.code`: what a drivable-map row is.
+LANE_BIT, DRIVABLE_BIT, INTERSECTION_BIT = 1, 2, 4
 
 
-class _DrivableIndex:
+class RowFlags:
+    """Per-row type bits and lane rows by id of a drivable index (``ids``, ``types``).
+
+    Computed once per map so that scoring a scene needs no string comparisons: ``code[r]``
+    holds :data:`LANE_BIT`, :data:`DRIVABLE_BIT` and :data:`INTERSECTION_BIT`; ``lane_rows``
+    maps a lane / lane-connector id to its rows (ids of other layers may repeat it).
+    """
+
+    ids: np.ndarray
+    types: np.ndarray
+
+    def _set_flags(self) -> None:
+        types = self.types
+        code = np.zeros(len(types), dtype=np.int8)
+        code[np.isin(types, [t.value for t in LANE_TYPES])] |= LANE_BIT
+        code[np.isin(types, [t.value for t in DRIVABLE_TYPES])] |= DRIVABLE_BIT
+        code[types == MapLayer.INTERSECTION.value] |= INTERSECTION_BIT
+        self.code = code
+        self.bounds = shapely.bounds(self.geoms).reshape(-1, 4)  # [R, 4] xmin, ymin, xmax, ymax
+        self.lane_rows: dict[str, list[int]] = {}
+        for r in np.nonzero(code & LANE_BIT)[0]:
+            self.lane_rows.setdefault(str(self.ids[r]), []).append(int(r))
+
+
+class _DrivableIndex(RowFlags):
     """Per-map arrays and trees behind :class:`DrivableMap` (built once per map, then cached).
 
     Every candidate row (roadblock, lane, lane connector, intersection, carpark) has a
@@ -266,6 +292,7 @@ class _DrivableIndex:
         self.selector = np.array(selector, dtype=np.int64)
         self.sel_tree = STRtree(np.array(sel_geoms, dtype=object)) if sel_geoms else None
         self.row_tree = STRtree(self.geoms) if geoms else None
+        self._set_flags()
 
 
 class DrivableMap:
@@ -287,8 +314,9 @@ class DrivableMap:
             rows = np.zeros(0, dtype=np.int64)
         else:
             window = shapely.box(x - radius, y - radius, x + radius, y + radius)
-            hits = index.sel_tree.query(window, predicate="intersects")
-            rows = np.nonzero(np.isin(index.selector, hits))[0]
+            hits = np.zeros(len(index.sel_tree), dtype=bool)
+            hits[index.sel_tree.query(window, predicate="intersects")] = True
+            rows = np.nonzero(hits[index.selector])[0]
         self.rows = rows
         self.ids = index.ids[rows]
         self.types = index.types[rows]
@@ -298,6 +326,11 @@ class DrivableMap:
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    @property
+    def index(self):
+        """The map-wide row index (:class:`RowFlags`, ``geoms``, ``row_tree``) behind the rows."""
+        return self._index
 
     def points_in_polygons(self, xy: np.ndarray) -> np.ndarray:
         """Strict containment of ``[P, 2]`` points: bool ``[R, P]`` (NAVSIM's orientation)."""

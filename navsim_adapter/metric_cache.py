@@ -34,7 +34,7 @@ import logging
 import lzma
 import multiprocessing as mp
 import pickle
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from bevad.geometry import world_to_local_poses, wrap_angle
 from navsim_adapter import safe_pickle
-from navsim_adapter.map_api import MapAPI, MapLayer
+from navsim_adapter.map_api import MapAPI, MapLayer, RowFlags
 from navsim_adapter.scene import OBJECT_TYPES, EgoInit, Observation, Scene
 
 __all__ = [
@@ -56,6 +56,8 @@ __all__ = [
     "MetricCacheError",
     "cache_to_scene",
     "find_cache_files",
+    "iter_metric_cache_scenes",
+    "link_previous",
     "load_cache_object",
     "load_metric_cache_scenes",
     "merge_log_scene",
@@ -204,7 +206,7 @@ def load_cache_object(path: str | Path, extra_modules: Sequence[str] = ()):
 
 
 # -- conversion --------------------------------------------------------------------------------
-class _AllRowsIndex:
+class _AllRowsIndex(RowFlags):
     """A drivable index whose rows are always all selected (the cache already chose them)."""
 
     def __init__(self, ids: list[str], types: list[str], geoms: list[Polygon]) -> None:
@@ -216,6 +218,7 @@ class _AllRowsIndex:
         # One selector covering the plane: any window selects every cached row.
         self.sel_tree = STRtree(np.array([shapely.box(-1e12, -1e12, 1e12, 1e12)], dtype=object))
         self.row_tree = STRtree(self.geoms) if len(ids) else None
+        self._set_flags()
 
 
 class CachedMapAPI(MapAPI):
@@ -521,8 +524,11 @@ def cache_to_scene(cache, token: str, log_name: str | None = None) -> Scene:
     )
 
 
-def _link_previous(scenes: Sequence[Scene]) -> None:
-    """EPDMS EC: the token of the same log 0.45-0.55 s earlier, when the cache has it."""
+def link_previous(scenes: Sequence) -> None:
+    """EPDMS EC: the token of the same log 0.45-0.55 s earlier, when the cache has it.
+
+    Works on anything with ``token``, ``log_name``, ``timestamp_us`` and ``previous_token``.
+    """
     by_log: dict[str, list[Scene]] = {}
     for s in scenes:
         by_log.setdefault(s.log_name, []).append(s)
@@ -550,14 +556,48 @@ def _convert_chunk(items, extra_modules: tuple[str, ...]) -> list[tuple[str, obj
     return out
 
 
-def _collect(out, scenes: dict, errors: dict, bar) -> None:
-    for token, value in out:
-        if isinstance(value, str):
-            log.warning("%s", value)
-            errors[token] = value
+def iter_metric_cache_scenes(
+    root: str | Path,
+    tokens: Iterable[str] | None = None,
+    *,
+    extra_modules: Sequence[str] = (),
+    progress: bool = True,
+    workers: int = 1,
+) -> Iterator[tuple[str, Scene | str]]:
+    """Read and convert a cache directory token by token, in cache order.
+
+    Yields ``(token, Scene)``, or ``(token, message)`` for a file that could not be converted;
+    only a few chunks of scenes are in flight at a time, so memory stays bounded however large
+    the cache. ``previous_token`` links are not set (they need the whole log; see
+    :func:`load_metric_cache_scenes`). Arguments as there.
+    """
+    files = find_cache_files(root)
+    if tokens is not None:
+        wanted = set(tokens)
+        files = {t: p for t, p in files.items() if t in wanted}
+    items = list(files.items())
+    size = max(1, min(32, len(items) // (4 * max(workers, 1))))
+    chunks = [items[i : i + size] for i in range(0, len(items), size)]
+    bar = tqdm(total=len(items), desc="metric cache", unit="scene", disable=not progress)
+    job = partial(_convert_chunk, extra_modules=tuple(extra_modules))
+    try:
+        if workers > 1 and len(chunks) > 1:
+            # lzma + unpickling dominate; forked workers read files in parallel. Chunks are
+            # handed out a few at a time so that finished scenes never pile up in the parent.
+            ctx = mp.get_context("fork")
+            n_proc = min(workers, len(chunks))
+            with ctx.Pool(n_proc) as pool:
+                for lo in range(0, len(chunks), 4 * n_proc):
+                    for out in pool.imap(job, chunks[lo : lo + 4 * n_proc]):
+                        bar.update(len(out))
+                        yield from out
         else:
-            scenes[token] = value
-    bar.update(len(out))
+            for chunk in chunks:
+                out = job(chunk)
+                bar.update(len(out))
+                yield from out
+    finally:
+        bar.close()
 
 
 def load_metric_cache_scenes(
@@ -581,31 +621,17 @@ def load_metric_cache_scenes(
         ``(scenes, errors)``: ``{token: Scene}`` in cache order and ``{token: message}`` for files
         that could not be converted. A missing devkit raises :class:`DevkitMissingError` at once.
     """
-    files = find_cache_files(root)
-    if tokens is not None:
-        wanted = set(tokens)
-        files = {t: p for t, p in files.items() if t in wanted}
     scenes: dict[str, Scene] = {}
     errors: dict[str, str] = {}
-    items = list(files.items())
-    size = max(1, min(32, len(items) // (4 * max(workers, 1))))
-    chunks = [items[i : i + size] for i in range(0, len(items), size)]
-    bar = tqdm(total=len(items), desc="metric cache", unit="scene", disable=not progress)
-    job = partial(_convert_chunk, extra_modules=tuple(extra_modules))
-    try:
-        if workers > 1 and len(chunks) > 1:
-            # lzma + unpickling dominate; forked workers read files in parallel
-            ctx = mp.get_context("fork")
-            with ctx.Pool(min(workers, len(chunks))) as pool:
-                results = pool.imap(job, chunks)
-                for out in results:
-                    _collect(out, scenes, errors, bar)
+    for token, value in iter_metric_cache_scenes(
+        root, tokens, extra_modules=extra_modules, progress=progress, workers=workers
+    ):
+        if isinstance(value, str):
+            log.warning("%s", value)
+            errors[token] = value
         else:
-            for chunk in chunks:
-                _collect(job(chunk), scenes, errors, bar)
-    finally:
-        bar.close()
-    _link_previous(list(scenes.values()))
+            scenes[token] = value
+    link_previous(list(scenes.values()))
     return scenes, errors
 
 

@@ -4,8 +4,10 @@
 (``pdms.md`` 1.1): each plan (8 ego-frame poses at 0.5 s) and the scene's EP reference
 (PDM-Closed, or ``scene.reference_poses``) are interpolated to 41 states, simulated together with
 the LQR tracker + bicycle, scored, and aggregated. All proposals of all scenes of a batch are
-simulated in one vectorised call. A bad plan or scene gives an invalid row with its error; the
-other rows are unaffected.
+simulated in one vectorised call, and their metrics are computed in vectorised calls over
+chunks of scenes (:func:`batch_metrics`: tracks padded across scenes, one containment test for
+all map points). A bad plan or scene gives an invalid row with its error; the other rows are
+unaffected.
 
 Examples:
     >>> import numpy as np
@@ -21,13 +23,17 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from shapely.geometry import LineString
+import shapely
 
 from bevad.geometry import local_to_world_poses
 from navsim_adapter.map_api import DrivableMap
 from navsim_adapter.metrics.areas import dac, ddc, ego_areas
 from navsim_adapter.metrics.boxes import ego_corners
-from navsim_adapter.metrics.collisions import no_at_fault_collision, time_to_collision
+from navsim_adapter.metrics.collisions import (
+    TrackBatch,
+    no_at_fault_collision,
+    time_to_collision,
+)
 from navsim_adapter.metrics.comfort import (
     V2_WINDOWS,
     comfort_checks,
@@ -63,6 +69,7 @@ __all__ = [
     "aggregate_v1",
     "aggregate_v2",
     "average_row",
+    "batch_metrics",
     "check_plan",
     "proposal_metrics",
     "score_batch",
@@ -96,6 +103,9 @@ V2_COLUMNS = (
 _V1_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "ddc", "score")
 _V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score")
 
+
+#: scenes whose metrics are computed in one vectorised call (bounds the temporary arrays).
+_METRIC_CHUNK = 64
 
 #: bounds of a plausible plan in the ego frame (4 s at 8 poses; far beyond any real vehicle).
 MAX_PLAN_REACH_M = 10_000.0
@@ -171,14 +181,78 @@ def check_plan(token: str, poses, num_poses: int = 8) -> np.ndarray:
 
 
 # -- per-proposal metrics ------------------------------------------------------------------------
+def batch_metrics(
+    scenes: Sequence[Scene],
+    states: np.ndarray,
+    scene_of: np.ndarray,
+    observations: Sequence[Observation],
+    *,
+    version: str = "v1.1",
+    map_radius: float = 100.0,
+) -> dict[str, np.ndarray]:
+    """Un-normalised metrics of ``[B, T, 11]`` simulated proposals of several scenes at once.
+
+    Args:
+        scenes: the scenes (map, route, centerline, traffic lights).
+        states: ``[B, T, 11]`` simulated proposals; row ``b`` belongs to ``scenes[scene_of[b]]``.
+        scene_of: ``[B]`` scene index of each row.
+        observations: per scene, the other agents to test against (GT, or a forecast).
+        version: ``"v1.1"`` or ``"v2"``.
+        map_radius: window of each scene's drivable map, around its first ego centre.
+
+    Returns:
+        ``{"nc", "dac", "ddc", "ttc", "raw_progress"}`` each ``[B]``; v2 adds ``"tlc"``, ``"lk"``.
+    """
+    scene_of = np.asarray(scene_of, dtype=np.int64)
+    corners = ego_corners(states[..., :3])
+    first_row = np.zeros(len(scenes), dtype=np.int64)
+    first_row[scene_of[::-1]] = np.arange(len(scene_of))[::-1]  # each scene's first row
+    drivables = [
+        DrivableMap(s.map_api, *map(float, corners[first_row[i], 0, 4]), map_radius)
+        for i, s in enumerate(scenes)
+    ]
+    areas = ego_areas(
+        corners, states[..., :2], drivables, [s.route_lane_ids for s in scenes], scene_of
+    )
+    tracks = TrackBatch.stack(observations)
+    lines = shapely.linestrings(
+        np.concatenate([s.centerline[:, :2] for s in scenes]),
+        indices=np.repeat(np.arange(len(scenes)), [len(s.centerline) for s in scenes]),
+    )[scene_of]
+    v2 = version == "v2"
+    out = {
+        "nc": no_at_fault_collision(states, corners, areas, tracks, scene_of=scene_of),
+        "dac": dac(areas),
+        "ddc": ddc(corners, areas, v2=v2),
+        "ttc": time_to_collision(
+            states, corners, areas, tracks, num_states=32 if v2 else None, scene_of=scene_of
+        ),
+        "raw_progress": raw_progress(corners, lines),
+    }
+    if v2:
+        tlc = np.ones(len(states))
+        for i, scene in enumerate(scenes):
+            rows = np.flatnonzero(scene_of == i)
+            reds = red_light_polygons(
+                scene.map_api,
+                scene.traffic_light_ids,
+                scene.traffic_light_red,
+                scene.route_lane_ids,
+                states.shape[1],
+            )
+            tlc[rows] = traffic_light_compliance(corners[rows], reds)
+        out["tlc"] = tlc
+        dev = centerline_deviation(corners, lines)
+        out["lk"] = lane_keeping(dev, areas.center_in_intersection)
+    return out
+
+
 def proposal_metrics(
     scene: Scene,
     states: np.ndarray,
     observation: Observation,
     *,
     version: str = "v1.1",
-    drivable: DrivableMap | None = None,
-    centerline: LineString | None = None,
     map_radius: float = 100.0,
     with_comfort: bool = True,
 ) -> dict[str, np.ndarray]:
@@ -189,46 +263,23 @@ def proposal_metrics(
         states: ``[P, T, 11]`` simulated proposals.
         observation: the other agents to test against (GT, or PDM-Closed's forecast).
         version: ``"v1.1"`` or ``"v2"``.
-        drivable: a prebuilt drivable map (built around the first ego centre otherwise).
-        centerline: the centerline as a LineString (built from the scene otherwise).
-        map_radius: window of the drivable map.
-        with_comfort: compute v1 comfort (the batch scorer does it for all scenes at once).
+        map_radius: window of the drivable map, built around the first ego centre.
+        with_comfort: compute v1 comfort.
 
     Returns:
         ``{"nc", "dac", "ddc", "ttc", "comfort", "raw_progress"}`` each ``[P]``; v2 adds
-        ``"tlc"`` and ``"lk"``.
+        ``"tlc"`` and ``"lk"`` and has no ``"comfort"``.
     """
-    corners = ego_corners(states[..., :3])
-    if drivable is None:
-        center = corners[0, 0, 4]
-        drivable = DrivableMap(scene.map_api, float(center[0]), float(center[1]), map_radius)
-    if centerline is None:
-        centerline = LineString(scene.centerline[:, :2])
-    areas = ego_areas(corners, states[..., :2], drivable, scene.route_lane_ids)
-    v2 = version == "v2"
-    out = {
-        "nc": no_at_fault_collision(states, corners, areas, observation),
-        "dac": dac(areas),
-        "ddc": ddc(corners, areas, v2=v2),
-        "ttc": time_to_collision(
-            states, corners, areas, observation, num_states=32 if v2 else None
-        ),
-        "raw_progress": raw_progress(corners, centerline),
-    }
-    if not v2:
-        if with_comfort:
-            out["comfort"] = comfort_checks(states).all(-1).astype(np.float64)
-    else:
-        reds = red_light_polygons(
-            scene.map_api,
-            scene.traffic_light_ids,
-            scene.traffic_light_red,
-            scene.route_lane_ids,
-            states.shape[1],
-        )
-        out["tlc"] = traffic_light_compliance(corners, reds)
-        dev = centerline_deviation(corners, centerline)
-        out["lk"] = lane_keeping(dev, areas.center_in_intersection)
+    out = batch_metrics(
+        [scene],
+        states,
+        np.zeros(len(states), dtype=np.int64),
+        [observation],
+        version=version,
+        map_radius=map_radius,
+    )
+    if version != "v2" and with_comfort:
+        out["comfort"] = comfort_checks(states).all(-1).astype(np.float64)
     return out
 
 
@@ -407,28 +458,54 @@ def score_batch(
         comfort = comfort_checks(agent_states).all(-1).astype(np.float64)
     else:
         hc = _history_comfort(good, agent_states)
-        token_row = {s.token: k for k, s in enumerate(good)}
-    for k, (i, scene) in enumerate(zip(ok, good, strict=True)):
+        ec = _extended_comfort(good, agent_states)
+
+    def _score_chunk(part: list[int]) -> list[dict]:
+        chunk = [good[k] for k in part]
+        if not v2:
+            return _score_v1(chunk, ref_states[part], agent_states[part], comfort[part], cfg)
+        return _score_v2(
+            chunk,
+            ref_states[part],
+            agent_states[part],
+            human_states[part],  # type: ignore[index]
+            hc[part],
+            [ec[k] for k in part],
+            cfg,
+        )
+
+    for lo in range(0, n, _METRIC_CHUNK):
+        part = list(range(lo, min(lo + _METRIC_CHUNK, n)))
         try:
-            if not v2:
-                rows[i] = _score_v1(scene, ref_states[k], agent_states[k], comfort[k], cfg)
-            else:
-                prev = _previous_row(scene, good, token_row)
-                ec = None
-                if prev is not None:
-                    overlap = round((scene.timestamp_us - good[prev].timestamp_us) / 100_000)
-                    ec = float(
-                        extended_comfort(
-                            agent_states[k : k + 1], agent_states[prev : prev + 1], overlap=overlap
-                        )[0]
-                    )
-                rows[i] = _score_v2(
-                    scene, ref_states[k], agent_states[k], human_states[k], hc[k], ec, cfg
-                )
-        except (SceneError, PlanError, ValueError) as err:
-            log.warning("scene %r: %s", scene.token, err)
-            rows[i] = _nan_row(cfg, scene.token, f"scene {scene.token!r}: {err}")
+            scored = _score_chunk(part)
+        except (SceneError, PlanError, ValueError):  # find the culprit; the others still score
+            scored = []
+            for k in part:
+                try:
+                    scored += _score_chunk([k])
+                except (SceneError, PlanError, ValueError) as err:
+                    log.warning("scene %r: %s", good[k].token, err)
+                    scored.append(_nan_row(cfg, good[k].token, f"scene {good[k].token!r}: {err}"))
+        for k, row in zip(part, scored, strict=True):
+            rows[ok[k]] = row
     return [rows[i] for i in range(len(scenes))]
+
+
+def _extended_comfort(scenes: Sequence[Scene], agent_states: np.ndarray) -> list[float | None]:
+    """EC per scene against its previous frame's plan (None where there is no such frame)."""
+    token_row = {s.token: k for k, s in enumerate(scenes)}
+    out: list[float | None] = []
+    for k, scene in enumerate(scenes):
+        prev = _previous_row(scene, scenes, token_row)
+        if prev is None:
+            out.append(None)
+            continue
+        overlap = round((scene.timestamp_us - scenes[prev].timestamp_us) / 100_000)
+        value = extended_comfort(
+            agent_states[k : k + 1], agent_states[prev : prev + 1], overlap=overlap
+        )
+        out.append(float(value[0]))
+    return out
 
 
 def _previous_row(scene: Scene, good: Sequence[Scene], token_row: Mapping[str, int]) -> int | None:
@@ -458,27 +535,37 @@ def _scoring_observation(scene: Scene, cfg: ScorerConfig) -> Observation:
     return scene.observation.truncated(41).without_initial_overlap(scene.ego.pose)
 
 
-def _pair_metrics(scene: Scene, pair: np.ndarray, cfg: ScorerConfig) -> dict[str, np.ndarray]:
-    return proposal_metrics(
-        scene,
-        pair,
-        _scoring_observation(scene, cfg),
+def _chunk_metrics(
+    scenes: Sequence[Scene], proposals: Sequence[np.ndarray], cfg: ScorerConfig
+) -> dict[str, np.ndarray]:
+    """Metrics of ``proposals`` (each ``[S, T, 11]``, row s of scene s), each ``[S, len]``."""
+    per_scene = np.stack(proposals, axis=1)  # [S, K, T, 11]
+    s, k = per_scene.shape[:2]
+    m = batch_metrics(
+        scenes,
+        per_scene.reshape(s * k, *per_scene.shape[2:]),
+        np.repeat(np.arange(s), k),
+        [_scoring_observation(scene, cfg) for scene in scenes],
         version=cfg.version,
         map_radius=cfg.map_radius,
-        with_comfort=False,
     )
+    return {key: value.reshape(s, k) for key, value in m.items()}
 
 
-def _score_v1(scene, ref, agent, comfort, cfg: ScorerConfig) -> dict:
-    m = _pair_metrics(scene, np.stack([ref, agent]), cfg)
-    m["comfort"] = np.array([np.nan, comfort])  # the reference's comfort never enters the score
+def _score_v1(scenes, ref, agent, comfort, cfg: ScorerConfig) -> list[dict]:
+    m = _chunk_metrics(scenes, [ref, agent], cfg)
+    # The reference's comfort never enters the score.
+    m["comfort"] = np.stack([np.full(len(scenes), np.nan), comfort], axis=1)
     m["ep"] = normalize_progress_v1(
         m["raw_progress"], m["nc"] * m["dac"], cfg.progress_distance_threshold
     )
     m["score"] = aggregate_v1(m, cfg.weights_v1)
-    row = {"token": scene.token, "valid": True, "error": ""}
-    row.update({k: float(m[k][1]) for k in _V1_KEYS})
-    return row
+    out = []
+    for j, scene in enumerate(scenes):
+        row = {"token": scene.token, "valid": True, "error": ""}
+        row.update({k: float(m[k][j, 1]) for k in _V1_KEYS})
+        out.append(row)
+    return out
 
 
 def _history_comfort(scenes: Sequence[Scene], agent_states: np.ndarray) -> np.ndarray:
@@ -511,34 +598,37 @@ def _past_times(scene: Scene) -> np.ndarray | None:
     return None if t is None else t - t[-1]
 
 
-def _score_v2(scene, ref, agent, human, hc, ec, cfg: ScorerConfig) -> dict:
+def _score_v2(scenes, ref, agent, human, hc, ec, cfg: ScorerConfig) -> list[dict]:
     keys = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk")
 
-    def scored(rows: np.ndarray) -> dict[str, np.ndarray]:
-        m = _pair_metrics(scene, rows, cfg)
+    def scored(proposals: list[np.ndarray]) -> dict[str, np.ndarray]:
+        m = _chunk_metrics(scenes, proposals, cfg)
         mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
         m["ep"] = normalize_progress_v2(m["raw_progress"], mult, cfg.progress_distance_threshold)
         return m
 
-    m = scored(np.stack([ref, agent]))  # the agent's EP is normalised against the reference
-    agent_vals = {k: float(m[k][1]) for k in keys}
-    agent_vals["hc"] = hc
-    agent_vals["ec"] = float("nan") if ec is None else ec
-    if cfg.human_penalty_filter:
-        # The human is scored alone (its EP against its own progress) and without a past (HC 1).
-        h = scored(human[None])
-        human_vals = {k: float(h[k][0]) for k in keys}
-        human_vals["hc"] = 1.0
-        shown = {k: (1.0 if human_vals.get(k) == 0.0 else v) for k, v in agent_vals.items()}
-        used = shown if cfg.human_filter_recompute else agent_vals
-    else:
-        shown = used = agent_vals
-    arr = {k: np.array([v]) for k, v in used.items()}
-    score = float(aggregate_v2(arr, cfg.weights_v2, with_ec=ec is not None)[0])
-    row = {"token": scene.token, "valid": True, "error": ""}
-    row.update(shown)
-    row["score"] = score
-    return row
+    m = scored([ref, agent])  # the agent's EP is normalised against the reference
+    # The human is scored alone (its EP against its own progress) and without a past (HC 1).
+    h = scored([human]) if cfg.human_penalty_filter else None
+    out = []
+    for j, scene in enumerate(scenes):
+        agent_vals = {k: float(m[k][j, 1]) for k in keys}
+        agent_vals["hc"] = float(hc[j])
+        agent_vals["ec"] = float("nan") if ec[j] is None else ec[j]
+        if h is not None:
+            human_vals = {k: float(h[k][j, 0]) for k in keys}
+            human_vals["hc"] = 1.0
+            shown = {k: (1.0 if human_vals.get(k) == 0.0 else v) for k, v in agent_vals.items()}
+            used = shown if cfg.human_filter_recompute else agent_vals
+        else:
+            shown = used = agent_vals
+        arr = {k: np.array([v]) for k, v in used.items()}
+        score = float(aggregate_v2(arr, cfg.weights_v2, with_ec=ec[j] is not None)[0])
+        row = {"token": scene.token, "valid": True, "error": ""}
+        row.update(shown)
+        row["score"] = score
+        out.append(row)
+    return out
 
 
 def average_row(rows: Sequence[Mapping], keys: Sequence[str]) -> dict:

@@ -22,6 +22,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,6 +172,26 @@ def _solve(lhs: np.ndarray, rhs: np.ndarray, use_pinv: bool) -> np.ndarray:
     return np.linalg.solve(lhs, rhs[..., None])[..., 0]
 
 
+@functools.lru_cache(maxsize=16)
+def _velocity_fit_inverse(
+    m: int, dt: float, jerk_penalty: float, navsim_exact: bool, use_pinv: bool
+):
+    """Inverse of the velocity fit's normal matrix, which does not depend on the poses.
+
+    Row k of the design matrix is ``(cos h_k, sin h_k) * u_k`` with ``u_k = [dt, dt^2 (i < k)]``,
+    so ``A^T A = sum_k (cos^2 + sin^2) u_k u_k^T = U^T U`` for every trajectory: one inverse
+    (pinv, as NAVSIM, or a plain inverse for ``solve``) serves all of them. NAVSIM forms and
+    inverts it per trajectory; the two differ only by the round-off of ``cos^2 + sin^2``.
+    """
+    u = np.zeros((m, m))
+    u[:, 0] = dt
+    u[:, 1:] = dt**2 * np.tril(np.ones((m, m - 1)), -1)  # row k has ones in columns < k
+    r_mat = np.concatenate([np.zeros((m - 2, 1)), _banded_difference(m - 2, navsim_exact)], axis=1)
+    lhs = u.T @ u + jerk_penalty * (r_mat.T @ r_mat)
+    inverse = np.linalg.pinv(lhs) if use_pinv else np.linalg.inv(lhs)
+    return u, inverse
+
+
 def reference_profiles(poses: np.ndarray, cfg: LQRConfig) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles fitted to ``[B, N, 3]`` poses; each ``[B, N - 1]``."""
     dt = cfg.dt
@@ -179,20 +200,13 @@ def reference_profiles(poses: np.ndarray, cfg: LQRConfig) -> tuple[np.ndarray, n
     heading = poses[:, :-1, 2]
     b, m = heading.shape
     # Displacement k = (v0 + dt * sum_{i<k} a_i) * dt * (cos h_k, sin h_k); x = [v0, a_0..a_{M-2}].
-    cos, sin = np.cos(heading), np.sin(heading)
-    lower = np.tril(np.ones((m, m - 1)), -1)  # row k has ones in columns < k
-    a_mat = np.zeros((b, m, 2, m))
-    a_mat[:, :, 0, 0] = cos * dt
-    a_mat[:, :, 1, 0] = sin * dt
-    a_mat[:, :, 0, 1:] = cos[..., None] * dt**2 * lower
-    a_mat[:, :, 1, 1:] = sin[..., None] * dt**2 * lower
-    a_mat = a_mat.reshape(b, 2 * m, m)
-    y = xy_disp.reshape(b, 2 * m)
-    banded = _banded_difference(m - 2, cfg.navsim_exact)
-    r_mat = np.concatenate([np.zeros((m - 2, 1)), banded], axis=1)
-    at = a_mat.transpose(0, 2, 1)
-    lhs = at @ a_mat + cfg.jerk_penalty * (r_mat.T @ r_mat)
-    sol = _solve(lhs, (at @ y[..., None])[..., 0], cfg.solver == "pinv")
+    # A^T y = U^T (cos h * dx + sin h * dy); the normal matrix is the same for every row.
+    u, inverse = _velocity_fit_inverse(
+        m, dt, cfg.jerk_penalty, cfg.navsim_exact, cfg.solver == "pinv"
+    )
+    along = np.cos(heading) * xy_disp[..., 0] + np.sin(heading) * xy_disp[..., 1]  # [B, M]
+    # Row-wise products ([B, 1, M] stacks), so a row's result does not depend on the batch.
+    sol = ((along[:, None, :] @ u) @ inverse.T)[:, 0]
     velocity = np.cumsum(np.concatenate([sol[:, :1], sol[:, 1:] * dt], axis=1), axis=1)  # [B, M]
 
     # Heading displacement k = (kappa0 + dt * sum_{i<k} kr_i) * v_k * dt; x = [kappa0, kr_0..].

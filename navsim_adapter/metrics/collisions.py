@@ -1,8 +1,12 @@
-"""NC (``pdms.md`` 1.4) and TTC (1.8), vectorised over proposals, steps and tracks.
+"""NC (``pdms.md`` 1.4) and TTC (1.8), vectorised over proposals, steps, tracks and scenes.
 
 NAVSIM walks time steps in order and keeps an ignore list of tokens. Since an ignored token only
 affects later contacts with the same token, both metrics reduce to: judge each (proposal, track)
 pair at its *first* relevant contact. That is computed here with array ops instead of loops.
+
+The proposals of many scenes are judged in one call: ``scene_of[b]`` names the scene of
+proposal row ``b`` and the scenes' tracks are padded into one :class:`TrackBatch` (padding is
+never present, so it never hits).
 
 Examples:
     >>> import numpy as np
@@ -12,6 +16,9 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 
 from navsim_adapter.metrics.areas import EgoAreas
@@ -19,7 +26,16 @@ from navsim_adapter.metrics.boxes import boxes_intersect
 from navsim_adapter.scene import AGENT_TYPES, Observation
 from navsim_adapter.simulation import PACIFICA, StateIndex, VehicleParameters
 
-__all__ = ["CollisionConfig", "first_true", "no_at_fault_collision", "time_to_collision"]
+__all__ = [
+    "CollisionConfig",
+    "TrackBatch",
+    "first_true",
+    "no_at_fault_collision",
+    "time_to_collision",
+]
+
+#: nuPlan's Agent classes (``is_track_stopped`` judges them by speed, everything else is stopped).
+_AGENT_CLASSES = frozenset({"vehicle", "pedestrian", "bicycle"})
 
 
 class CollisionConfig:
@@ -31,6 +47,90 @@ class CollisionConfig:
     behind_deg = 150.0  # nuPlan is_agent_behind default angle_tolerance
     ahead_deg = 30.0  # nuPlan is_agent_ahead default angle_tolerance
     ttc_offsets = (0, 3, 6, 9)  # np.arange(0, 10, 3) steps of 0.1 s
+
+
+@dataclass
+class TrackBatch:
+    """The tracks of ``S`` scenes' observations, padded to ``N`` tracks and ``T`` steps.
+
+    Attributes:
+        xy: ``[S, T, N, 2]`` box centres. heading: ``[S, T, N]``.
+        present: ``[S, T, N]`` bool (False for padding and past a scene's last step).
+        half_length, half_width: ``[S, N]`` first-seen half sizes.
+        first_speed: ``[S, N]`` speed at first appearance (nuPlan ``is_track_stopped`` reads it).
+        is_agent: ``[S, N]`` in nuPlan ``AGENT_TYPES`` (an at-fault hit gives 0, else 0.5).
+        agent_class: ``[S, N]`` an nuPlan Agent (vehicle, pedestrian, bicycle).
+        num_steps: ``[S]`` each scene's observation length.
+    """
+
+    xy: np.ndarray
+    heading: np.ndarray
+    present: np.ndarray
+    half_length: np.ndarray
+    half_width: np.ndarray
+    first_speed: np.ndarray
+    is_agent: np.ndarray
+    agent_class: np.ndarray
+    num_steps: np.ndarray
+
+    @classmethod
+    def stack(cls, observations: Sequence[Observation]) -> TrackBatch:
+        s = len(observations)
+        n = max((len(o) for o in observations), default=0)
+        t = max((o.num_steps for o in observations), default=0)
+        out = cls(
+            xy=np.zeros((s, t, n, 2)),
+            heading=np.zeros((s, t, n)),
+            present=np.zeros((s, t, n), dtype=bool),
+            half_length=np.zeros((s, n)),
+            half_width=np.zeros((s, n)),
+            first_speed=np.zeros((s, n)),
+            is_agent=np.zeros((s, n), dtype=bool),
+            agent_class=np.zeros((s, n), dtype=bool),
+            num_steps=np.array([o.num_steps for o in observations], dtype=np.int64),
+        )
+        for i, o in enumerate(observations):
+            k, steps = len(o), o.num_steps
+            if k == 0:
+                continue
+            out.xy[i, :steps, :k] = o.xy
+            out.heading[i, :steps, :k] = o.heading
+            out.present[i, :steps, :k] = o.present
+            out.half_length[i, :k] = o.size[:, 0] / 2
+            out.half_width[i, :k] = o.size[:, 1] / 2
+            out.first_speed[i, :k] = o.first_speed()
+            out.is_agent[i, :k] = [c in AGENT_TYPES for c in o.types]
+            out.agent_class[i, :k] = [c in _AGENT_CLASSES for c in o.types]
+        return out
+
+    @property
+    def num_tracks(self) -> int:
+        return int(self.present.shape[2])
+
+    def select(self, keep: np.ndarray) -> TrackBatch:
+        """The tracks where ``keep`` (``[S, N]`` bool), packed to the front, padding the rest."""
+        n = int(keep.sum(1).max()) if keep.size else 0
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :n]  # kept tracks first, in order
+        valid = np.take_along_axis(keep, order, 1)
+
+        def per_track(a: np.ndarray) -> np.ndarray:
+            return np.take_along_axis(a, order, 1)
+
+        def per_step(a: np.ndarray) -> np.ndarray:
+            idx = order[:, None, :, None] if a.ndim == 4 else order[:, None, :]
+            return np.take_along_axis(a, idx, 2)
+
+        return TrackBatch(
+            xy=per_step(self.xy),
+            heading=per_step(self.heading),
+            present=per_step(self.present) & valid[:, None, :],
+            half_length=per_track(self.half_length),
+            half_width=per_track(self.half_width),
+            first_speed=per_track(self.first_speed),
+            is_agent=per_track(self.is_agent),
+            agent_class=per_track(self.agent_class),
+            num_steps=self.num_steps,
+        )
 
 
 def first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,45 +146,58 @@ def _angle_to(ego_pose: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
     return np.abs((ang + np.pi) % (2 * np.pi) - np.pi)
 
 
-def _valid_tracks(obs: Observation, exclude_tokens: frozenset[str]) -> np.ndarray:
-    keep = np.array([tok not in exclude_tokens for tok in obs.tokens], dtype=bool)
-    return keep
+def _batch(obs: Observation | TrackBatch, scene_of: np.ndarray | None, rows: int):
+    tracks = obs if isinstance(obs, TrackBatch) else TrackBatch.stack([obs])
+    scene_of = np.zeros(rows, dtype=np.int64) if scene_of is None else np.asarray(scene_of)
+    return tracks, scene_of
 
 
-def _near_tracks(corners: np.ndarray, obs: Observation, steps: int, margin: float) -> np.ndarray:
-    """Indices of tracks whose boxes can reach the ego's swept bounding box (+ ``margin``).
+def _near_tracks(
+    corners: np.ndarray,
+    tracks: TrackBatch,
+    scene_of: np.ndarray,
+    steps: int,
+    margin: np.ndarray | float,
+) -> np.ndarray:
+    """``[S, N]`` whether a track's box can reach its scene's swept ego bounding box (+ margin).
 
     A cheap conservative prefilter: a track whose every present position over ``steps`` lies
-    outside the axis-aligned box around all ego corners, grown by the track's half diagonal
-    and ``margin``, cannot intersect any ego (or projected ego) box, so dropping it changes no
-    result.
+    outside the axis-aligned box around all ego corners of its scene, grown by the track's
+    half diagonal and ``margin`` (``[S]`` or a number), cannot intersect any ego (or projected
+    ego) box, so dropping it changes no result.
     """
-    pts = corners[..., :4, :].reshape(-1, 2)
-    lo, hi = pts.min(0) - margin, pts.max(0) + margin
-    xy = obs.xy[:steps]
-    r = 0.5 * np.hypot(obs.size[:, 0], obs.size[:, 1])  # [N]
-    inside = np.all((xy >= lo - r[None, :, None]) & (xy <= hi + r[None, :, None]), axis=-1)
-    return np.nonzero((inside & obs.present[:steps]).any(0))[0]
+    s = tracks.present.shape[0]
+    pts = corners[..., :4, :].reshape(len(corners), -1, 2)
+    lo = np.full((s, 2), np.inf)
+    hi = np.full((s, 2), -np.inf)
+    np.minimum.at(lo, scene_of, pts.min(1))
+    np.maximum.at(hi, scene_of, pts.max(1))
+    margin = np.broadcast_to(np.asarray(margin, dtype=np.float64), (s,))[:, None]
+    lo, hi = lo - margin, hi + margin
+    xy = tracks.xy[:, :steps]  # [S, steps, N, 2]
+    r = np.hypot(tracks.half_length, tracks.half_width)[:, None, :, None]  # [S, 1, N, 1]
+    inside = np.all((xy >= lo[:, None, None] - r) & (xy <= hi[:, None, None] + r), axis=-1)
+    return (inside & tracks.present[:, :steps]).any(1)
 
 
 def no_at_fault_collision(
     states: np.ndarray,
     corners: np.ndarray,
     areas: EgoAreas,
-    obs: Observation,
+    obs: Observation | TrackBatch,
     *,
-    ignore_tokens: frozenset[str] = frozenset(),
+    scene_of: np.ndarray | None = None,
     vehicle: VehicleParameters = PACIFICA,
     cfg: type[CollisionConfig] = CollisionConfig,
 ) -> np.ndarray:
     """``[P]`` NC in {0, 0.5, 1}.
 
     Args:
-        states: ``[P, T, 11]`` simulated states (T <= obs.num_steps).
+        states: ``[P, T, 11]`` simulated states (T <= the observation's steps).
         corners: ``[P, T, 5, 2]`` ego corners and centre.
         areas: per-state map flags.
-        obs: the scoring observation.
-        ignore_tokens: tokens skipped entirely (red-light tokens, pre-collided tracks).
+        obs: the scoring observation, or the padded tracks of several scenes.
+        scene_of: ``[P]`` scene of each row in ``obs`` (a :class:`TrackBatch`); default all 0.
         vehicle: ego dimensions.
         cfg: thresholds.
 
@@ -92,50 +205,51 @@ def no_at_fault_collision(
         ``[P]`` float scores.
     """
     p, t = states.shape[:2]
-    if len(obs) == 0:
-        return np.ones(p)
-    # First-seen speed is a property of the whole track: take it before subsetting the tracks.
-    first_speed_all = obs.first_speed()
-    near = _near_tracks(corners, obs, t, 0.0)
-    obs, first_speed_all = obs.select(near), first_speed_all[near]
-    if len(obs) == 0:
+    tracks, scene_of = _batch(obs, scene_of, p)
+    if tracks.num_tracks:
+        tracks = tracks.select(_near_tracks(corners, tracks, scene_of, t, 0.0))
+    if tracks.num_tracks == 0:
         return np.ones(p)
     hl, hw = vehicle.length / 2, vehicle.width / 2
     center = corners[:, :, 4]  # [P, T, 2]
     heading = states[..., StateIndex.HEADING]
-    oxy, oh = obs.xy[:t], obs.heading[:t]  # [T, N, 2], [T, N]
-    ol, ow = obs.size[:, 0] / 2, obs.size[:, 1] / 2
+    oxy, oh = tracks.xy[scene_of, :t], tracks.heading[scene_of, :t]  # [P, T, N, 2], [P, T, N]
+    ol, ow = tracks.half_length[scene_of, None], tracks.half_width[scene_of, None]  # [P, 1, N]
     hits = boxes_intersect(
-        center[:, :, None], heading[:, :, None], hl, hw, oxy[None], oh[None], ol, ow
+        center[:, :, None], heading[:, :, None], hl, hw, oxy, oh, ol, ow
     )  # [P, T, N]
-    hits &= obs.present[None, :t]
-    hits &= _valid_tracks(obs, ignore_tokens)[None, None]
+    hits &= tracks.present[scene_of, :t]
     first, any_hit = first_true(hits.transpose(0, 2, 1))  # [P, N]
     pi, ni = np.nonzero(any_hit)
     if len(pi) == 0:
         return np.ones(p)
-    ti = first[pi, ni]
+    ti, si = first[pi, ni], scene_of[pi]
     state = states[pi, ti]
     ego_speed = np.hypot(state[:, StateIndex.VELOCITY_X], state[:, StateIndex.VELOCITY_Y])
-    is_agent = np.array([obs.types[i] in AGENT_TYPES for i in ni], dtype=bool)
     # nuPlan is_track_stopped: any non-Agent is stopped; Agents by their first-seen speed.
-    agent_class = np.isin(
-        np.asarray(obs.types, dtype=object)[ni], ["vehicle", "pedestrian", "bicycle"]
+    track_stopped = ~tracks.agent_class[si, ni] | (
+        tracks.first_speed[si, ni] <= cfg.stopped_track_speed
     )
-    track_stopped = ~agent_class | (first_speed_all[ni] <= cfg.stopped_track_speed)
-    track_xy = oxy[ti, ni]
+    track_xy = tracks.xy[si, ti, ni]
     behind = _angle_to(state[:, :3], track_xy) > np.deg2rad(cfg.behind_deg)
     # Front bumper: the FL-FR segment, a zero-length box at the front-centre.
     front_center = center[pi, ti] + hl * np.stack(
         [np.cos(heading[pi, ti]), np.sin(heading[pi, ti])], -1
     )
     front = boxes_intersect(
-        front_center, heading[pi, ti], 0.0, hw, track_xy, oh[ti, ni], ol[ni], ow[ni]
+        front_center,
+        heading[pi, ti],
+        0.0,
+        hw,
+        track_xy,
+        tracks.heading[si, ti, ni],
+        tracks.half_length[si, ni],
+        tracks.half_width[si, ni],
     )
     lateral_fault = areas.multiple_lanes[pi, ti] | areas.non_drivable[pi, ti]
     stopped_ego = ego_speed <= cfg.stopped_ego_speed
     at_fault = ~stopped_ego & (track_stopped | (~behind & (front | lateral_fault)))
-    score_if_fault = np.where(is_agent, 0.0, 0.5)
+    score_if_fault = np.where(tracks.is_agent[si, ni], 0.0, 0.5)
     per_pair = np.where(at_fault, score_if_fault, 1.0)
     out = np.ones(p)
     np.minimum.at(out, pi, per_pair)
@@ -146,10 +260,10 @@ def time_to_collision(
     states: np.ndarray,
     corners: np.ndarray,
     areas: EgoAreas,
-    obs: Observation,
+    obs: Observation | TrackBatch,
     *,
     num_states: int | None = None,
-    ignore_tokens: frozenset[str] = frozenset(),
+    scene_of: np.ndarray | None = None,
     vehicle: VehicleParameters = PACIFICA,
     cfg: type[CollisionConfig] = CollisionConfig,
 ) -> np.ndarray:
@@ -159,9 +273,10 @@ def time_to_collision(
         states: ``[P, T, 11]`` simulated states.
         corners: ``[P, T, 5, 2]`` ego corners and centre.
         areas: per-state map flags.
-        obs: the observation; state t with offset k is tested against step t + k.
+        obs: the observation (or the padded tracks of several scenes); state t with offset k is
+            tested against step t + k.
         num_states: states evaluated (default: all that fit, ``min(T, T_obs - 9)``; v2 gives 32).
-        ignore_tokens: tokens never considered.
+        scene_of: ``[P]`` scene of each row in ``obs`` (a :class:`TrackBatch`); default all 0.
         vehicle: ego dimensions.
         cfg: thresholds.
 
@@ -169,47 +284,58 @@ def time_to_collision(
         ``[P]`` float scores.
     """
     p, t_all = states.shape[:2]
+    tracks, scene_of = _batch(obs, scene_of, p)
     offsets = np.asarray(cfg.ttc_offsets)
-    t = min(t_all, obs.num_steps - int(offsets.max())) if num_states is None else num_states
-    if len(obs) == 0 or t <= 0:
+    reach_steps = int(offsets.max())
+    if num_states is None:
+        t_scene = np.minimum(t_all, tracks.num_steps - reach_steps)  # [S]
+    else:
+        t_scene = np.full(len(tracks.num_steps), num_states)
+    t = int(t_scene.max(initial=0))
+    if tracks.num_tracks == 0 or t <= 0:
         return np.ones(p)
     # Projected boxes reach at most speed * 0.9 s beyond the swept ego boxes.
-    max_speed = float(
-        np.hypot(states[:, :t, StateIndex.VELOCITY_X], states[:, :t, StateIndex.VELOCITY_Y]).max()
-    )
+    speed_all = np.hypot(states[:, :t, StateIndex.VELOCITY_X], states[:, :t, StateIndex.VELOCITY_Y])
+    max_speed = np.zeros(len(t_scene))
+    np.maximum.at(max_speed, scene_of, speed_all.max(1))
     reach = max_speed * float(offsets.max()) * 0.1
-    obs = obs.select(_near_tracks(corners[:, :t], obs, t + int(offsets.max()), reach))
-    n = len(obs)
-    if n == 0:
+    tracks = tracks.select(_near_tracks(corners[:, :t], tracks, scene_of, t + reach_steps, reach))
+    if tracks.num_tracks == 0:
         return np.ones(p)
+    n = tracks.num_tracks
     hl, hw = vehicle.length / 2, vehicle.width / 2
     st = states[:, :t]
     heading = st[..., StateIndex.HEADING]
-    speed = np.hypot(st[..., StateIndex.VELOCITY_X], st[..., StateIndex.VELOCITY_Y])  # [P, t]
+    speed = speed_all  # [P, t]
     dxy = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]  # per second
     dt = 0.1
     centers = corners[:, :t, None, 4] + dxy[:, :, None] * (offsets * dt)[None, None, :, None]
-    obs_idx = np.arange(t)[:, None] + offsets[None]  # [t, K]
-    oxy, oh, present = obs.xy[obs_idx], obs.heading[obs_idx], obs.present[obs_idx]  # [t, K, N]
-    ol, ow = obs.size[:, 0] / 2, obs.size[:, 1] / 2
+    steps = tracks.present.shape[1]
+    obs_idx = np.minimum(np.arange(t)[:, None] + offsets[None], steps - 1)  # [t, K]
+    at = (scene_of[:, None, None], obs_idx[None])
+    oxy, oh, present = tracks.xy[at], tracks.heading[at], tracks.present[at]  # [P, t, K, N]
+    ol = tracks.half_length[scene_of, None, None]  # [P, 1, 1, N]
+    ow = tracks.half_width[scene_of, None, None]
     hits = boxes_intersect(
-        centers[..., None, :], heading[:, :, None, None], hl, hw, oxy[None], oh[None], ol, ow
+        centers[..., None, :], heading[:, :, None, None], hl, hw, oxy, oh, ol, ow
     )  # [P, t, K, N]
-    hits &= present[None]
-    hits &= _valid_tracks(obs, ignore_tokens)[None, None, None]
+    hits &= present
     hits &= (speed >= cfg.stopped_speed_threshold)[:, :, None, None]
-    # A hit counts if the track is ahead, or ego is in multiple lanes / off-road / its rear axle in
-    # an intersection and the track is not behind. The track heading is the first-seen one; only
-    # the centroid (current step) enters the angle test.
-    rear = st[..., :3][:, :, None, None]  # [P, t, 1, 1, 3]
-    ang = _angle_to(rear, oxy[None])  # [P, t, K, N]
-    ahead = ang < np.deg2rad(cfg.ahead_deg)
-    not_behind = ang <= np.deg2rad(cfg.behind_deg)
-    flag = (areas.multiple_lanes | areas.non_drivable | areas.rear_axle_in_intersection)[:, :t]
-    counts = ahead | (flag[:, :, None, None] & not_behind)
+    hits &= (np.arange(t)[None] < t_scene[scene_of, None])[:, :, None, None]
     # Each token is judged at its first hit in (t, k) order; a non-counting hit ignores it later.
-    flat_hits = hits.transpose(0, 3, 1, 2).reshape(p, n, -1)
-    first, any_hit = first_true(flat_hits)
-    flat_counts = counts.transpose(0, 3, 1, 2).reshape(p, n, -1)
-    fatal = any_hit & np.take_along_axis(flat_counts, first[..., None], -1)[..., 0]
-    return np.where(fatal.any(-1), 0.0, 1.0)
+    first, any_hit = first_true(hits.transpose(0, 3, 1, 2).reshape(p, n, -1))  # [P, N]
+    pi, ni = np.nonzero(any_hit)
+    if len(pi) == 0:
+        return np.ones(p)
+    ti, ki = np.divmod(first[pi, ni], len(offsets))
+    # It counts if the track is ahead, or ego is in multiple lanes / off-road / its rear axle
+    # in an intersection and the track is not behind. Only the centroid (at step t + k) enters
+    # the angle test, from the rear axle of state t.
+    ang = _angle_to(st[pi, ti, :3], oxy[pi, ti, ki, ni])
+    flag = areas.multiple_lanes | areas.non_drivable | areas.rear_axle_in_intersection
+    counts = (ang < np.deg2rad(cfg.ahead_deg)) | (
+        flag[pi, ti] & (ang <= np.deg2rad(cfg.behind_deg))
+    )
+    out = np.ones(p)
+    out[pi[counts]] = 0.0
+    return out

@@ -64,9 +64,11 @@ def traffic_light_compliance(corners: np.ndarray, red_polys: list[list]) -> np.n
     return out
 
 
-def centerline_deviation(corners: np.ndarray, centerline: LineString) -> np.ndarray:
-    """``[P, T]`` distance of the ego centre to the centerline."""
+def centerline_deviation(corners: np.ndarray, centerline: LineString | np.ndarray) -> np.ndarray:
+    """``[P, T]`` distance of the ego centre to the centerline (one line, or ``[P]`` lines)."""
     pts = shapely.points(corners[:, :, BBox.CENTER])
+    if isinstance(centerline, np.ndarray):
+        centerline = centerline[:, None]
     return shapely.distance(pts, centerline)
 
 

@@ -9,10 +9,18 @@ from navsim_adapter.pdms import (
     aggregate_v1,
     aggregate_v2,
     average_row,
+    batch_metrics,
     check_plan,
+    proposal_metrics,
     score_batch,
 )
-from navsim_adapter.testing import agent, straight_scene
+from navsim_adapter.testing import (
+    agent,
+    kinematic_states,
+    observation_from_tracks,
+    straight_map,
+    straight_scene,
+)
 
 
 def cv_plan(speed):
@@ -71,6 +79,37 @@ def test_scene_score_is_independent_of_the_batch():
     for scene in (a, b, c):
         alone = score_batch([scene], plans)[0]
         assert alone == together[scene.token]
+
+
+@pytest.mark.parametrize("version", ["v1.1", "v2"])
+def test_metrics_of_scenes_batched_together_equal_each_scene_alone(version):
+    # Different maps, routes, track counts (0, 1, 4) and observation lengths (51, 61) in one
+    # call: the padding of tracks and steps and the per-scene map windows change nothing.
+    a = straight_scene(10.0, [agent("car", x=25.0, vx=4.0)], token="a")
+    b = straight_scene(8.0, token="b", map_api=straight_map(extra_lanes=2), y=3.5)
+    b.route_lane_ids = ["lane_1"]
+    cars = [agent("car", x=float(x), y=y, vx=v) for x, y, v in [(-12, 3.5, 14), (6, 0.0, 0.0),
+            (30, 3.5, 2.0), (18, -3.0, 1.0)]]  # fmt: skip
+    c = straight_scene(12.0, cars, token="c")
+    c.observation = observation_from_tracks(cars, num_steps=61)
+    scenes = [a, b, c]
+    proposals = [
+        np.concatenate([kinematic_states(10.0), kinematic_states(10.0, y=1.8)]),
+        np.concatenate([kinematic_states(8.0, y=3.5), kinematic_states(4.0, y=5.0, heading=0.1)]),
+        np.concatenate([kinematic_states(12.0), kinematic_states(3.0, accel=-1.0)]),
+    ]
+    together = batch_metrics(
+        scenes,
+        np.concatenate(proposals),
+        np.repeat(np.arange(3), 2),
+        [s.observation for s in scenes],
+        version=version,
+    )
+    assert (together["nc"] < 1).any() and (together["ttc"] < 1).any()  # contacts were judged
+    for i, (scene, states) in enumerate(zip(scenes, proposals, strict=True)):
+        alone = proposal_metrics(scene, states, scene.observation, version=version)
+        for key, value in together.items():
+            np.testing.assert_array_equal(value[2 * i : 2 * i + 2], alone[key], err_msg=key)
 
 
 def test_bad_inputs_give_errors_and_the_rest_is_scored():

@@ -128,7 +128,11 @@ def test_track_prefilter_changes_nothing(monkeypatch):
         [kinematic_states(10.0), kinematic_states(6.0, y=1.0), kinematic_states(3.0, accel=-1.0)]
     )
     fast = metrics(states, tracks)
-    monkeypatch.setattr(C, "_near_tracks", lambda corners, obs, steps, margin: np.arange(len(obs)))
+
+    def keep_all(corners, tracks, scene_of, steps, margin):
+        return np.ones(tracks.present.shape[::2], dtype=bool)  # [S, N]
+
+    monkeypatch.setattr(C, "_near_tracks", keep_all)
     slow = metrics(states, tracks)
     assert fast["nc"].tolist() == slow["nc"].tolist()
     assert fast["ttc"].tolist() == slow["ttc"].tolist()
