@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -37,6 +38,25 @@ from tests.navsim_adapter import devkit_standins as dk  # noqa: E402
 STANDINS = ("tests.navsim_adapter.devkit_standins",)
 
 
+def build_cache(root: Path, args) -> list[Path]:
+    """``args.tokens`` cache files under ``root`` from ``args.base`` distinct scenes."""
+    scenes = with_agents(build_scenes(args.base), args.agents)
+    refs = plan_pdm_closed_batch(scenes)
+    blobs = []
+    for s, ref in zip(scenes, refs, strict=True):
+        path = dk.write_cache(dk.metric_cache_from_scene(s, ref, root=root), root, "x", "x")
+        blobs.append(path.read_bytes())
+    shutil.rmtree(root / "x")
+    paths = []
+    for i in range(args.tokens):
+        path = root / f"log_{i // 200:03d}" / "unknown" / f"tok{i:06d}" / "metric_cache.pkl"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(blobs[i % len(blobs)])
+        paths.append(path)
+    dk.write_metadata(root, paths)
+    return paths
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tokens", type=int, default=12146)
@@ -45,29 +65,27 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--source-sample", type=int, default=600)
     ap.add_argument("--dir", type=Path, default=None, help="keep the cache here (default: tmp)")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="the cache in --dir exists already: only compile and score (no rebuilding)",
+    )
     args = ap.parse_args()
     print(f"machine: {os.cpu_count()} CPUs; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
     print(f"load average at start: {os.getloadavg()}")
-    scenes = with_agents(build_scenes(args.base), args.agents)
-    refs = plan_pdm_closed_batch(scenes)
     tmp = tempfile.mkdtemp() if args.dir is None else str(args.dir)
     root = Path(tmp)
     try:
-        blobs = []
-        for s, ref in zip(scenes, refs, strict=True):
-            path = dk.write_cache(dk.metric_cache_from_scene(s, ref, root=root), root, "x", "x")
-            blobs.append(path.read_bytes())
-        shutil.rmtree(root / "x")
-        paths = []
-        for i in range(args.tokens):
-            path = root / f"log_{i // 200:03d}" / "unknown" / f"tok{i:06d}" / "metric_cache.pkl"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(blobs[i % len(blobs)])
-            paths.append(path)
-        dk.write_metadata(root, paths)
+        if args.reuse:
+            paths = sorted(root.glob("log_*/unknown/*/metric_cache.pkl"))
+        else:
+            paths = build_cache(root, args)
         size = sum(p.stat().st_size for p in paths)
         kw = dict(extra_modules=STANDINS, progress=False, workers=args.workers)
+        rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         out, t_comp, c_comp = timed(lambda: compile_metric_cache(root, **kw))
+        rss_compile = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        rss_workers = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         store = sum(p.stat().st_size for p in out.iterdir())
         (scenes_c, notes), t_open, c_open = timed(lambda: scenes_for_scoring(root, progress=False))
         assert not [n for n in notes if "compiled" in n], notes
@@ -82,7 +100,10 @@ def main() -> None:
     finally:
         if args.dir is None:
             shutil.rmtree(tmp, ignore_errors=True)
-    n = args.tokens
+    n = len(paths)
+    print(f"peak RSS (MiB): this process {rss_before:.0f} before the compile, {rss_compile:.0f} "
+          f"after it; largest decoding worker {rss_workers:.0f}; after scoring "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")  # fmt: skip
     print(f"{n} tokens ({args.base} distinct scenes, {args.agents + 1} tracks each)")
     print(f"cache {size / 2**20:.0f} MiB of pickles; compiled store {store / 2**20:.0f} MiB")
     print("| step | wall s | tokens/s (wall) | CPU-ms/token (this process + children) |")

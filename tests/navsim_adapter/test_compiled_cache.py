@@ -140,3 +140,38 @@ def test_cli_compiles(tmp_path, cache_dir, capsys):
     assert main(argv) == 0
     assert "compiled 3 tokens" in capsys.readouterr().out
     assert open_compiled(root).tokens == open_compiled(cache_dir).tokens
+
+
+def test_the_compile_streams_and_keeps_no_decoded_scene(tmp_path, cache_dir, monkeypatch):
+    # Each decoded scene must be released once its columns are written: when scene k is
+    # handed over, at most the one before it is still alive (the loop variable; decoding
+    # chunks are 1 token here), so memory does not grow with the cache as it did when every
+    # scene was held until the columns were written. The streamed store equals the fixture's.
+    import gc
+    import shutil
+    import weakref
+
+    import navsim_adapter.compiled_cache as cc
+
+    root = tmp_path / "cache"
+    shutil.copytree(cache_dir, root)
+    real = cc.iter_metric_cache_scenes
+    seen: list[weakref.ref] = []
+    alive_at_handover: list[int] = []
+
+    def watched(*args, **kwargs):
+        for token, scene in real(*args, **kwargs):
+            gc.collect()
+            alive_at_handover.append(sum(r() is not None for r in seen))
+            seen.append(weakref.ref(scene))
+            yield token, scene
+            del scene
+
+    monkeypatch.setattr(cc, "iter_metric_cache_scenes", watched)
+    compile_metric_cache(root, extra_modules=STANDINS, progress=False)
+    assert len(seen) == 3 and max(alive_at_handover) <= 1
+    streamed, before = open_compiled(root), open_compiled(cache_dir)
+    assert streamed.tokens == before.tokens
+    for name in before._a:
+        np.testing.assert_array_equal(streamed._a[name], before._a[name], err_msg=name)
+    assert streamed._m == before._m  # strings, routes and previous-token links
