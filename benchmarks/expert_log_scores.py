@@ -5,13 +5,16 @@
 Plans the episodes as ``bevad collect --episodes N --seed S`` does, simulates them with the expert
 (without rendering: the human planner needs no images), turns each into scorer scenes as
 ``bevad score --scenes LOGS --planner human`` does (``navsim_adapter.world_scenes``) and scores
-the logged ego future. Prints the mean NC, DAC, DDC and PDMS and every failing scene with its
-scenario and map. The same numbers come from collecting the logs and scoring them, only slower.
+the logged ego future. Prints the mean NC, DAC, DDC and PDMS, the same per scenario, and every
+failing scene with its scenario and map; ``--csv`` writes every scene's row. The same numbers come
+from collecting the logs and scoring them, only slower. ``--only 4,30`` scores only those
+episode indices (of the same plan, so their seeds and tokens are unchanged).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 from collections import defaultdict
 
 import numpy as np
@@ -26,14 +29,26 @@ from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
 METRICS = ("nc", "dac", "ddc")
 
 
+def _means(rows) -> str:
+    return ", ".join(
+        f"{k.upper()} {float(np.mean([r[k] for r in rows])):.4f}" for k in (*METRICS, "score")
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=48)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--max-frames", type=int, default=150)
+    p.add_argument("--only", default="", help="comma-separated episode indices to score")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--csv", default="", help="write every scene's row here")
     args = p.parse_args()
+    only = {int(i) for i in args.only.split(",") if i.strip()}
     scenes, owner, apis = [], {}, {}
     for task in WorldSource().plan(args.episodes, None, args.seed, None):
+        if only and task.index not in only:
+            continue
         world = World(task.spec, seed=task.seed)
         frames = [world.reset()]
         while not world.done and len(frames) < args.max_frames:
@@ -42,20 +57,31 @@ def main() -> None:
         if mid not in apis:  # through the map dict, as a log's map attachment
             apis[mid] = map_api_from_roadmap(RoadMap.from_dict(world.map.to_dict()))
         for s in scenes_from_frames(frames, world.info, apis[mid], f"episode_{task.index:06d}"):
-            owner[s.token] = (task.scenario, mid)
+            owner[s.token] = (task.scenario, mid, task.index)
             scenes.append(s)
-    rows = score_scenes(scenes, planner=load_planner("human"), workers=1, progress=False)
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in (*METRICS, "score")}
-    print(f"{len(rows)} scenes: " + ", ".join(f"{k.upper()} {v:.4f}" for k, v in mean.items()))
+    rows = score_scenes(scenes, planner=load_planner("human"), workers=args.workers, progress=False)
+    print(f"{len(rows)} scenes: {_means(rows)}")
+    per_scenario = defaultdict(list)
+    for r in rows:
+        per_scenario[owner[r["token"]][0]].append(r)
+    for scenario, rs in sorted(per_scenario.items()):
+        print(f"  {scenario}: {len(rs)} scenes: {_means(rs)}")
     failing = defaultdict(list)
     for r in rows:
         bad = {k: r[k] for k in METRICS if r[k] < 1}
         if bad:
             failing[owner[r["token"]]].append(f"{r['token']} {bad}")
-    for (scenario, mid), lines in sorted(failing.items()):
-        print(f"{scenario} ({mid}): {len(lines)} scenes")
+    for (scenario, mid, index), lines in sorted(failing.items()):
+        print(f"{scenario} (episode {index}, {mid}): {len(lines)} scenes")
         for line in lines:
             print(f"  {line}")
+    if args.csv:
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["token", "scenario", "map", *METRICS, "score"])
+            for r in rows:
+                sc, mid, _ = owner[r["token"]]
+                w.writerow([r["token"], sc, mid, *(r[k] for k in METRICS), r["score"]])
 
 
 if __name__ == "__main__":

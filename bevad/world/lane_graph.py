@@ -290,8 +290,39 @@ class RoadMap:
 
     # --- layers --------------------------------------------------------------------------------
     def _roadblock_polygon(self, rb: Roadblock) -> Polygon:
-        poly = unary_union([self.lanes[i].polygon.buffer(0.05) for i in rb.lane_ids])
+        parts = [self.lanes[i].polygon.buffer(0.05) for i in rb.lane_ids]
+        edge = float(self.meta.get("road_edge", 0.0))
+        if edge > 0.0 and not rb.is_connector:
+            parts += [
+                strip.buffer(0.05) for i in rb.lane_ids for strip in self._edge_strips(i, edge)
+            ]
+        poly = unary_union(parts)
         return poly if isinstance(poly, Polygon) else poly.convex_hull
+
+    def _edge_strips(self, lane_id: int, edge: float) -> list[Polygon]:
+        """Paved strips ``edge`` wide beyond a driving lane's outer edges (the road's edge).
+
+        A driving lane is outermost on its right when no lane (driving, parking or shoulder) is
+        to its right, and on its left when it has neither a left neighbour nor an oncoming lane
+        (one-way roads, the ramps). Parking and shoulder strips are margin enough themselves.
+        """
+        ln = self.lanes[lane_id]
+        if ln.kind != "driving":
+            return []
+        out = []
+        for side, outer in (
+            (-1.0, ln.right_id is None),
+            (1.0, ln.left_id is None and ln.opposite_id is None),
+        ):
+            if not outer:
+                continue
+            inner = offset_polyline(ln.centerline, side * ln.width / 2)
+            far = offset_polyline(ln.centerline, side * (ln.width / 2 + edge))
+            strip = Polygon(np.concatenate([inner, far[::-1]]))
+            if not strip.is_valid:  # a tight bend folds the offset line
+                strip = strip.buffer(0)
+            out.append(strip)
+        return out
 
     def _layer_items(self, layer: str) -> tuple[list[int], list[Any]]:
         if layer == "LANE":

@@ -41,6 +41,12 @@ __all__ = ["BUILTIN_MAPS", "EVAL_MAPS", "TRAIN_MAPS", "MapConfig", "generate_map
 
 LANE_WIDTH = 3.5
 EXTRA_WIDTH = {"parking": 2.6, "shoulder": 2.8}
+#: Paved road surface beyond the outer edge line of a driving lane (gutter, kerb offset; on the
+#: ramps their shoulders), and round every junction's connectors (the kerb returns). The PDMS
+#: scorer re-simulates a logged future with NAVSIM's LQR tracker, which runs 0.5-0.8 m wide of
+#: the logged path in tight turns and on the ramps; with the road ending at the edge line the
+#: expert's own log left the road there (docs/world.md, "The expert's own log scored open loop").
+ROAD_EDGE = 1.0
 
 
 @dataclass
@@ -421,7 +427,7 @@ class _Builder:
             self._repair(info, conns, xid)
             hull = [self.lanes[c].polygon for c in conns]
             pts = np.concatenate([shapely.get_coordinates(p) for p in hull])
-            poly = MultiPoint(pts).convex_hull
+            poly = MultiPoint(pts).convex_hull.buffer(ROAD_EDGE, quad_segs=4)
             self.intersections[xid] = Intersection(xid, center, control, conns, poly, n_arms)
             if control != "none":
                 self._controls(xid, info, control, center)
@@ -534,7 +540,12 @@ class _Builder:
         if self.cfg.highway:
             self.split_links()
         self.junctions()
-        meta = {"seed": self.seed, "grid": list(self.cfg.grid), "highway": self.cfg.highway}
+        meta = {
+            "seed": self.seed,
+            "grid": list(self.cfg.grid),
+            "highway": self.cfg.highway,
+            "road_edge": ROAD_EDGE,
+        }
         return RoadMap(
             self.map_id,
             self.lanes,

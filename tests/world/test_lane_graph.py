@@ -173,3 +173,76 @@ def test_offset_polyline_keeps_distance():
     pts = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 10.0]])
     off = offset_polyline(pts, -1.5)
     assert np.allclose(off[0], [0.0, -1.5])
+
+
+def _straight_road_map(road_edge: float | None) -> RoadMap:
+    """Along +x: a two-way road (lane 0 east, y = -1.75, with a parking strip 1 on its right;
+    lane 2 west, y = +1.75) and a one-way lane 3 (east, y = 30)."""
+    from bevad.world.lane_graph import Lane, Roadblock
+
+    x = np.linspace(0.0, 100.0, 51)
+
+    def line(y):
+        return np.stack([x, np.full_like(x, y)], -1)
+
+    lanes = {
+        0: Lane(0, 0, line(-1.75), 3.5, 10.0, right_id=1, opposite_id=2),
+        1: Lane(1, 0, line(-4.8), 2.6, 4.0, kind="parking", left_id=0),
+        2: Lane(2, 1, line(1.75)[::-1].copy(), 3.5, 10.0, opposite_id=0),
+        3: Lane(3, 2, line(30.0), 3.5, 10.0),
+    }
+    roadblocks = {0: Roadblock(0, [0, 1]), 1: Roadblock(1, [2]), 2: Roadblock(2, [3])}
+    meta = {} if road_edge is None else {"road_edge": road_edge}
+    return RoadMap("toy", lanes, roadblocks, {}, {}, {}, {}, {}, np.zeros((0, 3)), meta)
+
+
+def test_road_edge_paves_only_the_outer_edges_of_driving_lanes():
+    m = _straight_road_map(1.0)
+
+    def inside(rb, y):
+        return m.polygon("ROADBLOCK", rb).contains(Point(50.0, y))
+
+    # westbound lane 2 (y 0 .. 3.5): paved 1 m beyond its right edge (north), none at the centre
+    assert inside(1, 3.5 + 0.9) and not inside(1, 3.5 + 1.2)
+    assert not inside(1, -0.2)
+    # eastbound: its right neighbour is a parking strip, so nothing beyond the strip (y -6.1)
+    assert inside(0, -6.0) and not inside(0, -6.3)
+    # the one-way lane (y 28.25 .. 31.75) is paved on both sides
+    assert inside(2, 31.75 + 0.9) and inside(2, 28.25 - 0.9)
+    assert not inside(2, 31.75 + 1.2) and not inside(2, 28.25 - 1.2)
+    # the lane polygons themselves (DDC, multiple lanes) are unchanged
+    assert m.polygon("LANE", 3).bounds == pytest.approx((0.0, 28.25, 100.0, 31.75))
+
+
+def test_map_without_road_edge_keeps_the_edge_line_as_road_edge():
+    # dicts of logs written before the road edge existed carry no ``road_edge`` in their meta:
+    # they rebuild exactly the roads those logs were recorded (and rendered) on
+    m = _straight_road_map(None)
+    poly = m.polygon("ROADBLOCK", 2)
+    assert poly.bounds == pytest.approx((-0.05, 28.2, 100.05, 31.8))
+
+
+def test_builtin_maps_pave_every_outer_driving_edge(road_map):
+    from bevad.world.maps import ROAD_EDGE
+
+    assert road_map.meta["road_edge"] == ROAD_EDGE
+    drivable = road_map.drivable_area
+    for ln in _driving(road_map):
+        if ln.is_connector:
+            continue
+        mid = len(ln.centerline) // 2
+        sides = [(-1.0, ln.right_id is None)]
+        sides.append((1.0, ln.left_id is None and ln.opposite_id is None))
+        for side, outer in sides:
+            if outer:
+                edge = offset_polyline(ln.centerline, side * (ln.width / 2 + ROAD_EDGE - 0.1))
+                assert drivable.contains(Point(*edge[mid])), f"lane {ln.id} side {side}"
+
+
+def test_intersections_pave_round_their_connectors(road_map):
+    from bevad.world.maps import ROAD_EDGE
+
+    for x in road_map.intersections.values():
+        for c in x.connector_ids:
+            ring = road_map.lanes[c].polygon.buffer(ROAD_EDGE - 0.1, quad_segs=4)
+            assert x.polygon.contains(ring), f"intersection {x.id} connector {c}"

@@ -1,0 +1,75 @@
+"""The world and the scorer agree: the expert's own log scores NC = DAC = 1 (issue 12, point 3).
+
+Each case is a scene that failed before its cause was fixed, recorded as the episode of
+``bevad collect --episodes 48 --seed 1`` it comes from (the plan fixes map, route, parameters and
+seed, so the simulation reproduces it) and the frame it starts at. The full measurement over the
+48 episodes is ``benchmarks/expert_log_scores.py`` (docs/world.md).
+"""
+
+import functools
+import json
+
+import pytest
+
+from bevad.world.collect import WorldSource
+from bevad.world.lane_graph import RoadMap
+from bevad.world.sim import World
+from navsim_adapter.baselines import load_planner
+from navsim_adapter.runner import score_scenes
+from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
+
+SEED = 1
+
+
+@functools.lru_cache(maxsize=4)
+def _episode(index: int, num_frames: int):
+    task = next(t for t in WorldSource().plan(index + 1, None, SEED, None) if t.index == index)
+    world = World(task.spec, seed=task.seed)
+    frames = [world.reset()]
+    while not world.done and len(frames) < num_frames:
+        frames.append(world.step())
+    return task.scenario, frames, world.info, world.map.to_dict()
+
+
+def _scenes(index: int, start: int, road_edge: float | None = None):
+    """The scene of episode ``index`` starting at frame ``start`` (and only that one)."""
+    scenario, frames, info, d = _episode(index, start + 51)
+    d = json.loads(json.dumps(d))  # a copy, as a log's map attachment
+    if road_edge is not None:
+        d["meta"]["road_edge"] = road_edge
+    api = map_api_from_roadmap(RoadMap.from_dict(d))
+    token = f"episode_{index:06d}_{start:05d}"
+    scenes = scenes_from_frames(frames, info, api, f"episode_{index:06d}")
+    return scenario, [s for s in scenes if s.token == token]
+
+
+def _score(scenes):
+    return score_scenes(scenes, planner=load_planner("human"), workers=1, progress=False)
+
+
+# (episode, first frame, what failed before): the re-simulated ego (NAVSIM's LQR tracker from
+# tire steering 0) ran 0.3-0.8 m past the edge line where the road ended at it
+ROAD_EDGE_CASES = [
+    pytest.param(
+        4, 15, "HighwayMerge: left of the on-ramp before the merge", marks=pytest.mark.slow
+    ),
+    (30, 85, "SignalizedJunctionRightTurn: right edge of the exit lane"),
+    pytest.param(
+        41, 35, "LeadVehicleHardBrake: right edge after a junction turn", marks=pytest.mark.slow
+    ),
+]
+
+
+@pytest.mark.parametrize(("index", "start", "what"), ROAD_EDGE_CASES)
+def test_expert_log_stays_on_the_paved_road_edge(index, start, what):
+    scenario, scenes = _scenes(index, start)
+    assert scenes and scenario == what.split(":")[0]
+    (row,) = _score(scenes)
+    assert row["nc"] == 1.0 and row["dac"] == 1.0, (what, row)
+
+
+def test_without_the_road_edge_the_same_scene_leaves_the_road():
+    # the cause, not a coincidence: the same scene on the map without its paved edge fails DAC
+    _, scenes = _scenes(30, 85, road_edge=0.0)
+    (row,) = _score(scenes)
+    assert row["dac"] == 0.0
