@@ -8,7 +8,8 @@ Plans the episodes as ``bevad collect --episodes N --seed S`` does, simulates th
 the logged ego future. Prints the mean NC, DAC, DDC and PDMS, the same per scenario, and every
 failing scene with its scenario and map; ``--csv`` writes every scene's row. The same numbers come
 from collecting the logs and scoring them, only slower. ``--only 4,30`` scores only those
-episode indices (of the same plan, so their seeds and tokens are unchanged).
+episode indices (of the same plan, so their seeds and tokens are unchanged); ``--road-edge 0``
+scores the same episodes on roads that end at the edge line (the maps before the paved edge).
 """
 
 from __future__ import annotations
@@ -43,6 +44,12 @@ def main() -> None:
     p.add_argument("--only", default="", help="comma-separated episode indices to score")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--csv", default="", help="write every scene's row here")
+    p.add_argument(
+        "--road-edge",
+        type=float,
+        default=None,
+        help="score on the maps with this paved road edge (m) instead of their own (0: none)",
+    )
     args = p.parse_args()
     only = {int(i) for i in args.only.split(",") if i.strip()}
     scenes, owner, apis = [], {}, {}
@@ -55,7 +62,10 @@ def main() -> None:
             frames.append(world.step())
         mid = world.map.map_id
         if mid not in apis:  # through the map dict, as a log's map attachment
-            apis[mid] = map_api_from_roadmap(RoadMap.from_dict(world.map.to_dict()))
+            d = world.map.to_dict()
+            if args.road_edge is not None:
+                d["meta"]["road_edge"] = args.road_edge
+            apis[mid] = map_api_from_roadmap(RoadMap.from_dict(d))
         for s in scenes_from_frames(frames, world.info, apis[mid], f"episode_{task.index:06d}"):
             owner[s.token] = (task.scenario, mid, task.index)
             scenes.append(s)

@@ -161,7 +161,7 @@ def scenes_from_frames(
     """
     scenes: list[Scene] = []
     centerline = np.asarray(info.route, dtype=np.float64).reshape(-1, 2)
-    route = [str(i) for i in info.route_lane_ids]
+    route = _route_lanes(map_api, info.route_lane_ids)
     tokens: dict[int, str] = {}
     for i in range(-HISTORY[0], len(frames) - (OBS_STEPS - 1), stride):
         cur = frames[i]
@@ -204,6 +204,20 @@ def scenes_from_frames(
             )
         )
     return scenes
+
+
+def _route_lanes(map_api: MapAPI, lane_ids: Sequence[int]) -> list[str]:
+    """NAVSIM's on-route lanes: every lane and connector of the route's roadblocks.
+
+    NAVSIM's ``route_lane_ids`` are the interior edges of the route's roadblocks and roadblock
+    connectors (as :func:`navsim_adapter.openscene.route_lane_ids` builds them for OpenScene),
+    not just the lanes the ego follows: passing in a same-direction lane is not "oncoming".
+    """
+    blocks = list(dict.fromkeys(map_api.parents.get(str(i), "") for i in lane_ids))
+    if "" in blocks:
+        missing = [i for i in lane_ids if str(i) not in map_api.parents]
+        raise ValueError(f"route lanes {missing[:5]} are not in map {map_api.name!r}")
+    return [lane for rb in blocks for lane in map_api.children(rb)]
 
 
 def _sensors(frame, cameras: Sequence | None) -> dict | None:

@@ -24,7 +24,34 @@ def test_scene_contents_from_frames(episode):
     assert s.agent_input.ego_poses.shape == (4, 3)
     np.testing.assert_allclose(s.agent_input.ego_poses[-1], 0.0, atol=1e-9)
     assert scenes[1].previous_token == "ep_00015"
-    assert s.route_lane_ids == [str(i) for i in info.route_lane_ids]
+    # NAVSIM's on-route lanes: every lane of the route's roadblocks, not only the followed ones
+    blocks = list(dict.fromkeys(road_map.lanes[i].roadblock_id for i in info.route_lane_ids))
+    expected = [str(i) for b in blocks for i in road_map.roadblocks[b].lane_ids]
+    assert sorted(s.route_lane_ids) == sorted(expected)
+    assert set(map(str, info.route_lane_ids)) < set(s.route_lane_ids)  # neighbours too
+
+
+def test_passing_in_a_same_direction_lane_is_not_oncoming(episode):
+    from navsim_adapter.map_api import DrivableMap
+    from navsim_adapter.metrics.areas import ego_areas
+    from navsim_adapter.metrics.boxes import ego_corners
+
+    info, frames, road_map = episode
+    api = map_api_from_roadmap(road_map)
+    s = scenes_from_frames(frames, info, api, "ep")[0]
+    first = road_map.lanes[info.route_lane_ids[0]]
+    side = first.left_id if first.left_id is not None else first.right_id
+    assert side is not None and side not in info.route_lane_ids
+    # the ego centred in the neighbouring lane of the same roadblock, heading along it
+    pose = road_map.lanes[side].interpolate(road_map.lanes[side].length / 2)
+    states = np.zeros((1, 1, 11))
+    states[0, 0, :3] = pose
+    states[0, 0, :3] -= 1.461 * np.array([np.cos(pose[2]), np.sin(pose[2]), 0.0])  # centre
+    corners = ego_corners(states[..., :3])
+    drivable = DrivableMap(api, float(pose[0]), float(pose[1]))
+    on = ego_areas(corners, states[..., :2], drivable, s.route_lane_ids)
+    off = ego_areas(corners, states[..., :2], drivable, [str(i) for i in info.route_lane_ids])
+    assert not on.oncoming.any() and off.oncoming.all()
 
 
 @pytest.mark.slow
