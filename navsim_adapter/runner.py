@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bevad.ray_cluster import RayUnavailableError, connect_ray
 from navsim_adapter.pdms import ScorerConfig, average_row, score_batch
 from navsim_adapter.scene import Scene
 
@@ -156,15 +157,9 @@ def score_scenes(
 
 def _run_ray(chunks: list[list[int]], bar, address: str | None, num_cpus: int) -> dict[int, dict]:
     try:
-        import ray
-    except ImportError:
-        raise ValueError("--backend ray needs ray: pip install 'bevad[ray]'") from None
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+        ray = connect_ray(address, num_cpus)
+    except RayUnavailableError as err:
+        raise ValueError(str(err)) from err
     state = ray.put(dict(_STATE))  # once; every task gets the same object-store copy
 
     # Scoring is a pure function of the chunk: a task whose worker died is simply rerun.

@@ -44,6 +44,7 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm.auto import tqdm
 
+from bevad.ray_cluster import RayUnavailableError, connect_ray
 from bevad.world.render import RenderConfig, Renderer
 from bevad.world.rig import RigConfig, build_rig
 from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
@@ -517,11 +518,8 @@ def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig
 def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
     try:
         ray = connect_ray(cfg.ray_address, cfg.workers)
-    except ImportError as err:
-        raise CollectError(
-            "--backend ray needs Ray, which is not installed: pip install 'bevad[ray]' "
-            "(or use the default --backend process)"
-        ) from err
+    except RayUnavailableError as err:
+        raise CollectError(f"{err} (or use the default --backend process)") from err
     # max_retries reruns a task whose worker process died; run_isolated turns an episode that
     # raised into a recorded failure, so only deaths that outlive the retries surface here.
     remote = ray.remote(num_cpus=1, max_retries=cfg.ray_retries)(run_isolated)
@@ -540,20 +538,6 @@ def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectCo
             ray.cancel(ref, force=True)
         if pending:  # cancelling is asynchronous: let the killed tasks be gone before returning
             ray.wait(list(pending), num_returns=len(pending), timeout=60)
-
-
-def connect_ray(address: str | None, num_cpus: int):
-    """Ray, connected: to ``address`` (or ``RAY_ADDRESS``) when given, else a new local instance
-    with ``num_cpus`` CPUs. A session that is already connected is used as it is."""
-    import ray
-
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-    return ray
 
 
 # --- the built-in world ------------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """The Ray backends of ``bevad collect`` and ``bevad score`` on a real local Ray cluster.
 
-The fixture starts a head node with ``ray start --head`` on 127.0.0.1 (as a user's cluster
-would be) and the code under test connects to its address; nothing reaches beyond loopback.
+The fixture starts a head node with ``ray start --head`` on this machine's own IP (as a user's
+cluster would be; Ray rewrites a loopback address to that IP before it connects, so a head bound
+to 127.0.0.1 cannot be joined) and the code under test connects to its address; nothing reaches
+beyond this machine.
 """
 
 import dataclasses
@@ -19,8 +21,11 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from ray._private.services import get_node_ip_address  # noqa: E402
+
 from bevad.logs.testing import SyntheticSource  # noqa: E402
-from bevad.world.collect import CollectConfig, collect  # noqa: E402
+from bevad.ray_cluster import RayUnavailableError, connect_ray  # noqa: E402
+from bevad.world.collect import CollectConfig, CollectError, collect  # noqa: E402
 from navsim_adapter.baselines import ConstantVelocityPlanner  # noqa: E402
 from navsim_adapter.runner import score_scenes  # noqa: E402
 from navsim_adapter.testing import agent, straight_scene  # noqa: E402
@@ -30,36 +35,36 @@ pytestmark = pytest.mark.slow
 
 def _free_port() -> int:
     with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
+        s.bind(("", 0))
         return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A two-CPU Ray head on loopback; yields its address, stops it afterwards.
+    """A two-CPU Ray head on this machine; yields its address, stops it afterwards.
 
     `ray stop` stops every Ray on the machine, so pytest-xdist workers take turns: each holds a
     lock for as long as its cluster lives."""
-    lock = open(Path(tempfile.gettempdir()) / "bevad-ray-tests.lock", "w")
-    fcntl.flock(lock, fcntl.LOCK_EX)
     ray_bin = Path(sys.executable).with_name("ray")
     port = _free_port()
+    host = get_node_ip_address()  # the address Ray's driver itself uses for this machine
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
     env.pop("RAY_ADDRESS", None)
-    start = [str(ray_bin), "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
+    start = [str(ray_bin), "start", "--head", f"--node-ip-address={host}", f"--port={port}"]
     start += ["--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]
-    done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    address = f"127.0.0.1:{port}"
-    if ray.is_initialized():  # another test's session in this process: use our cluster
-        ray.shutdown()
-    try:
-        yield address
-    finally:
-        if ray.is_initialized():
-            ray.shutdown()
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
-        lock.close()  # releases the lock
+    with open(Path(tempfile.gettempdir()) / "bevad-ray-tests.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        try:
+            done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=300)
+            assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+            if ray.is_initialized():  # another test's session in this process: use our cluster
+                ray.shutdown()
+            yield f"{host}:{port}"
+        finally:
+            if ray.is_initialized():
+                ray.shutdown()
+            stop = [str(ray_bin), "stop", "--force"]
+            subprocess.run(stop, env=env, capture_output=True, timeout=120)
 
 
 def _cfg(out, **kw):
@@ -162,3 +167,20 @@ def test_bevad_score_cli_on_ray(cluster, tmp_path, capsys):
     ray_args = ["--backend", "ray", "--ray-address", cluster, "--out", str(tmp_path / "r.csv")]
     assert main([*args, *ray_args]) == 0
     assert (tmp_path / "p.csv").read_text() == (tmp_path / "r.csv").read_text()
+
+
+def test_an_unreachable_cluster_is_a_clear_error_not_a_hang(monkeypatch, tmp_path):
+    # Ray alone retries such an address for about twelve minutes; one try here (shortened
+    # further by Ray's own timeouts so the test is quick)
+    monkeypatch.setenv("RAY_py_gcs_connect_timeout_s", "5")
+    monkeypatch.setenv("RAY_gcs_rpc_server_connect_timeout_s", "2")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    if ray.is_initialized():
+        ray.shutdown()
+    address = f"127.0.0.1:{_free_port()}"  # nothing listens there
+    with pytest.raises(RayUnavailableError, match=r"127\.0\.0\.1:\d+.*loopback.*--node-ip-address"):
+        connect_ray(address, num_cpus=1)
+    assert not ray.is_initialized()
+    with pytest.raises(CollectError, match="could not connect to the Ray cluster"):
+        collect(_cfg(tmp_path, backend="ray", ray_address=address), SyntheticSource(2))
+    assert not list(tmp_path.glob("*.mcap*"))  # nothing written
