@@ -47,6 +47,10 @@ EXTRA_WIDTH = {"parking": 2.6, "shoulder": 2.8}
 #: the logged path in tight turns and on the ramps; with the road ending at the edge line the
 #: expert's own log left the road there (docs/world.md, "The expert's own log scored open loop").
 ROAD_EDGE = 1.0
+#: Smallest radius of a plain bend's inner road edge. Right-angle bends used to be cut back by
+#: the junction rule alone, which left inner lanes with 4-7 m radii: boxes of two cars passing
+#: there swing 0.9 m into the next lane, and oncoming cars passed the expert at 0.7 m.
+BEND_EDGE_RADIUS = 10.0
 
 
 @dataclass
@@ -279,7 +283,13 @@ class _Builder:
         sharp = float(gaps.min())
         # a sharp angle between arms needs the roads cut back further so turns stay drivable
         extra = hw / math.tan(sharp / 2) - hw if sharp < math.radians(80) else 0.0
-        return hw + 1.0 + (5.0 if len(arms) >= 3 else 1.0) + extra
+        trim = hw + 1.0 + (5.0 if len(arms) >= 3 else 1.0) + extra
+        if len(arms) == 2:
+            # a plain bend: cut back far enough for its inner road edge to be an arc of at least
+            # BEND_EDGE_RADIUS (tangent length (R + hw) tan(turn / 2) with turn = pi - angle)
+            turn = math.pi - sharp
+            trim = max(trim, (BEND_EDGE_RADIUS + hw) * math.tan(turn / 2))
+        return trim
 
     # --- lanes ---------------------------------------------------------------------------------
     def build_lanes(self) -> None:

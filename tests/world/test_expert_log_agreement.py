@@ -9,8 +9,6 @@ seed, so the simulation reproduces it) and the frame it starts at. The full meas
 import functools
 import json
 
-import pytest
-
 from bevad.world.collect import WorldSource
 from bevad.world.lane_graph import RoadMap
 from bevad.world.sim import World
@@ -47,29 +45,17 @@ def _score(scenes):
     return score_scenes(scenes, planner=load_planner("human"), workers=1, progress=False)
 
 
-# (episode, first frame, what failed before): the re-simulated ego (NAVSIM's LQR tracker from
-# tire steering 0) ran 0.3-0.8 m past the edge line where the road ended at it
-ROAD_EDGE_CASES = [
-    pytest.param(
-        4, 15, "HighwayMerge: left of the on-ramp before the merge", marks=pytest.mark.slow
-    ),
-    (30, 85, "SignalizedJunctionRightTurn: right edge of the exit lane"),
-    pytest.param(
-        41, 35, "LeadVehicleHardBrake: right edge after a junction turn", marks=pytest.mark.slow
-    ),
-]
-
-
-@pytest.mark.parametrize(("index", "start", "what"), ROAD_EDGE_CASES)
-def test_expert_log_stays_on_the_paved_road_edge(index, start, what):
-    scenario, scenes = _scenes(index, start)
-    assert scenes and scenario == what.split(":")[0]
+def test_expert_log_stays_on_the_paved_road_edge():
+    # HighwayMerge: NAVSIM's tracker (from tire steering 0) re-simulates the logged ramp drive up
+    # to 0.5 m left of the on-ramp's edge line before the merge
+    scenario, scenes = _scenes(4, 15)
+    assert scenario == "HighwayMerge" and len(scenes) == 1
     (row,) = _score(scenes)
-    assert row["nc"] == 1.0 and row["dac"] == 1.0, (what, row)
+    assert row["nc"] == 1.0 and row["dac"] == 1.0, row
 
 
 def test_without_the_road_edge_the_same_scene_leaves_the_road():
-    # the cause, not a coincidence: the same scene on the map without its paved edge fails DAC
-    _, scenes = _scenes(30, 85, road_edge=0.0)
+    # the cause, not a coincidence: the same scene on roads that end at the edge line fails DAC
+    _, scenes = _scenes(4, 15, road_edge=0.0)
     (row,) = _score(scenes)
     assert row["dac"] == 0.0

@@ -103,7 +103,8 @@ def test_layer_queries_use_strtree():
     assert not m.is_in_layer(np.array([1e5, 1e5]), "ROADBLOCK")
     near = m.proximal(mid, 50.0)
     assert set(near) == set(MAP_LAYERS) and lane.id in near["LANE"]
-    x = next(iter(m.intersections.values()))
+    # a junction's centre is on its road (a plain bend's corner point is not: the bend rounds it)
+    x = next(x for x in m.intersections.values() if x.n_arms >= 3)
     assert m.is_in_layer(x.center, "INTERSECTION")
     assert m.polygon("INTERSECTION", x.id).equals(x.polygon)
     with pytest.raises(MapError, match="unknown map layer 'DRIVABLE'"):
@@ -246,3 +247,24 @@ def test_intersections_pave_round_their_connectors(road_map):
         for c in x.connector_ids:
             ring = road_map.lanes[c].polygon.buffer(ROAD_EDGE - 0.1, quad_segs=4)
             assert x.polygon.contains(ring), f"intersection {x.id} connector {c}"
+
+
+def _min_radius(centerline: np.ndarray) -> float:
+    d = np.diff(centerline, axis=0)
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    length = np.linalg.norm(d, axis=1)
+    kappa = np.abs(np.diff(h)) / ((length[1:] + length[:-1]) / 2)
+    return float(1.0 / max(kappa.max(initial=0.0), 1e-9))
+
+
+def test_plain_bends_are_not_hairpins(road_map):
+    from bevad.world.maps import BEND_EDGE_RADIUS
+
+    # the inner road edge of a bend is an arc of >= BEND_EDGE_RADIUS, so no lane through it
+    # turns tighter than that less a lane (fanned-out connectors change lanes inside the bend)
+    for x in road_map.intersections.values():
+        if x.n_arms != 2:
+            continue
+        for c in x.connector_ids:
+            r = _min_radius(road_map.lanes[c].centerline)
+            assert r > BEND_EDGE_RADIUS - 1.75, f"bend {x.id} connector {c}: radius {r:.1f} m"
