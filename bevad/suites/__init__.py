@@ -3,7 +3,7 @@
 * ``worldtest`` (open loop, :mod:`bevad.suites.worldtest`): episodes on the held-out map, every
   scenario with several seeds, scenes every 0.5 s, curated like NAVSIM's ``navtest`` (trivial
   scenes and scenes the expert's own log fails are dropped). The episode list and the curated
-  token list ship with the package (``bevad/suites/data/worldtest-v1.json``), like NAVSIM's scene
+  token list ship with the package (``bevad/suites/data/worldtest-v2.json``), like NAVSIM's scene
   filter files: ``bevad collect --split worldtest`` writes the logs, ``bevad score --split
   worldtest`` scores exactly the listed tokens.
 * ``worldbench`` (closed loop, :mod:`bevad.suites.worldbench`): full-length routes on the held-out
