@@ -291,7 +291,6 @@ class _DrivableIndex(RowFlags):
         self.geoms = np.array(geoms, dtype=object)
         self.selector = np.array(selector, dtype=np.int64)
         self.sel_tree = STRtree(np.array(sel_geoms, dtype=object)) if sel_geoms else None
-        self.row_tree = STRtree(self.geoms) if geoms else None
         self._set_flags()
 
 
@@ -300,11 +299,12 @@ class DrivableMap:
 
     Rows are: roadblocks, the lanes of those roadblocks, the lane connectors of the proximal
     roadblock connectors (the connector polygons themselves are not stored), intersections and
-    carparks, all within the square window ``radius`` around ``(x, y)``. The map's trees are
-    built once per map; a scene only selects rows.
+    carparks, all within the square window ``radius`` around ``(x, y)``. The map's index (its
+    selector tree, row bits and bounding boxes) is built once per map; a scene only selects rows.
 
     Attributes:
-        ids: ``[R]`` str ids. types: ``[R]`` MapLayer values. geoms: ``[R]`` polygons.
+        rows: ``[R]`` rows of the map-wide :attr:`index`. ids: ``[R]`` str ids.
+        types: ``[R]`` MapLayer values. geoms: ``[R]`` polygons.
     """
 
     def __init__(self, map_api: MapAPI, x: float, y: float, radius: float = 100.0) -> None:
@@ -321,34 +321,11 @@ class DrivableMap:
         self.ids = index.ids[rows]
         self.types = index.types[rows]
         self.geoms = index.geoms[rows]
-        self._local = np.full(len(index.ids), -1, dtype=np.int64)
-        self._local[rows] = np.arange(len(rows))
 
     def __len__(self) -> int:
         return len(self.rows)
 
     @property
     def index(self):
-        """The map-wide row index (:class:`RowFlags`, ``geoms``, ``row_tree``) behind the rows."""
+        """The map-wide row index (:class:`RowFlags`, ``geoms``) behind the rows."""
         return self._index
-
-    def points_in_polygons(self, xy: np.ndarray) -> np.ndarray:
-        """Strict containment of ``[P, 2]`` points: bool ``[R, P]`` (NAVSIM's orientation)."""
-        out = np.zeros((len(self), len(xy)), dtype=bool)
-        tree = self._index.row_tree
-        if len(self) == 0 or len(xy) == 0 or tree is None:
-            return out
-        # Bounding-box candidates from the map's tree, kept if the row is in this window, then
-        # one elementwise exact test on the prepared polygons (contains_xy is strict, like
-        # NAVSIM's shapely.vectorized.contains).
-        pt, row = tree.query(shapely.points(xy))
-        local = self._local[row]
-        keep = local >= 0
-        pt, row, local = pt[keep], row[keep], local[keep]
-        inside = shapely.contains_xy(self._index.geoms[row], xy[pt, 0], xy[pt, 1])
-        out[local[inside], pt[inside]] = True
-        return out
-
-    def mask(self, layers: Iterable[MapLayer]) -> np.ndarray:
-        """Bool ``[R]``: rows of any of ``layers``."""
-        return np.isin(self.types, [MapLayer(lay).value for lay in layers])

@@ -217,7 +217,6 @@ class _AllRowsIndex(RowFlags):
         self.selector = np.zeros(len(ids), dtype=np.int64)
         # One selector covering the plane: any window selects every cached row.
         self.sel_tree = STRtree(np.array([shapely.box(-1e12, -1e12, 1e12, 1e12)], dtype=object))
-        self.row_tree = STRtree(self.geoms) if len(ids) else None
         self._set_flags()
 
 

@@ -1,8 +1,14 @@
-import numpy as np
 import pytest
 from shapely.geometry import box
 
-from navsim_adapter.map_api import DrivableMap, MapAPI, MapError, MapLayer
+from navsim_adapter.map_api import (
+    DRIVABLE_BIT,
+    LANE_BIT,
+    DrivableMap,
+    MapAPI,
+    MapError,
+    MapLayer,
+)
 from navsim_adapter.testing import straight_map
 
 
@@ -20,8 +26,11 @@ def test_drivable_map_rows_follow_navsim():
     m = straight_map()
     d = DrivableMap(m, 0.0, 0.0)
     assert d.ids.tolist() == ["rb_0", "lane_0", "lane_1"]
-    inside = d.points_in_polygons(np.array([[0.0, 0.0], [0.0, 10.0]]))
-    assert inside.tolist() == [[True, False], [True, False], [False, False]]
+    # Row bits: the roadblock is drivable, the lanes are lanes; lane rows found by their id.
+    assert d.index.code[d.rows].tolist() == [DRIVABLE_BIT, LANE_BIT, LANE_BIT]
+    assert d.index.lane_rows == {"lane_0": [1], "lane_1": [2]}
+    far = DrivableMap(m, 1000.0, 0.0)  # the roadblock ends at x = 400: nothing within 100 m
+    assert len(far) == 0
 
 
 def test_round_trip_and_errors():
