@@ -104,8 +104,10 @@ _V1_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "ddc", "score")
 _V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "score")
 
 
-#: scenes whose metrics are computed in one vectorised call (bounds the temporary arrays).
+#: scenes whose metrics are computed in one vectorised call, at most, and the most scenes x
+#: tracks (the padded track arrays and TTC's [proposals, steps, 4, tracks] tests grow with it).
 _METRIC_CHUNK = 64
+_METRIC_CHUNK_TRACKS = 2048
 
 #: bounds of a plausible plan in the ego frame (4 s at 8 poses; far beyond any real vehicle).
 MAX_PLAN_REACH_M = 10_000.0
@@ -474,8 +476,7 @@ def score_batch(
             cfg,
         )
 
-    for lo in range(0, n, _METRIC_CHUNK):
-        part = list(range(lo, min(lo + _METRIC_CHUNK, n)))
+    for part in _metric_chunks(good):
         try:
             scored = _score_chunk(part)
         except (SceneError, PlanError, ValueError):  # find the culprit; the others still score
@@ -489,6 +490,24 @@ def score_batch(
         for k, row in zip(part, scored, strict=True):
             rows[ok[k]] = row
     return [rows[i] for i in range(len(scenes))]
+
+
+def _metric_chunks(scenes: Sequence[Scene]) -> list[list[int]]:
+    """Consecutive scene indices, at most ``_METRIC_CHUNK`` and ``_METRIC_CHUNK_TRACKS``."""
+    chunks: list[list[int]] = []
+    widest = 0
+    for k, scene in enumerate(scenes):
+        tracks = len(scene.observation)
+        if chunks and (
+            len(chunks[-1]) < _METRIC_CHUNK
+            and (len(chunks[-1]) + 1) * max(widest, tracks, 1) <= _METRIC_CHUNK_TRACKS
+        ):
+            chunks[-1].append(k)
+            widest = max(widest, tracks)
+        else:
+            chunks.append([k])
+            widest = tracks
+    return chunks
 
 
 def _extended_comfort(scenes: Sequence[Scene], agent_states: np.ndarray) -> list[float | None]:

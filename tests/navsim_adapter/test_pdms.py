@@ -221,3 +221,18 @@ def test_failing_reference_invalidates_only_that_scene(monkeypatch):
     rows = {r["token"]: r for r in score_batch(scenes, [cv_plan(5.0)] * 2)}
     assert rows["ok"]["valid"] and not rows["bad"]["valid"]
     assert "PDM-Closed reference failed" in rows["bad"]["error"]
+
+
+def test_metric_chunks_bound_scenes_and_padded_tracks():
+    from types import SimpleNamespace
+
+    from navsim_adapter import pdms
+
+    def scenes(*tracks):
+        return [SimpleNamespace(observation=[None] * n) for n in tracks]
+
+    # 64 scenes at most; scenes x widest track count <= 2048; order kept, every scene once.
+    assert [len(c) for c in pdms._metric_chunks(scenes(*[5] * 150))] == [64, 64, 22]
+    assert [len(c) for c in pdms._metric_chunks(scenes(*[100] * 50))] == [20, 20, 10]
+    assert pdms._metric_chunks(scenes(3000, 1, 1)) == [[0], [1, 2]]  # a huge scene alone
+    assert pdms._metric_chunks(scenes(10, 10, 1000, 1)) == [[0, 1], [2, 3]]
