@@ -32,7 +32,9 @@ from navsim_adapter.baselines import ConstantVelocityPlanner  # noqa: E402
 from navsim_adapter.compiled_cache import compile_metric_cache  # noqa: E402
 from navsim_adapter.metric_cache import load_metric_cache_scenes, scenes_for_scoring  # noqa: E402
 from navsim_adapter.pdm_closed import plan_pdm_closed_batch  # noqa: E402
+from navsim_adapter.pdms import ScorerConfig  # noqa: E402
 from navsim_adapter.runner import score_scenes  # noqa: E402
+from navsim_adapter.simulation import LQRConfig  # noqa: E402
 from tests.navsim_adapter import devkit_standins as dk  # noqa: E402
 
 STANDINS = ("tests.navsim_adapter.devkit_standins",)
@@ -70,6 +72,12 @@ def main() -> None:
         action="store_true",
         help="the cache in --dir exists already: only compile and score (no rebuilding)",
     )
+    ap.add_argument(
+        "--score-only",
+        action="store_true",
+        help="with --reuse: keep the compiled store there too, only time reading and scoring",
+    )
+    ap.add_argument("--solver", default="pinv", choices=["pinv", "solve"])
     args = ap.parse_args()
     print(f"machine: {os.cpu_count()} CPUs; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
     print(f"load average at start: {os.getloadavg()}")
@@ -83,15 +91,21 @@ def main() -> None:
         size = sum(p.stat().st_size for p in paths)
         kw = dict(extra_modules=STANDINS, progress=False, workers=args.workers)
         rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        out, t_comp, c_comp = timed(lambda: compile_metric_cache(root, **kw))
+        if args.score_only:
+            out, t_comp, c_comp = root / "compiled", float("nan"), float("nan")
+        else:
+            out, t_comp, c_comp = timed(lambda: compile_metric_cache(root, **kw))
         rss_compile = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         rss_workers = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         store = sum(p.stat().st_size for p in out.iterdir())
         (scenes_c, notes), t_open, c_open = timed(lambda: scenes_for_scoring(root, progress=False))
         assert not [n for n in notes if "compiled" in n], notes
         planner = ConstantVelocityPlanner()
+        cfg = ScorerConfig(lqr=LQRConfig(solver=args.solver))
         rows, t_score, c_score = timed(
-            lambda: score_scenes(scenes_c, planner=planner, workers=args.workers, progress=False)
+            lambda: score_scenes(
+                scenes_c, planner=planner, cfg=cfg, workers=args.workers, progress=False
+            )
         )
         sample = [p.parent.name for p in paths[: args.source_sample]]
         (src, _), t_src, c_src = timed(
@@ -112,7 +126,7 @@ def main() -> None:
           f"{1000 * c_comp / n:.2f} |")  # fmt: skip
     print(f"| open + check + rebuild scenes from the store | {t_open:.1f} | {n / t_open:.0f} | "
           f"{1000 * c_open / n:.2f} |")  # fmt: skip
-    print(f"| score ({args.workers} processes) | {t_score:.1f} | {n / t_score:.0f} | "
+    print(f"| score ({args.workers} processes, solver {args.solver}) | {t_score:.1f} | {n / t_score:.0f} | "
           f"{1000 * c_score / n:.2f} |")  # fmt: skip
     total = t_open + t_score
     print(f"| **from the compiled store, total** | **{total:.1f}** | **{n / total:.0f}** | |")

@@ -228,11 +228,10 @@ class RowFlags:
     types: np.ndarray
 
     def _set_flags(self) -> None:
-        types = self.types
-        code = np.zeros(len(types), dtype=np.int8)
-        code[np.isin(types, [t.value for t in LANE_TYPES])] |= LANE_BIT
-        code[np.isin(types, [t.value for t in DRIVABLE_TYPES])] |= DRIVABLE_BIT
-        code[types == MapLayer.INTERSECTION.value] |= INTERSECTION_BIT
+        bits = {t.value: LANE_BIT for t in LANE_TYPES}
+        for t in DRIVABLE_TYPES:
+            bits[t.value] = DRIVABLE_BIT | (INTERSECTION_BIT if t == MapLayer.INTERSECTION else 0)
+        code = np.array([bits.get(str(t), 0) for t in self.types], dtype=np.int8)
         self.code = code
         self.bounds = shapely.bounds(self.geoms).reshape(-1, 4)  # [R, 4] xmin, ymin, xmax, ymax
         self.lane_rows: dict[str, list[int]] = {}

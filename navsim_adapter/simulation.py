@@ -230,28 +230,27 @@ def _lateral_lqr(lat_state, velocity, curvature, cfg: LQRConfig, wheel_base: flo
     """
     dt = cfg.dt
     lat, head, steer = lat_state[:, 0], lat_state[:, 1], lat_state[:, 2]
-    a01 = np.zeros_like(lat)
-    a02 = np.zeros_like(lat)
-    a12 = np.zeros_like(lat)
-    b0 = np.zeros_like(lat)
-    b1 = np.zeros_like(lat)
-    b2 = np.zeros_like(lat)
-    g0 = np.zeros_like(lat)
-    g1 = np.zeros_like(lat)
-    for k in range(velocity.shape[1]):
-        s01 = velocity[:, k] * dt
-        s12 = s01 / wheel_base
-        # A <- S A
-        a02 = a02 + s01 * a12
-        a01 = a01 + s01
-        a12 = a12 + s12
-        # B <- S B + [0, 0, dt]
-        b0 = b0 + s01 * b1
-        b1 = b1 + s12 * b2
-        b2 = b2 + dt
-        # g <- S g + [0, -v kappa dt, 0]
-        g0 = g0 + s01 * g1
-        g1 = g1 - s01 * curvature[:, k]
+    # The horizon's recursions (x_k = x_{k-1} + increment_k) as running sums along the
+    # horizon: np.cumsum adds in the same order as the loop did, so the values are the same.
+    s01 = velocity * dt  # [B, H]
+    s12 = s01 / wheel_base
+
+    def running(increment: np.ndarray) -> np.ndarray:
+        return np.cumsum(increment, axis=1)
+
+    def before(values: np.ndarray) -> np.ndarray:  # the value entering step k
+        return np.concatenate([np.zeros_like(values[:, :1]), values[:, :-1]], axis=1)
+
+    a12_all = running(s12)
+    a02 = running(s01 * before(a12_all))[:, -1]  # A <- S A
+    a01, a12 = running(s01)[:, -1], a12_all[:, -1]
+    b2_all = running(np.full_like(s01, dt))  # B <- S B + [0, 0, dt]
+    b1_all = running(s12 * before(b2_all))
+    b0 = running(s01 * before(b1_all))[:, -1]
+    b1, b2 = b1_all[:, -1], b2_all[:, -1]
+    g1_all = running(-(s01 * curvature))  # g <- S g + [0, -v kappa dt, 0]
+    g0 = running(s01 * before(g1_all))[:, -1]
+    g1 = g1_all[:, -1]
     e0 = lat + a01 * head + a02 * steer + g0
     e1 = wrap_angle(head + a12 * steer + g1)  # heading and steering errors are angles
     e2 = wrap_angle(steer)

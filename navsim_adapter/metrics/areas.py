@@ -117,6 +117,15 @@ def _inside_pairs(
         pt_ids = (rows[:, None] * k + np.arange(k)).reshape(-1)
         xy = flat[pt_ids]
         box = index.bounds[dm.rows]  # [R, 4]
+        # Only rows whose box meets the box around all of this scene's points can hold one.
+        lo, hi = xy.min(0), xy.max(0)
+        near = (
+            (box[:, 0] <= hi[0])
+            & (box[:, 2] >= lo[0])
+            & (box[:, 1] <= hi[1])
+            & (box[:, 3] >= lo[1])
+        )
+        window_rows, box = dm.rows[near], box[near]
         cand = (
             (xy[:, None, 0] >= box[:, 0])
             & (xy[:, None, 0] <= box[:, 2])
@@ -124,7 +133,7 @@ def _inside_pairs(
             & (xy[:, None, 1] <= box[:, 3])
         )
         pt, local = np.nonzero(cand)
-        row = dm.rows[local]
+        row = window_rows[local]
         code = index.code[row]
         route_rows = [r for lid in route for r in index.lane_rows.get(lid, ())]
         if route_rows:
