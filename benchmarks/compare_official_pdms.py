@@ -16,8 +16,9 @@ touching the ego at t = 0, some appearing late or leaving early), a PDM-Closed-l
 whose own first state is off the ego pose in half the scenes, and plans that keep the lane,
 change lanes, curve, or jitter (comfort failures). The official side rebuilds each scene as the
 objects of a v1.1 metric cache (``official_pdms_driver.py``) and times ``pdm_score`` alone per
-scoring; ours times ``score_batch`` on the same scenes. Both run in this one invocation, one
-after the other, in the process and core this script is started with.
+scoring; ours times ``score_batch`` on the same scenes. Both run in this one invocation, in
+``--rounds`` alternating blocks of scenes (official, then ours, on each block), in the process
+and core this script is started with.
 """
 
 from __future__ import annotations
@@ -225,6 +226,12 @@ def main() -> int:
         choices=["pinv", "solve"],
         help="our LQR least-squares solver(s) to time and compare (pinv is the default)",
     )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=4,
+        help="alternate official and ours over this many blocks of scenes (load drift)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the comparison as JSON here")
     args = ap.parse_args()
     ref_python = shutil.which(args.ref_python) if args.ref_python else None
@@ -241,28 +248,47 @@ def main() -> int:
         return 0
     rng = np.random.default_rng(args.seed)
     pairs = [random_scene(rng, k, args.plans) for k in range(args.scenes)]
-    scenes = [s for s, _ in pairs]
-    plans = [p for _, p in pairs]
-    with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "scenes.json", Path(tmp) / "official.json"
-        src.write_text(json.dumps([export(s, p) for s, p in pairs]))
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(map(str, ref_dirs)))
-        driver = Path(__file__).with_name("official_pdms_driver.py")
-        wall = time.perf_counter()
-        subprocess.run([ref_python, str(driver), str(src), str(dst)], check=True, env=env)
-        official_wall = time.perf_counter() - wall
-        official = json.loads(dst.read_text())
-    report: dict = {"scorings": len(scenes) * args.plans, "official_numpy": official["numpy"]}
-    report["official_scorings_per_s"] = report["scorings"] / official["seconds"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(map(str, ref_dirs)))
+    driver = Path(__file__).with_name("official_pdms_driver.py")
+    # Rounds of consecutive scenes, each scored by the official step and then by ours, so that
+    # a change of the machine's load during the run weighs on both sides alike.
+    size = -(-len(pairs) // max(1, args.rounds))
+    official_rows: list[dict] = []
+    official_seconds, official_wall = 0.0, 0.0
+    ours: dict[str, list[dict]] = {solver: [] for solver in args.solver}
+    our_seconds = dict.fromkeys(args.solver, 0.0)
+    loads = [os.getloadavg()[0]]
+    for lo in range(0, len(pairs), size):
+        block = pairs[lo : lo + size]
+        with tempfile.TemporaryDirectory() as tmp:
+            src, dst = Path(tmp) / "scenes.json", Path(tmp) / "official.json"
+            src.write_text(json.dumps([export(s, p) for s, p in block]))
+            wall = time.perf_counter()
+            subprocess.run([ref_python, str(driver), str(src), str(dst)], check=True, env=env)
+            official_wall += time.perf_counter() - wall
+            official = json.loads(dst.read_text())
+        official_rows += official["rows"]
+        official_seconds += official["seconds"]
+        for solver in args.solver:
+            rows, seconds = score_ours(
+                [s for s, _ in block], [p for _, p in block], args.chunk, solver
+            )
+            ours[solver] += rows
+            our_seconds[solver] += seconds
+        loads.append(os.getloadavg()[0])
+    report: dict = {"scorings": len(pairs) * args.plans, "official_numpy": official["numpy"]}
+    report["rounds"] = -(-len(pairs) // size)
+    report["load_average_1min_per_round"] = loads
+    report["official_scorings_per_s"] = report["scorings"] / official_seconds
     report["official_wall_s_incl_building"] = official_wall
     bad = []
     for solver in args.solver:
-        ours, our_seconds = score_ours(scenes, plans, args.chunk, solver)
-        n = len(ours)
+        rows = ours[solver]
+        n = len(rows)
         part: dict = {"columns": {}}
         for key, col in KEYS.items():
-            a = np.array([r[key] for r in ours])
-            b = np.array([r[col] for r in official["rows"]])
+            a = np.array([r[key] for r in rows])
+            b = np.array([r[col] for r in official_rows])
             diff = np.abs(a - b)
             part["columns"][key] = {
                 "max_abs_diff": float(diff.max()),
@@ -270,12 +296,12 @@ def main() -> int:
                 "distinct_values": int(len(np.unique(np.round(b, 6)))),
                 "mean_official": float(b.mean()),
             }
-        part["ours_scorings_per_s"] = n / our_seconds
+        part["ours_scorings_per_s"] = n / our_seconds[solver]
         part["speed_ratio"] = part["ours_scorings_per_s"] / report["official_scorings_per_s"]
         mism = [
-            (i, {k: (ours[i][k], official["rows"][i][c]) for k, c in KEYS.items()})
+            (i, {k: (rows[i][k], official_rows[i][c]) for k, c in KEYS.items()})
             for i in range(n)
-            if any(abs(ours[i][k] - official["rows"][i][c]) > 1e-6 for k, c in KEYS.items())
+            if any(abs(rows[i][k] - official_rows[i][c]) > 1e-6 for k, c in KEYS.items())
         ]
         part["first_mismatches"] = mism[:5]
         bad += mism
