@@ -53,11 +53,12 @@ def boxes_intersect(c1, h1, hl1, hw1, c2, h2, hl2, hw2) -> np.ndarray:
 
     Args:
         c1: ``[..., 2]`` centres of the first boxes.
-        h1: headings of the first boxes.
+        h1: headings of the first boxes, or their ``(cos, sin)``.
         hl1: half lengths of the first boxes (0 makes a segment across the width).
         hw1: half widths of the first boxes.
         c2: ``[..., 2]`` centres of the second boxes.
-        h2: headings of the second boxes.
+        h2: headings of the second boxes, or their ``(cos, sin)`` (computed once per track
+            and step by the caller, rather than once per broadcast pair).
         hl2: half lengths of the second boxes.
         hw2: half widths of the second boxes.
 
@@ -66,7 +67,8 @@ def boxes_intersect(c1, h1, hl1, hw1, c2, h2, hl2, hw2) -> np.ndarray:
     """
     d = np.asarray(c2) - np.asarray(c1)
     dx, dy = d[..., 0], d[..., 1]
-    cos1, sin1, cos2, sin2 = np.cos(h1), np.sin(h1), np.cos(h2), np.sin(h2)
+    cos1, sin1 = h1 if isinstance(h1, tuple) else (np.cos(h1), np.sin(h1))
+    cos2, sin2 = h2 if isinstance(h2, tuple) else (np.cos(h2), np.sin(h2))
     # |cos| of the angles between the four axes.
     cc = np.abs(cos1 * cos2 + sin1 * sin2)  # u1.u2 = v1.v2
     cs = np.abs(cos1 * sin2 - sin1 * cos2)  # |u1.v2| = |v1.u2|

@@ -54,7 +54,7 @@ class TrackBatch:
     """The tracks of ``S`` scenes' observations, padded to ``N`` tracks and ``T`` steps.
 
     Attributes:
-        xy: ``[S, T, N, 2]`` box centres. heading: ``[S, T, N]``.
+        xy: ``[S, T, N, 2]`` box centres. heading: ``[S, T, N]``; cos, sin: of the heading.
         present: ``[S, T, N]`` bool (False for padding and past a scene's last step).
         half_length, half_width: ``[S, N]`` first-seen half sizes.
         first_speed: ``[S, N]`` speed at first appearance (nuPlan ``is_track_stopped`` reads it).
@@ -65,6 +65,8 @@ class TrackBatch:
 
     xy: np.ndarray
     heading: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
     present: np.ndarray
     half_length: np.ndarray
     half_width: np.ndarray
@@ -81,6 +83,8 @@ class TrackBatch:
         out = cls(
             xy=np.zeros((s, t, n, 2)),
             heading=np.zeros((s, t, n)),
+            cos=np.ones((s, t, n)),
+            sin=np.zeros((s, t, n)),
             present=np.zeros((s, t, n), dtype=bool),
             half_length=np.zeros((s, n)),
             half_width=np.zeros((s, n)),
@@ -95,6 +99,8 @@ class TrackBatch:
                 continue
             out.xy[i, :steps, :k] = o.xy
             out.heading[i, :steps, :k] = o.heading
+            out.cos[i, :steps, :k] = np.cos(o.heading)
+            out.sin[i, :steps, :k] = np.sin(o.heading)
             out.present[i, :steps, :k] = o.present
             out.half_length[i, :k] = o.size[:, 0] / 2
             out.half_width[i, :k] = o.size[:, 1] / 2
@@ -123,6 +129,8 @@ class TrackBatch:
         return TrackBatch(
             xy=per_step(self.xy),
             heading=per_step(self.heading),
+            cos=per_step(self.cos),
+            sin=per_step(self.sin),
             present=per_step(self.present) & valid[:, None, :],
             half_length=per_track(self.half_length),
             half_width=per_track(self.half_width),
@@ -213,10 +221,11 @@ def no_at_fault_collision(
     hl, hw = vehicle.length / 2, vehicle.width / 2
     center = corners[:, :, 4]  # [P, T, 2]
     heading = states[..., StateIndex.HEADING]
-    oxy, oh = tracks.xy[scene_of, :t], tracks.heading[scene_of, :t]  # [P, T, N, 2], [P, T, N]
+    oxy = tracks.xy[scene_of, :t]  # [P, T, N, 2]
+    o_dir = (tracks.cos[scene_of, :t], tracks.sin[scene_of, :t])  # [P, T, N]
     ol, ow = tracks.half_length[scene_of, None], tracks.half_width[scene_of, None]  # [P, 1, N]
     hits = boxes_intersect(
-        center[:, :, None], heading[:, :, None], hl, hw, oxy, oh, ol, ow
+        center[:, :, None], heading[:, :, None], hl, hw, oxy, o_dir, ol, ow
     )  # [P, T, N]
     hits &= tracks.present[scene_of, :t]
     first, any_hit = first_true(hits.transpose(0, 2, 1))  # [P, N]
@@ -307,17 +316,20 @@ def time_to_collision(
     st = states[:, :t]
     heading = st[..., StateIndex.HEADING]
     speed = speed_all  # [P, t]
-    dxy = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]  # per second
+    cos_h, sin_h = np.cos(heading), np.sin(heading)
+    dxy = np.stack([cos_h, sin_h], -1) * speed[..., None]  # per second
     dt = 0.1
     centers = corners[:, :t, None, 4] + dxy[:, :, None] * (offsets * dt)[None, None, :, None]
     steps = tracks.present.shape[1]
     obs_idx = np.minimum(np.arange(t)[:, None] + offsets[None], steps - 1)  # [t, K]
     at = (scene_of[:, None, None], obs_idx[None])
-    oxy, oh, present = tracks.xy[at], tracks.heading[at], tracks.present[at]  # [P, t, K, N]
+    oxy, present = tracks.xy[at], tracks.present[at]  # [P, t, K, N(, 2)]
+    o_dir = (tracks.cos[at], tracks.sin[at])
     ol = tracks.half_length[scene_of, None, None]  # [P, 1, 1, N]
     ow = tracks.half_width[scene_of, None, None]
+    ego_dir = (cos_h[:, :, None, None], sin_h[:, :, None, None])
     hits = boxes_intersect(
-        centers[..., None, :], heading[:, :, None, None], hl, hw, oxy, oh, ol, ow
+        centers[..., None, :], ego_dir, hl, hw, oxy, o_dir, ol, ow
     )  # [P, t, K, N]
     hits &= present
     hits &= (speed >= cfg.stopped_speed_threshold)[:, :, None, None]
