@@ -118,7 +118,8 @@ def main() -> None:
     print(f"peak RSS (MiB): this process {rss_before:.0f} before the compile, {rss_compile:.0f} "
           f"after it; largest decoding worker {rss_workers:.0f}; after scoring "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")  # fmt: skip
-    print(f"{n} tokens ({args.base} distinct scenes, {args.agents + 1} tracks each)")
+    built = "a reused cache" if args.reuse else f"{args.base} distinct scenes"
+    print(f"{n} tokens ({built}, {args.agents + 1} tracks each)")
     print(f"cache {size / 2**20:.0f} MiB of pickles; compiled store {store / 2**20:.0f} MiB")
     print("| step | wall s | tokens/s (wall) | CPU-ms/token (this process + children) |")
     print("|---|---|---|---|")
