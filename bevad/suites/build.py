@@ -1,9 +1,9 @@
 """Rebuild the shipped suite files after the world changes (maintenance; not run by users).
 
-    python -m bevad.suites.build worldbench --version v1
-    python -m bevad.suites.build worldtest-episodes --version v1
-    bevad collect --split worldtest-v1 --out runs/worldtest --workers 2
-    python -m bevad.suites.build worldtest-curate --version v1 --logs runs/worldtest
+    python -m bevad.suites.build worldbench --version v2
+    python -m bevad.suites.build worldtest-episodes --version v2
+    bevad collect --split worldtest-v2 --out runs/worldtest --workers 2
+    python -m bevad.suites.build worldtest-curate --version v2 --logs runs/worldtest
     python -m bevad.suites.build ego-mlp --out runs/ego_mlp.safetensors
 
 ``worldbench`` samples its routes on the held-out maps (uniform over scenarios, dealt in rounds,

@@ -3,7 +3,7 @@
 A suite file is plain JSON: ``name``, ``version``, how it was built (maps, sampler seed and size),
 and its ``episodes`` (worldtest: the route-scenario instance and the curated tokens of each
 episode) or ``routes`` (worldbench). ``worldtest`` alone means the newest version shipped;
-``worldtest-v1`` names one version exactly.
+``worldtest-v2`` names one version exactly.
 
 Examples:
     >>> suite_names()
@@ -72,7 +72,7 @@ def _versions(name: str) -> list[str]:
 
 
 def parse_name(spec: str) -> tuple[str, str | None]:
-    """``"worldtest"`` -> ``("worldtest", None)``; ``"worldtest-v1"`` -> ``("worldtest", "v1")``.
+    """``"worldtest"`` -> ``("worldtest", None)``; ``"worldtest-v2"`` -> ``("worldtest", "v2")``.
 
     Raises:
         SuiteError: if ``spec`` names no suite.
@@ -87,7 +87,7 @@ def parse_name(spec: str) -> tuple[str, str | None]:
 
 
 def is_suite(spec: str | None) -> bool:
-    """Whether ``spec`` names a shipped suite (``worldtest``, ``worldbench-v1``, ...)."""
+    """Whether ``spec`` names a shipped suite (``worldtest``, ``worldbench-v2``, ...)."""
     return spec is not None and _NAME.match(str(spec)) is not None
 
 
@@ -97,7 +97,7 @@ def suite_path(name: str, version: str) -> Path:
 
 
 def load_suite(spec: str) -> Suite:
-    """Read a shipped suite: ``worldtest`` (newest version) or ``worldtest-v1``.
+    """Read a shipped suite: ``worldtest`` (newest version) or ``worldtest-v2``.
 
     Raises:
         SuiteError: for an unknown name or version, or a malformed file.
