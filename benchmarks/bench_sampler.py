@@ -34,7 +34,7 @@ from bevad.data.registry import make_replay_buffer
 from bevad.data.sampler import StreamSampler
 from bevad.data.storage import SnippetStorage
 from bevad.geometry import camera_to_ego
-from bevad.world.types import CameraSpec, EgoState, EpisodeInfo, Frame, ObjectState
+from bevad.logs.records import CameraSpec, EgoState, EpisodeInfo, Frame, ObjectState
 from tensordict_specs import frame_spec, random_tensordict, validate
 from tensordict_specs import keys as K
 
@@ -162,8 +162,8 @@ def bench_conversion(
 def bench_mcap_conversion(tmp: Path, logs: int, frames: int, h: int, w: int) -> dict:
     """Frames/s of ``convert_logs`` on real MCAP logs (JPEG decode + targets + append)."""
     from bevad.data.convert import convert_logs
-    from bevad.logs.testing import synthetic_episode
     from bevad.logs.writer import write_episode
+    from bevad.world.testing import synthetic_episode
 
     paths = []
     for seed in range(logs):

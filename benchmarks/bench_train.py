@@ -47,8 +47,8 @@ import torch
 
 from bevad.data.convert import convert_logs
 from bevad.data.frames import ConvertConfig
-from bevad.logs.testing import SyntheticSource
 from bevad.world.collect import CollectConfig, collect
+from bevad.world.testing import SyntheticSource
 from recipes.config import load_train_config
 from recipes.train_il import ILRecipe
 

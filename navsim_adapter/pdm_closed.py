@@ -32,6 +32,7 @@ from shapely.ops import substring
 from bevad.geometry import world_to_local_poses
 from navsim_adapter.map_api import MapLayer
 from navsim_adapter.metrics.progress import normalize_progress_v1
+from navsim_adapter.metrics.proposals import aggregate_v1, proposal_metrics
 from navsim_adapter.scene import Observation, Scene
 from navsim_adapter.simulation import (
     PACIFICA,
@@ -269,8 +270,6 @@ def plan_pdm_closed_batch(
     scenes: Sequence[Scene], cfg: PDMClosedConfig | None = None, lqr: LQRConfig | None = None
 ) -> list[np.ndarray]:
     """PDM-Closed plans, ``[40, 3]`` ego-frame poses at 0.1 s per scene."""
-    from navsim_adapter.pdms import aggregate_v1, proposal_metrics  # scorer imports us lazily
-
     cfg = cfg or PDMClosedConfig()
     if not scenes:
         return []

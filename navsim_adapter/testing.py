@@ -174,12 +174,12 @@ def world_episode(
     The route is a lane, a turning connector and the lane after it; a lead vehicle drives
     ``lead_gap`` metres ahead at the same speed. Frames carry blank images of ``image_size``
     (width, height) for the six-camera rig. Returns ``(info, frames, road_map)`` in the types of
-    ``bevad.world.types`` so it can be written with ``bevad.logs.writer``.
+    ``bevad.logs.records`` so it can be written with ``bevad.logs.writer``.
     """
     import bevad
+    from bevad.logs.records import EgoState, EpisodeInfo, Frame, ObjectState
     from bevad.world.maps import make_map
     from bevad.world.rig import RigConfig, build_rig
-    from bevad.world.types import EgoState, EpisodeInfo, Frame, ObjectState
 
     cameras = build_rig(RigConfig(width=image_size[0], height=image_size[1]))
     blank = np.zeros((len(cameras), image_size[1], image_size[0], 3), dtype=np.uint8)

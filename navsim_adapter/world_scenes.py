@@ -145,7 +145,7 @@ def scenes_from_frames(
     stride: int = 5,
     cameras: Sequence | None = None,
 ) -> list[Scene]:
-    """Scenes of one episode's 10 Hz ``bevad.world.types.Frame`` list.
+    """Scenes of one episode's 10 Hz ``bevad.logs.records.Frame`` list.
 
     Args:
         frames: the episode's frames in time order.

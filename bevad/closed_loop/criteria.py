@@ -230,7 +230,7 @@ class RouteMonitor:
             speed: ego speed, m/s.
             contacts: contacts the world detected this tick.
             traffic_lights: objects with ``light_id``, ``state`` and ``stop_line`` ``[2, 2]``
-                (:class:`bevad.world.types.TrafficLightState`).
+                (:class:`bevad.logs.records.TrafficLightState`).
             outside_lanes: the ego is off-road or outside its route lanes this tick.
             events: world-detected ``(record key, message)`` pairs, e.g.
                 ``("stop_infraction", ...)``, ``("yield_emergency_vehicle_infractions", ...)``,

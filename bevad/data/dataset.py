@@ -331,7 +331,7 @@ class BevADDataset:
 
         Args:
             rows: the episode's rows; their ``episode`` column is overwritten.
-            info: the episode's :class:`~bevad.world.types.EpisodeInfo`.
+            info: the episode's :class:`~bevad.logs.records.EpisodeInfo`.
 
         Keyword Args:
             source: the source log path, recorded in the manifest.

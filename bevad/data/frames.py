@@ -1,7 +1,7 @@
 """One episode of world records -> contract rows: images resized once, observations, targets.
 
 :func:`episode_to_tensordict` is the heart of ``bevad convert``. It takes plain records
-(:class:`~bevad.world.types.EpisodeInfo` and a list of :class:`~bevad.world.types.Frame`), so it
+(:class:`~bevad.logs.records.EpisodeInfo` and a list of :class:`~bevad.logs.records.Frame`), so it
 is tested with hand-made frames and does not care where they came from (an MCAP log, the
 simulator, a test).
 
@@ -191,8 +191,8 @@ def episode_to_tensordict(
     """Contract rows ``[T]`` for one episode: observations, bookkeeping and targets.
 
     Args:
-        info: the episode's :class:`~bevad.world.types.EpisodeInfo` (cameras in rig order).
-        frames: its :class:`~bevad.world.types.Frame` records in time order, with images
+        info: the episode's :class:`~bevad.logs.records.EpisodeInfo` (cameras in rig order).
+        frames: its :class:`~bevad.logs.records.Frame` records in time order, with images
             (not needed when ``cfg.images == "mcap"``).
         cfg: image size and target settings (default :class:`ConvertConfig`).
 

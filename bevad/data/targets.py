@@ -275,14 +275,14 @@ def box_targets(
     """Detection targets of one frame in the ego frame, nearest first, padded to ``max_boxes``.
 
     Args:
-        objects: :class:`bevad.world.types.ObjectState` records of the frame (world frame).
+        objects: :class:`bevad.logs.records.ObjectState` records of the frame (world frame).
         ego_pose: ``[3]`` world pose of the ego (rear axle).
 
     Keyword Args:
         max_boxes: M.
         bev_range: boxes with ``|x| > bev_range`` or ``|y| > bev_range`` are dropped.
         classes: the label vocabulary; objects of another category are dropped.
-        traffic_lights: :class:`bevad.world.types.TrafficLightState` heads, added as static
+        traffic_lights: :class:`bevad.logs.records.TrafficLightState` heads, added as static
             boxes of class ``traffic_light.red``/``green`` (the reference includes
             traffic-control elements in the detection targets).
         traffic_light_size: box size of a head.
@@ -345,9 +345,9 @@ def episode_targets(
         times: ``[T]`` seconds, strictly increasing.
         poses: ``[T, 3]`` world ego poses (rear axle).
         speeds: ``[T]`` signed ego speeds, m/s.
-        objects: per frame, the list of :class:`~bevad.world.types.ObjectState`.
+        objects: per frame, the list of :class:`~bevad.logs.records.ObjectState`.
         cfg: horizons and box settings.
-        traffic_lights: per frame, the :class:`~bevad.world.types.TrafficLightState` heads.
+        traffic_lights: per frame, the :class:`~bevad.logs.records.TrafficLightState` heads.
 
     Returns:
         ``{target key: array [T, ...]}`` for every ``target.*`` key of the contract.

@@ -1,7 +1,7 @@
 """The map as one Foxglove ``SceneUpdate`` (``/map/marker``), so the 3D panel shows the roads.
 
 Areas (road, junction, crosswalk, parking, sidewalk, shoulder) come from the renderer's
-:class:`~bevad.world.types.StaticScene` as filled triangles (shapely's constrained Delaunay
+:class:`~bevad.logs.records.StaticScene` as filled triangles (shapely's constrained Delaunay
 triangulation, so concave outlines stay exact), painted markings (lane boundaries, stop lines,
 kerbs) as lines, and the lane centre lines and stop-line segments from the map dict
 (``RoadMap.to_dict``) as thin lines. Everything sits a few centimetres above z = 0, areas below
@@ -12,7 +12,7 @@ line goes into one line list.
 
 Examples:
     >>> import numpy as np
-    >>> from bevad.world.types import StaticScene
+    >>> from bevad.logs.records import StaticScene
     >>> square = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], float)
     >>> scene = StaticScene([(square, "road")], [(np.array([[0, 2], [4, 2]], float), "white_dashed")])
     >>> ent = map_scene_update(scene, {"lanes": [{"centerline": [[0, 1], [4, 1]]}]}, 0).entities[0]
@@ -29,7 +29,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
 
 from bevad.logs import schema as S
-from bevad.world.types import StaticScene
+from bevad.logs.records import StaticScene
 
 __all__ = ["map_scene_update"]
 

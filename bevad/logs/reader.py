@@ -14,7 +14,7 @@ values are used (recovering).
 
 Examples:
     >>> import tempfile, pathlib
-    >>> from bevad.logs.testing import synthetic_episode
+    >>> from bevad.world.testing import synthetic_episode
     >>> from bevad.logs.writer import write_episode
     >>> info, frames = synthetic_episode(num_frames=2, width=32, height=16)
     >>> path = write_episode(pathlib.Path(tempfile.mkdtemp()) / "ep.mcap", info, frames, {})
@@ -49,8 +49,7 @@ from tensordict import TensorDict
 
 from bevad.geometry import se2_to_se3, se3_matrix
 from bevad.logs import schema as S
-from bevad.logs.scan import MAGIC, Damage, attachment_crc_ok, summary_crc_ok, walk_records
-from bevad.world.types import (
+from bevad.logs.records import (
     CameraSpec,
     EgoState,
     EpisodeInfo,
@@ -58,6 +57,7 @@ from bevad.world.types import (
     ObjectState,
     TrafficLightState,
 )
+from bevad.logs.scan import MAGIC, Damage, attachment_crc_ok, summary_crc_ok, walk_records
 from tensordict_specs import keys as K
 
 __all__ = [

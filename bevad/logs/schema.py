@@ -2,7 +2,7 @@
 
 One MCAP file per episode. Foxglove protobuf schemas (``foxglove.*``) carry what Foxglove can show;
 JSON-schema channels carry the exact values the reader rebuilds a
-:class:`~bevad.world.types.Frame` from. Every message of a frame has ``log_time = publish_time =``
+:class:`~bevad.logs.records.Frame` from. Every message of a frame has ``log_time = publish_time =``
 the frame's ``timestamp_ns``; static messages are written at the first frame's time.
 
 =============================  ============================  ====================================

@@ -22,7 +22,7 @@ gives the smallest files (telemetry JSON and the flat-shaded images' JPEG stream
 
 Examples:
     >>> import numpy as np, tempfile, pathlib
-    >>> from bevad.logs.testing import synthetic_episode
+    >>> from bevad.world.testing import synthetic_episode
     >>> info, frames = synthetic_episode(num_frames=2, width=32, height=16)
     >>> path = pathlib.Path(tempfile.mkdtemp()) / "ep.mcap"
     >>> with LogWriter(path, info, {"lanes": []}) as w:
@@ -59,7 +59,7 @@ import bevad
 from bevad.geometry import PACIFICA_REAR_AXLE_TO_CENTER
 from bevad.logs import foxglove_map
 from bevad.logs import schema as S
-from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
+from bevad.logs.records import CameraSpec, EpisodeInfo, Frame, StaticScene
 from tensordict_specs.keys import CARLA_COMMANDS, NAVSIM_COMMANDS
 
 __all__ = ["JPEG_SAMPLING", "LogWriteError", "LogWriter", "encode_jpeg", "write_episode"]

@@ -19,10 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
+from bevad.logs.records import ObjectState
 from bevad.world.dynamics import box_corners
 from bevad.world.lane_graph import RoadMap
 from bevad.world.rules import RightOfWay
-from bevad.world.types import ObjectState
 
 __all__ = ["CATEGORY", "SIZES", "StaticObject", "Traffic", "Vehicle", "Walker"]
 

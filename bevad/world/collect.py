@@ -44,10 +44,12 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm.auto import tqdm
 
+from bevad.logs.reader import LogError, LogReader
+from bevad.logs.records import CameraSpec, EpisodeInfo, Frame, StaticScene
+from bevad.logs.writer import LogWriter
 from bevad.ray_cluster import RayUnavailableError, connect_ray
 from bevad.world.render import RenderConfig, Renderer
 from bevad.world.rig import RigConfig, build_rig
-from bevad.world.types import CameraSpec, EpisodeInfo, Frame, StaticScene
 
 __all__ = [
     "CollectConfig",
@@ -302,8 +304,6 @@ def _renderer(scene_key: str, scene: StaticScene, cameras: list[CameraSpec]) -> 
 
 def run_episode(task: EpisodeTask, source: EpisodeSource, cfg: CollectConfig) -> EpisodeResult:
     """Simulate, render and log one episode into ``episode_path(cfg.out, task.index)``."""
-    from bevad.logs.writer import LogWriter
-
     cpu0 = time.process_time()
     cameras = build_rig(RigConfig(width=cfg.width, height=cfg.height))
     episode = source.run(task, cameras)
@@ -374,8 +374,6 @@ def _failure(task: EpisodeTask, err: BaseException, tb: str) -> EpisodeFailure:
 
 def _existing(path: Path, task: EpisodeTask, cfg: CollectConfig) -> EpisodeResult:
     """Summarise a complete log already on disk (resume), checking it belongs to this run."""
-    from bevad.logs.reader import LogError, LogReader
-
     try:
         reader = LogReader(path, decode_images=False)
     except LogError as err:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bevad.world.types import EgoState
+from bevad.logs.records import EgoState
 
 __all__ = ["PACIFICA", "ControlError", "KinematicBicycle", "VehicleParams", "controls_from_targets"]
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,9 +27,7 @@ from bevad.world.actors import MERGE_SETBACK, idm
 from bevad.world.dynamics import controls_from_targets
 from bevad.world.lane_graph import MapError
 from bevad.world.path import CHANGE_LENGTH, RoutePath
-
-if TYPE_CHECKING:  # pragma: no cover
-    from bevad.world.sim import World
+from bevad.world.state import WorldState
 
 __all__ = ["Expert", "ExpertConfig"]
 
@@ -72,9 +69,9 @@ class _Offset:
 
 @dataclass
 class Expert:
-    """Drives the ego of a :class:`~bevad.world.sim.World` with privileged information."""
+    """Drives the ego of a :class:`~bevad.world.state.WorldState` with privileged information."""
 
-    world: World
+    world: WorldState
     config: ExpertConfig = field(default_factory=ExpertConfig)
 
     def __post_init__(self):

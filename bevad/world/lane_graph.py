@@ -25,7 +25,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
-from bevad.world.types import StaticScene
+from bevad.logs.records import StaticScene
 
 __all__ = [
     "MAP_LAYERS",

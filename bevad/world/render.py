@@ -4,7 +4,7 @@ Every camera image is drawn on its own canvas with ``cv2.fillPoly`` / ``cv2.fill
 
 1. a sky gradient (precomputed per camera from each pixel's ray elevation), then a large off-road
    ground quad, so the horizon is where the calibration puts it;
-2. the map's ground polygons (:class:`~bevad.world.types.StaticScene`, z = 0) in list order,
+2. the map's ground polygons (:class:`~bevad.logs.records.StaticScene`, z = 0) in list order,
    then painted markings as thin ground quads (solid and dashed lines, stop lines, zebra stripes),
    then kerbs as 15 cm vertical strips;
 3. actors as sets of shaded boxes (class-distinct parts and colours), traffic-light heads with
@@ -22,7 +22,7 @@ per camera, and polygons are culled by distance and by the view frustum before a
 Examples:
     >>> import numpy as np
     >>> from bevad.world.rig import RigConfig, build_rig
-    >>> from bevad.world.types import StaticScene
+    >>> from bevad.logs.records import StaticScene
     >>> road = np.array([[-50.0, -4], [50, -4], [50, 4], [-50, 4]])
     >>> renderer = Renderer(build_rig(RigConfig(width=64, height=32)), StaticScene([(road, "road")]))
     >>> renderer.render(np.zeros(3), [], []).shape
@@ -39,8 +39,8 @@ import cv2
 import numpy as np
 
 from bevad.geometry import invert_se3, se2_to_se3
+from bevad.logs.records import CameraSpec, Frame, ObjectState, StaticScene, TrafficLightState
 from bevad.world import meshes
-from bevad.world.types import CameraSpec, Frame, ObjectState, StaticScene, TrafficLightState
 
 __all__ = ["RenderConfig", "RenderError", "Renderer", "clip_polygon_near"]
 
@@ -438,7 +438,7 @@ class Renderer:
 
     # --- per frame -----------------------------------------------------------------------------
     def render_frame(self, frame: Frame) -> np.ndarray:
-        """Images of a :class:`~bevad.world.types.Frame` (``[N_cam, H, W, 3]`` RGB uint8)."""
+        """Images of a :class:`~bevad.logs.records.Frame` (``[N_cam, H, W, 3]`` RGB uint8)."""
         return self.render(frame.ego.pose, frame.objects, frame.traffic_lights)
 
     def render(

@@ -1,4 +1,4 @@
-"""The six-camera surround rig (nuScenes / UniAD layout) as :class:`~bevad.world.types.CameraSpec`.
+"""The six-camera surround rig (nuScenes / UniAD layout) as :class:`~bevad.logs.records.CameraSpec`.
 
 Cameras, in rig order: front, front-left, front-right, back, back-left, back-right. Mount positions
 and yaws follow the nuScenes rig (ego frame: origin at the rear axle, x forward, y left, z up);
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bevad.geometry import camera_to_ego
-from bevad.world.types import CameraSpec
+from bevad.logs.records import CameraSpec
 
 __all__ = ["CameraMount", "RigConfig", "RigError", "build_rig", "default_mounts", "pinhole"]
 

@@ -19,15 +19,13 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import shapely
 
 from bevad.world.lane_graph import RoadMap
-
-if TYPE_CHECKING:  # pragma: no cover
-    from bevad.world.sim import World
+from bevad.world.state import WorldState
 
 __all__ = [
     "ABILITIES",
@@ -152,10 +150,10 @@ class Scenario:
     def sample_parameters(self, rng: np.random.Generator) -> dict[str, Any]:
         return {}
 
-    def setup(self, world: World) -> None:
-        """Spawn the scenario's actors (called once by :meth:`World.reset`)."""
+    def setup(self, world: WorldState) -> None:
+        """Spawn the scenario's actors (called once by :meth:`bevad.world.sim.World.reset`)."""
 
-    def update(self, world: World) -> None:
+    def update(self, world: WorldState) -> None:
         """Script the actors (called every simulation step)."""
 
 
@@ -164,7 +162,7 @@ def _signal_head(m: RoadMap, connector: int) -> int | None:
     return m.signal_of_connector.get(connector)
 
 
-def _green_on_arrival(world: World, connector: int, margin: float) -> None:
+def _green_on_arrival(world: WorldState, connector: int, margin: float) -> None:
     """Retime the junction so the ego's light turns green ``margin`` s before it arrives."""
     head_id = _signal_head(world.map, connector)
     if head_id is None:
@@ -188,14 +186,14 @@ def _lane_behind(m: RoadMap, lane_id: int, s: float, dist: float) -> tuple[list[
     return lanes, s - dist
 
 
-def _route_point(world: World, route_s: float) -> tuple[list[int], float]:
+def _route_point(world: WorldState, route_s: float) -> tuple[list[int], float]:
     """Remaining route lanes and lane arc length at route arc length ``route_s``."""
     seg = world.route.segment_at(route_s)
     k = world.route_lanes.index(seg.lane_id)
     return world.route_lanes[k:], seg.lane_s0 + (route_s - seg.s0)
 
 
-def _crosswalk_path(world: World, lane_id: int) -> np.ndarray | None:
+def _crosswalk_path(world: WorldState, lane_id: int) -> np.ndarray | None:
     """A walking line across the crosswalk at the start of ``lane_id``, kerb to kerb and beyond."""
     start = shapely.Point(*world.map.lanes[lane_id].centerline[0])
     best = min(
@@ -209,7 +207,7 @@ def _crosswalk_path(world: World, lane_id: int) -> np.ndarray | None:
     return np.stack([a - 3.0 * d, b + 6.0 * d])
 
 
-def _oncoming(world: World, lane_id: int, s: float, ahead: float) -> tuple[int, float] | None:
+def _oncoming(world: WorldState, lane_id: int, s: float, ahead: float) -> tuple[int, float] | None:
     lane = world.map.lanes[lane_id]
     if lane.opposite_id is None:
         return None

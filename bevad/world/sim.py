@@ -36,6 +36,7 @@ import numpy as np
 import shapely
 
 import bevad
+from bevad.logs.records import EpisodeInfo, Frame, ObjectState, StaticScene, TrafficLightState
 from bevad.world.actors import CATEGORY, SIZES, Traffic
 from bevad.world.dynamics import PACIFICA, KinematicBicycle, VehicleParams, box_corners
 from bevad.world.expert import Expert, ExpertConfig
@@ -44,7 +45,6 @@ from bevad.world.maps import make_map
 from bevad.world.path import RoutePath
 from bevad.world.rules import RightOfWay
 from bevad.world.scenarios import ScenarioInstance, get_scenario
-from bevad.world.types import EpisodeInfo, Frame, ObjectState, StaticScene, TrafficLightState
 
 __all__ = ["World", "WorldConfig", "simulate_episode"]
 

@@ -3,7 +3,7 @@ import pytest
 
 from bevad.closed_loop.criteria import Contact, CriteriaConfig, RouteMonitor, crossed_segment
 from bevad.closed_loop.metrics import summarize
-from bevad.world.types import TrafficLightState
+from bevad.logs.records import TrafficLightState
 
 ROUTE = np.stack([np.arange(0.0, 201.0, 5.0), np.zeros(41)], axis=1)  # 200 m straight east
 

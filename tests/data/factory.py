@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bevad.geometry import camera_to_ego
-from bevad.world.types import CameraSpec, EgoState, EpisodeInfo, Frame, ObjectState
+from bevad.logs.records import CameraSpec, EgoState, EpisodeInfo, Frame, ObjectState
 
 
 def cameras(n: int = 2, height: int = 16, width: int = 32) -> list[CameraSpec]:

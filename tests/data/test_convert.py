@@ -6,8 +6,8 @@ import torch
 
 from bevad.cli import main
 from bevad.data.dataset import BevADDataset
-from bevad.logs.testing import synthetic_episode
 from bevad.logs.writer import write_episode
+from bevad.world.testing import synthetic_episode
 from tensordict_specs import keys as K
 from tensordict_specs import validate
 

@@ -149,7 +149,7 @@ def test_target_config_rejects_bad_values():
 
 
 def test_traffic_lights_become_red_or_green_boxes():
-    from bevad.world.types import TrafficLightState
+    from bevad.logs.records import TrafficLightState
 
     lights = [
         TrafficLightState(1, "yellow", np.array([20.0, 3.0, 4.5])),

@@ -11,8 +11,8 @@ from bevad.logs.reader import (
     LogTruncatedError,
     frame_to_tensordict,
 )
-from bevad.logs.testing import synthetic_episode
 from bevad.logs.writer import write_episode
+from bevad.world.testing import synthetic_episode
 from tensordict_specs import ContractConfig, observation_spec
 from tensordict_specs import keys as K
 from tensordict_specs.validate import check
@@ -187,8 +187,8 @@ def test_logged_calibration_projects_onto_the_logged_image(log_path, episode):
     assert ok[0] and 0 <= u < 64 and 0 <= v < 32
     drawn = frame.images[0, v, u].astype(int)
     # without the car the same pixel shows the road: the car is drawn where the calibration says
-    from bevad.logs.testing import synthetic_scene
     from bevad.world.render import Renderer
+    from bevad.world.testing import synthetic_scene
 
     road = Renderer(reader.cameras, synthetic_scene()).render(
         frame.ego.pose, [], no_objects.traffic_lights

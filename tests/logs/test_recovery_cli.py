@@ -9,8 +9,8 @@ from mcap.reader import make_reader
 from bevad.cli import main
 from bevad.data.dataset import BevADDataset
 from bevad.logs.reader import LogReader
-from bevad.logs.testing import synthetic_episode
 from bevad.logs.writer import write_episode
+from bevad.world.testing import synthetic_episode
 
 N = 120
 

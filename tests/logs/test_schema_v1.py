@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from bevad.logs.reader import LogReader
-from bevad.logs.testing import synthetic_episode
+from bevad.world.testing import synthetic_episode
 
 FIXTURE = Path(__file__).parent / "fixtures" / "schema_v1_episode.mcap"
 

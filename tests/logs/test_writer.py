@@ -8,8 +8,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from bevad.logs.reader import LogReader
 from bevad.logs.schema import LOG_EPOCH_NS, log_time_offset_ns
-from bevad.logs.testing import synthetic_episode
 from bevad.logs.writer import JPEG_SAMPLING, LogWriteError, LogWriter, write_episode
+from bevad.world.testing import synthetic_episode
 
 MAP = {"lanes": [{"id": 11, "centerline": [[0.0, 0.0], [10.0, 0.0]]}], "name": "synthetic"}
 
@@ -267,7 +267,7 @@ def test_log_times_are_real_dates_per_episode(tmp_path):
 def test_foxglove_scene_map_ego_and_lights(episode, tmp_path):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-    from bevad.logs.testing import synthetic_scene
+    from bevad.world.testing import synthetic_scene
 
     info, frames = episode
     path = write_episode(tmp_path / "f.mcap", info, frames[:2], MAP, scene=synthetic_scene())

@@ -32,8 +32,8 @@ MICRO = [
 def tiny_dataset(tmp_path_factory):
     from bevad.data.convert import convert_logs
     from bevad.data.frames import ConvertConfig
-    from bevad.logs.testing import SyntheticSource
     from bevad.world.collect import CollectConfig, collect
+    from bevad.world.testing import SyntheticSource
 
     root = tmp_path_factory.mktemp("recipe_data")
     collect(

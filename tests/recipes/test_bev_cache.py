@@ -155,8 +155,8 @@ def test_stale_or_mismatched_cache_is_refused_by_name(cached, tmp_path):
     shutil.copytree(data, grown)
     from bevad.data.convert import convert_logs
     from bevad.data.dataset import BevADDataset
-    from bevad.logs.testing import SyntheticSource
     from bevad.world.collect import CollectConfig, collect
+    from bevad.world.testing import SyntheticSource
 
     collect(
         CollectConfig(out=tmp_path / "logs", episodes=1, seed=77, width=64, height=32,

@@ -23,9 +23,9 @@ ray = pytest.importorskip("ray")
 
 from ray._private.services import get_node_ip_address  # noqa: E402
 
-from bevad.logs.testing import SyntheticSource  # noqa: E402
 from bevad.ray_cluster import RayUnavailableError, connect_ray  # noqa: E402
 from bevad.world.collect import CollectConfig, CollectError, collect  # noqa: E402
+from bevad.world.testing import SyntheticSource  # noqa: E402
 from navsim_adapter.baselines import ConstantVelocityPlanner  # noqa: E402
 from navsim_adapter.runner import score_scenes  # noqa: E402
 from navsim_adapter.testing import agent, straight_scene  # noqa: E402

@@ -4,9 +4,9 @@ import sys
 import pytest
 
 from bevad.logs.reader import LogReader
-from bevad.logs.testing import SyntheticSource
 from bevad.world import collect as C
 from bevad.world.collect import CollectConfig, CollectError, collect, episode_path, format_summary
+from bevad.world.testing import SyntheticSource
 
 
 def _cfg(out, **kw):

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from bevad.geometry import invert_se3, project_points, se2_to_se3, transform_points
-from bevad.logs.testing import synthetic_lights, synthetic_objects, synthetic_scene
+from bevad.logs.records import ObjectState, StaticScene, TrafficLightState
 from bevad.world.render import RenderConfig, Renderer, RenderError, clip_polygon_near
 from bevad.world.rig import RigConfig, build_rig
-from bevad.world.types import ObjectState, StaticScene, TrafficLightState
+from bevad.world.testing import synthetic_lights, synthetic_objects, synthetic_scene
 
 W, H = 128, 64
 

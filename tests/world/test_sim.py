@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
+from bevad.logs.records import EpisodeInfo, Frame
 from bevad.world.dynamics import ControlError
 from bevad.world.routes import sample_instances
 from bevad.world.sim import World, WorldConfig, simulate_episode
-from bevad.world.types import EpisodeInfo, Frame
 from tensordict_specs.keys import CARLA_COMMANDS, DETECTION_CLASSES, NAVSIM_COMMANDS
 
 

@@ -1,8 +1,11 @@
 """Hand-made scenes and episodes for tests, doctests and benchmarks (no world simulation needed).
 
+They use the world's renderer and rig and the collector's source interface, so this module sits
+in the collection layer (above :mod:`bevad.world` and :mod:`bevad.logs`).
+
 A straight two-way road with a junction ahead, a crosswalk, a stop line and a signal; the ego
 drives along it at constant speed among a car, a truck, a pedestrian, a cyclist, cones and a stop
-sign. Everything is a plain :mod:`bevad.world.types` record, rendered by the real renderer.
+sign. Everything is a plain :mod:`bevad.logs.records` record, rendered by the real renderer.
 
 Examples:
     >>> info, frames = synthetic_episode(num_frames=3, width=32, height=16)
@@ -18,9 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import bevad
-from bevad.world.render import Renderer
-from bevad.world.rig import RigConfig, build_rig
-from bevad.world.types import (
+from bevad.logs.records import (
     EgoState,
     EpisodeInfo,
     Frame,
@@ -28,6 +29,9 @@ from bevad.world.types import (
     StaticScene,
     TrafficLightState,
 )
+from bevad.world.collect import CollectError, Episode, EpisodeTask, episode_seed
+from bevad.world.render import Renderer
+from bevad.world.rig import RigConfig, build_rig
 
 __all__ = ["SyntheticSource", "synthetic_episode", "synthetic_objects", "synthetic_scene"]
 
@@ -188,8 +192,6 @@ class SyntheticSource:
         self.die_once = die_once
 
     def plan(self, episodes, split, seed, scenarios):
-        from bevad.world.collect import CollectError, EpisodeTask, episode_seed
-
         if split is not None:
             sizes = {"tiny": 2, "small": 4}
             if split not in sizes:
@@ -200,8 +202,6 @@ class SyntheticSource:
         return [t for t in tasks if scenarios is None or t.scenario in scenarios]
 
     def run(self, task, cameras):
-        from bevad.world.collect import Episode
-
         h, w = cameras[0].height, cameras[0].width
         info, frames = synthetic_episode(self.num_frames, w, h, seed=task.seed, render=False)
         info.scenario = task.scenario

@@ -1,7 +1,8 @@
-"""Plain records that cross the boundaries of the world: simulator -> renderer -> log -> dataset.
+"""The log schema's records: what crosses simulator -> renderer -> log -> dataset.
 
 These are the only types the world, the MCAP logs and the converter share, so each side can be
-built and tested alone. World frame: x east, y north, z up, metres; headings counter-clockwise from
+built and tested alone. They belong to the logs (this module imports nothing of bevad); the world
+builds them, the writer and reader store them. World frame: x east, y north, z up, metres; headings counter-clockwise from
 +x. Ego poses are at the rear axle. Images are RGB ``uint8 [N_cam, H, W, 3]`` (OpenCV draws BGR;
 the renderer converts).
 """
