@@ -64,7 +64,9 @@ def connect_ray(address: str | None, num_cpus: int):
             f"({get_node_ip_address()}), so start the head without "
             "--node-ip-address=127.0.0.1 and pass its own address"
             if loopback
-            else "; is `ray start --head` running there, and is its port reachable?"
+            else "; is `ray start --head` running there, and is its port reachable? A cluster "
+            "with token authentication (Ray's default) also needs its token here: "
+            "~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN"
         )
         raise RayUnavailableError(
             f"could not connect to the Ray cluster at {address!r}{hint} ({type(err).__name__})"
