@@ -17,6 +17,7 @@ the cached features of the frozen perception, and perception and detection do no
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
 import sys
@@ -484,6 +485,13 @@ class ILRecipe:
         return path
 
     def cleanup(self) -> None:
+        # The DDP reducer holds the gloo process group. Released here, while the group is still
+        # registered, the group's last reference is its Python handle, whose destructor drops
+        # the GIL; released after `destroy_process_group` (at the end of `recipe_main`), the
+        # reducer destroys the group with the GIL held while a gloo thread waits for the GIL to
+        # free the last barrier's tensors: a deadlock seen in the two-node test.
+        self.model = None
+        gc.collect()
         self.dist.close()
 
 
