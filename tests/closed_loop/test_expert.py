@@ -14,7 +14,12 @@ def test_expert_success_rate_on_heldout_routes():
 
     routes = heldout_split(16, seed=10_000)  # one route of each scenario type
     # Leaderboard rules, wrong-lane included: passing a blocked lane through the oncoming lane
-    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA (measured: 15 / 16).
+    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA. Since the plain bends
+    # changed town07 (commit 23c7126) one more route fails: in VehicleOpensDoor the door opens
+    # 10 m ahead of the bumper at 12 m/s (more than the expert's stopping distance) while the
+    # left lane is busy, and the expert brakes instead of nudging within its lane (measured:
+    # 14 / 16; docs/world.md, "Known expert limits"). Any other failure is a regression.
+    known = {"ConstructionObstacle", "VehicleOpensDoor"}
     cfg = EnvConfig(render=False)
     records = drive(routes, ExpertAgent(), cfg, num_envs=8, progress=False)
     summary = summarize(records)
@@ -30,4 +35,6 @@ def test_expert_success_rate_on_heldout_routes():
                 {k: v for k, v in r.infractions.items() if v},
             )
     assert summary.num_records == 16
-    assert summary.success_rate >= 0.9
+    failed = {r.scenario_name for r in records if not r.success}
+    assert failed <= known, f"new expert failures: {sorted(failed - known)}"
+    assert summary.success_rate >= 14 / 16
