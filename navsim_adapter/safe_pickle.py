@@ -17,11 +17,11 @@ Examples:
     {'a': 1}
     >>> class Evil:
     ...     def __reduce__(self):
-    ...         return (print, ("pwned",))
+    ...         return (eval, ("print('pwned')",))
     >>> loads(pickle.dumps(Evil()))
     Traceback (most recent call last):
     ...
-    navsim_adapter.safe_pickle.UnsafePickleError: pickle refers to builtins.print, which is not allowed (only numpy arrays, builtin containers and NAVSIM Trajectory / TrajectorySampling)
+    navsim_adapter.safe_pickle.UnsafePickleError: pickle refers to builtins.eval, which is not allowed (only numpy arrays, builtin containers and NAVSIM Trajectory / TrajectorySampling)
 """
 
 from __future__ import annotations
