@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_pdms.py --scenes 600 --workers 1 2
 
-Scenes come from world-style episodes on the built-in maps (``navsim_adapter.testing.
+Scenes come from world-style episodes on the built-in maps (``bevad.world.testing.
 world_episode``: the default map density of the world's generator) with extra agents scattered
 along the route. The EP reference (PDM-Closed) is planned once first, as NAVSIM's metric cache
 does, and passed as explicit references; the PDM-Closed cost is reported separately. All timings
@@ -18,14 +18,14 @@ import time
 
 import numpy as np
 
+from bevad.navsim_scenes import map_api_from_roadmap, scenes_from_frames
+from bevad.world.testing import world_episode
 from navsim_adapter.baselines import ConstantVelocityPlanner
 from navsim_adapter.pdm_closed import plan_pdm_closed_batch
 from navsim_adapter.pdms import ScorerConfig
 from navsim_adapter.runner import score_scenes
 from navsim_adapter.scene import Observation
 from navsim_adapter.simulation import LQRConfig
-from navsim_adapter.testing import world_episode
-from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
 
 
 def with_agents(scenes, n_agents: int, seed: int = 0):

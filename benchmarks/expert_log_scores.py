@@ -4,7 +4,7 @@
 
 Plans the episodes as ``bevad collect --episodes N --seed S`` does, simulates them with the expert
 (without rendering: the human planner needs no images), turns each into scorer scenes as
-``bevad score --scenes LOGS --planner human`` does (``navsim_adapter.world_scenes``) and scores
+``bevad score --scenes LOGS --planner human`` does (``bevad.navsim_scenes``) and scores
 the logged ego future. Prints the mean NC, DAC, DDC and PDMS, the same per scenario, and every
 failing scene with its scenario and map; ``--csv`` writes every scene's row. The same numbers come
 from collecting the logs and scoring them, only slower. ``--only 4,30`` scores only those
@@ -20,12 +20,12 @@ from collections import defaultdict
 
 import numpy as np
 
+from bevad.navsim_scenes import map_api_from_roadmap, scenes_from_frames
 from bevad.world.collect import WorldSource
 from bevad.world.lane_graph import RoadMap
 from bevad.world.sim import World
 from navsim_adapter.baselines import load_planner
 from navsim_adapter.runner import score_scenes
-from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
 
 METRICS = ("nc", "dac", "ddc")
 

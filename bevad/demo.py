@@ -147,6 +147,7 @@ def _split_logs(cfg: DemoConfig) -> tuple[list[Path], list[Path]]:
 
 def _score(cfg: DemoConfig) -> dict:
     from bevad.navsim_planner import BevADPlanner
+    from bevad.navsim_scenes import scenes_from_log
     from bevad.policy import BevADPolicy
     from navsim_adapter.baselines import (
         ConstantVelocityPlanner,
@@ -156,7 +157,6 @@ def _score(cfg: DemoConfig) -> dict:
         ego_status_features,
     )
     from navsim_adapter.runner import score_scenes
-    from navsim_adapter.world_scenes import scenes_from_log
 
     train_logs, held_logs = _split_logs(cfg)
     scenes = [s for p in held_logs for s in scenes_from_log(p, cameras=True)]

@@ -220,7 +220,7 @@ def _calibrate_steps(cfg: StudyConfig, data, perception, cache, spent_s: float) 
 def _eval_scenes(cfg: StudyConfig, data: Path) -> list:
     from bevad.data.dataset import BevADDataset
     from bevad.data.splits import resolve_split
-    from navsim_adapter.world_scenes import scenes_from_log
+    from bevad.navsim_scenes import scenes_from_log
 
     if cfg.eval_scenes == "val":
         ds = BevADDataset(data)

@@ -1,7 +1,10 @@
 """NAVSIM-style open-loop scoring: scenes, PDMS v1.1 / EPDMS v2, PDM-Closed, baselines, interop.
 
-This package scores plans and never imports training code (``bevad.modules``, ``recipes``); it
-uses only ``tensordict_specs`` and ``bevad.geometry`` from the rest of the project.
+This package is a leaf: it never imports the world, the logs, the model or the recipes
+(``bevad.world``, ``bevad.logs``, ``bevad.modules``, ``recipes``; ``tests/test_architecture.py``
+checks it) and uses only ``bevad.geometry`` and ``bevad.ray_cluster`` from the rest of the
+project. World logs, the worldtest split and BevAD checkpoints reach it through entry points
+(:mod:`navsim_adapter.plugins`).
 
 Examples:
     >>> from navsim_adapter import ScorerConfig, score_batch

@@ -17,7 +17,6 @@ Examples:
 
 from __future__ import annotations
 
-import importlib.metadata
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from navsim_adapter.plugins import PLANNER_LOADERS, load_entry_points
 from navsim_adapter.scene import AgentInput, Scene
 
 __all__ = [
@@ -238,20 +238,6 @@ def planner_names() -> list[str]:
     return sorted(_BUILTIN)
 
 
-def _entry_point_loaders() -> list[Callable]:
-    try:
-        eps = importlib.metadata.entry_points(group="bevad.planner_loaders")
-    except TypeError:  # pragma: no cover - very old importlib.metadata
-        return []
-    out = []
-    for ep in eps:
-        try:
-            out.append(ep.load())
-        except Exception as err:  # a broken plugin must not break scoring with baselines
-            log.warning("planner loader %s failed to load: %s", ep.name, err)
-    return out
-
-
 def load_planner(spec: str) -> Planner:
     """``name``, ``name:argument`` (e.g. ``ego_mlp:weights.safetensors``) or a checkpoint path."""
     name, _, arg = spec.partition(":")
@@ -259,7 +245,7 @@ def load_planner(spec: str) -> Planner:
         return _BUILTIN[name](arg) if arg else _BUILTIN[name]()
     path = Path(spec)
     if path.exists():
-        for loader in [*_CHECKPOINT_LOADERS, *_entry_point_loaders()]:
+        for loader in [*_CHECKPOINT_LOADERS, *load_entry_points(PLANNER_LOADERS).values()]:
             planner = loader(path)
             if planner is not None:
                 return planner

@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 from navsim_adapter.pdms import ScorerConfig
+from navsim_adapter.plugins import SCENE_SPLITS, load_entry_points
 from navsim_adapter.simulation import LQRConfig
 
 __all__ = ["add_parser", "run_compile", "run_leaderboard", "run_score"]
@@ -197,29 +198,20 @@ def _config(args) -> ScorerConfig:
     )
 
 
-def _suite(args: argparse.Namespace):
-    """``(suite, scene sources)``: a shipped worldtest split checks and narrows ``--scenes``."""
-    from bevad.suites.files import is_suite, load_suite
+def _split(args: argparse.Namespace):
+    """``(split name, scene sources, select)``: a plugin's split checks and narrows ``--scenes``.
 
-    if not is_suite(args.split):
-        return None, args.scenes
-    suite = load_suite(args.split)
-    if suite.name != "worldtest":
-        raise ValueError(
-            f"--split {args.split} is the closed-loop benchmark: bevad drive --routes worldbench"
-        )
-    if args.metric_cache or not args.scenes:
-        raise ValueError(f"--split {args.split} scores world logs: give --scenes DIR, no cache")
-    if args.stride != suite.data["stride"]:
-        raise ValueError(
-            f"{suite.full_name} has scenes every {suite.data['stride']} frames, "
-            f"got --stride {args.stride}"
-        )
-    if all(str(src).endswith(".scenes.pkl") for src in args.scenes):
-        return suite, args.scenes  # saved scenes (no logs to check); tokens are still checked
-    from bevad.suites.worldtest import log_paths
-
-    return suite, log_paths(args.scenes, suite)
+    Splits are not navsim_adapter's: the world's ``worldtest`` comes from bevad through the
+    ``bevad.scene_splits`` entry point (:mod:`navsim_adapter.plugins`). Any other ``--split`` is
+    only a leaderboard label (no selection).
+    """
+    if args.split is None:
+        return None, args.scenes, None
+    for resolve in load_entry_points(SCENE_SPLITS).values():
+        found = resolve(args.split, args.scenes, stride=args.stride, metric_cache=args.metric_cache)
+        if found is not None:
+            return found
+    return args.split, args.scenes, None
 
 
 def run_score(args: argparse.Namespace) -> int:
@@ -240,7 +232,7 @@ def run_score(args: argparse.Namespace) -> int:
         provider = nuplan_map_provider(args.maps_root)
     if not args.scenes and not args.metric_cache:
         raise ValueError("give --scenes (logs, scene files) and/or --metric-cache DIR")
-    suite, sources = _suite(args)
+    split, sources, select = _split(args)
     planner = plans = None
     if args.planner:
         planner = load_planner(args.planner)
@@ -265,10 +257,8 @@ def run_score(args: argparse.Namespace) -> int:
             print(f"metric cache: {note}", file=sys.stderr)
     else:
         scenes = load_scenes(sources, stride=args.stride, map_provider=provider, cameras=cameras)
-    if suite is not None:
-        from bevad.suites.worldtest import select_scenes
-
-        scenes = select_scenes(scenes, suite)
+    if select is not None:
+        scenes = select(scenes)
     if not scenes and args.metric_cache:
         raise ValueError(
             f"nothing to score: no readable token of --metric-cache {args.metric_cache} is in "
@@ -335,7 +325,6 @@ def run_score(args: argparse.Namespace) -> int:
             "navsim_exact": cfg.navsim_exact,
             "solver": args.solver,
         }
-        split = suite.full_name if suite is not None else args.split
         Leaderboard(args.leaderboard).add(
             name,
             results.version,

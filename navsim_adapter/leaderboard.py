@@ -28,7 +28,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from navsim_adapter.pdms import V2_COLUMNS
+from navsim_adapter.leaderboard_columns import SHORT_NAMES, display_columns, scenes_text, short_name
+from navsim_adapter.leaderboard_page import render_page
 
 __all__ = [
     "SHORT_NAMES",
@@ -54,38 +55,10 @@ CREATE TABLE IF NOT EXISTS entries (
 """
 
 #: metric column -> (NAVSIM's short name on its public board, the long name for tooltips).
-SHORT_NAMES: dict[str, tuple[str, str]] = {
-    "no_at_fault_collisions": ("NC", "no at-fault collisions"),
-    "drivable_area_compliance": ("DAC", "drivable area compliance"),
-    "driving_direction_compliance": ("DDC", "driving direction compliance"),
-    "traffic_light_compliance": ("TLC", "traffic light compliance"),
-    "time_to_collision_within_bound": ("TTC", "time to collision within bound"),
-    "ego_progress": ("EP", "ego progress"),
-    "comfort": ("C", "comfort"),
-    "lane_keeping": ("LK", "lane keeping"),
-    "history_comfort": ("HC", "history comfort"),
-    "extended_comfort": ("EC", "extended comfort"),
-}
 
 
 class LeaderboardError(ValueError):
     """A bad leaderboard file, version, entry or results CSV."""
-
-
-def display_columns(metric_version: str | None) -> list[str]:
-    """Metric columns in board order: the score first, then NAVSIM's order (NC DAC DDC TTC EP C)."""
-    if metric_version == "v2":
-        return ["score", *(c for c in V2_COLUMNS if c != "score")]
-    order = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-             "time_to_collision_within_bound", "ego_progress", "comfort")  # fmt: skip
-    return ["score", *order]
-
-
-def short_name(column: str, metric_version: str | None) -> tuple[str, str]:
-    if column == "score":
-        return ("EPDMS", "extended PDM score (v2)") if metric_version == "v2" else (
-            "PDMS", "PDM score (v1.1)")  # fmt: skip
-    return SHORT_NAMES.get(column, (column, column))
 
 
 @dataclass(frozen=True)
@@ -336,13 +309,7 @@ class Leaderboard:
         title: str = "bevad leaderboard",
     ) -> str:
         """A static, sortable page (see :mod:`navsim_adapter.leaderboard_page`)."""
-        from navsim_adapter.leaderboard_page import render_page
-
         return render_page(self.groups(metric_version, split), metric_version, title)
-
-
-def scenes_text(n: int) -> str:
-    return f"{n} scene" if n == 1 else f"{n} scenes"
 
 
 def _percent(value) -> str:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import html
 import math
 
-from navsim_adapter.leaderboard import display_columns, scenes_text, short_name
+from navsim_adapter.leaderboard_columns import display_columns, scenes_text, short_name
 
 __all__ = ["render_page"]
 

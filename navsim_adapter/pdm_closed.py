@@ -32,7 +32,7 @@ from shapely.ops import substring
 from bevad.geometry import world_to_local_poses
 from navsim_adapter.map_api import MapLayer
 from navsim_adapter.metrics.progress import normalize_progress_v1
-from navsim_adapter.metrics.proposals import aggregate_v1, proposal_metrics
+from navsim_adapter.metrics.proposals import V1_METRICS, aggregate_v1, multiplier, proposal_metrics
 from navsim_adapter.scene import Observation, Scene
 from navsim_adapter.simulation import (
     PACIFICA,
@@ -289,7 +289,7 @@ def plan_pdm_closed_batch(
     out = []
     for scene, forecast, prop, st in zip(scenes, forecasts, props, states, strict=True):
         m = proposal_metrics(scene, st, forecast, version="v1.1")
-        m["ep"] = normalize_progress_v1(m["raw_progress"], m["nc"] * m["dac"])
+        m["ep"] = normalize_progress_v1(m["raw_progress"], multiplier(m, V1_METRICS))
         best = int(np.argmax(aggregate_v1(m)))
         out.append(world_to_local_poses(prop[best, 1:], scene.ego.pose))
     return out

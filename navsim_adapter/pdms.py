@@ -41,10 +41,13 @@ from navsim_adapter.metrics.proposals import (
     _V1_KEYS,
     _V2_KEYS,
     V1_COLUMNS,
+    V1_METRICS,
     V2_COLUMNS,
+    V2_METRICS,
     aggregate_v1,
     aggregate_v2,
     batch_metrics,
+    multiplier,
     proposal_metrics,
 )
 from navsim_adapter.scene import Observation, Scene, SceneError
@@ -58,7 +61,9 @@ from navsim_adapter.simulation import (
 
 __all__ = [
     "V1_COLUMNS",
+    "V1_METRICS",
     "V2_COLUMNS",
+    "V2_METRICS",
     "PlanError",
     "ScorerConfig",
     "aggregate_v1",
@@ -94,8 +99,9 @@ class ScorerConfig:
         version: ``"v1.1"`` (PDMS, navtest leaderboard) or ``"v2"`` (one-stage EPDMS).
         navsim_exact: reproduce the official code's quirks (LQR banded matrix, pinv).
         progress_distance_threshold: EP normalisation threshold, m.
-        weights_v1: (TTC, EP, C, DDC) weights; the denominator is their sum.
-        weights_v2: (EP, TTC, LK, HC, EC) weights.
+        weights_v1: (EP, TTC, C, DDC) weights, the weighted rows of ``V1_METRICS`` in order;
+            the denominator is their sum.
+        weights_v2: (EP, TTC, LK, HC, EC) weights, the weighted rows of ``V2_METRICS``.
         map_radius: half-size of the square map window around the ego centre.
         human_penalty_filter: v2 false-positive filter (agent column set to 1 where human is 0).
         human_filter_recompute: recompute the score after filtering (devkit ``359c7f7``, 2025-09);
@@ -105,8 +111,8 @@ class ScorerConfig:
     version: str = "v1.1"
     navsim_exact: bool = True
     progress_distance_threshold: float = 5.0
-    weights_v1: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 0.0)
-    weights_v2: tuple[float, float, float, float, float] = (5.0, 5.0, 2.0, 2.0, 2.0)
+    weights_v1: tuple[float, ...] = tuple(m.weight for m in V1_METRICS if m.weight is not None)
+    weights_v2: tuple[float, ...] = tuple(m.weight for m in V2_METRICS if m.weight is not None)
     map_radius: float = 100.0
     human_penalty_filter: bool = True
     human_filter_recompute: bool = True
@@ -419,7 +425,7 @@ def _score_v1(scenes, ref, agent, comfort, cfg: ScorerConfig) -> list[dict]:
     # The reference's comfort never enters the score.
     m["comfort"] = np.stack([np.full(len(scenes), np.nan), comfort], axis=1)
     m["ep"] = normalize_progress_v1(
-        m["raw_progress"], m["nc"] * m["dac"], cfg.progress_distance_threshold
+        m["raw_progress"], multiplier(m, V1_METRICS), cfg.progress_distance_threshold
     )
     m["score"] = aggregate_v1(m, cfg.weights_v1)
     out = []
@@ -461,11 +467,12 @@ def _past_times(scene: Scene) -> np.ndarray | None:
 
 
 def _score_v2(scenes, ref, agent, human, hc, ec, cfg: ScorerConfig) -> list[dict]:
-    keys = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk")
+    # The sub-metrics of the simulated proposals (the comfort terms come per scene, below).
+    keys = tuple(x.key for x in V2_METRICS if x.compute is not None or x.key == "ep")
 
     def scored(proposals: list[np.ndarray]) -> dict[str, np.ndarray]:
         m = _chunk_metrics(scenes, proposals, cfg)
-        mult = m["nc"] * m["dac"] * m["ddc"] * m["tlc"]
+        mult = multiplier(m, V2_METRICS)
         m["ep"] = normalize_progress_v2(m["raw_progress"], mult, cfg.progress_distance_threshold)
         return m
 

@@ -1,6 +1,6 @@
 """Scoring scenes: everything PDMS/EPDMS needs for one token, and what a planner may see.
 
-A :class:`Scene` is built from the built-in world's logs (:mod:`navsim_adapter.world_scenes`),
+A :class:`Scene` is built from the built-in world's logs (:mod:`bevad.navsim_scenes`),
 from OpenScene log pickles (:mod:`navsim_adapter.openscene`), or by hand in tests. All world
 quantities are in the map frame; ego-frame quantities say so. Poses are at the rear axle.
 

@@ -17,19 +17,58 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from navsim_adapter import safe_pickle
 from navsim_adapter.map_api import MapAPI
+from navsim_adapter.plugins import SCENE_READERS, load_entry_points
 from navsim_adapter.scene import AgentInput, EgoInit, Observation, Scene, SceneError
 
-__all__ = ["SCENE_FILE_SUFFIX", "load_scenes", "save_scenes", "scene_from_dict", "scene_to_dict"]
+__all__ = [
+    "SCENE_FILE_SUFFIX",
+    "load_scenes",
+    "register_scene_reader",
+    "save_scenes",
+    "scene_from_dict",
+    "scene_reader",
+    "scene_to_dict",
+]
 
 log = logging.getLogger(__name__)
 
 SCENE_FILE_SUFFIX = ".scenes.pkl"
 SCENE_FILE_VERSION = 1
+
+#: ``suffix -> reader(path, *, stride, cameras) -> list[Scene]`` registered in this process; the
+#: ``bevad.scene_readers`` entry points are looked up for the suffixes not registered here.
+_SCENE_READERS: dict[str, Callable[..., list[Scene]]] = {}
+
+
+def register_scene_reader(suffix: str, reader: Callable[..., list[Scene]]) -> Callable:
+    """Read files ending in ``suffix`` (e.g. ``".mcap"``) with ``reader``. Returns the reader."""
+    _SCENE_READERS[suffix.lstrip(".")] = reader
+    return reader
+
+
+def scene_reader(suffix: str) -> Callable[..., list[Scene]]:
+    """The reader of ``suffix`` files: registered here, else a ``bevad.scene_readers`` entry point.
+
+    World logs (``.mcap``) are read by bevad (``bevad.navsim_scenes.scenes_from_log``), which
+    declares that entry point; navsim_adapter itself never imports the world.
+    """
+    name = suffix.lstrip(".")
+    if name not in _SCENE_READERS:
+        found = load_entry_points(SCENE_READERS)
+        if name not in found:
+            raise SceneError(
+                f"no scene reader for .{name} files: none is registered "
+                f"(navsim_adapter.scene_io.register_scene_reader) and no {SCENE_READERS!r} entry "
+                f"point is named {name!r} (found: {sorted(found) or 'none'}); world logs are read "
+                "by bevad: reinstall it (pip install -e .) if its entry points are missing"
+            )
+        _SCENE_READERS[name] = found[name]  # type: ignore[assignment]
+    return _SCENE_READERS[name]
 
 
 def scene_to_dict(scene: Scene) -> dict:
@@ -117,9 +156,7 @@ def load_scenes(
     scenes: list[Scene] = []
     for path in _expand(paths):
         if path.suffix == ".mcap":
-            from navsim_adapter.world_scenes import scenes_from_log
-
-            scenes.extend(scenes_from_log(path, stride=stride, cameras=cameras))
+            scenes.extend(scene_reader(".mcap")(path, stride=stride, cameras=cameras))
         elif path.name.endswith(SCENE_FILE_SUFFIX):
             scenes.extend(_load_scene_file(path))
         else:

@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import shapely
 from shapely.geometry import LineString, box
 
 from navsim_adapter.map_api import MapAPI
@@ -28,7 +27,6 @@ __all__ = [
     "observation_from_tracks",
     "straight_map",
     "straight_scene",
-    "world_episode",
 ]
 
 LANE_WIDTH = 3.5
@@ -160,111 +158,3 @@ def kinematic_states(
     out[0, :, StateIndex.VELOCITY_X] = v
     out[0, :, StateIndex.ACCELERATION_X] = np.where(t < t_stop, accel, 0.0)
     return out
-
-
-def world_episode(
-    map_id: str = "town01",
-    speed: float = 6.0,
-    num_frames: int = 140,
-    lead_gap: float = 25.0,
-    image_size: tuple[int, int] = (32, 16),
-):
-    """A world-style 10 Hz episode on a built-in map: the ego follows a route through a turn.
-
-    The route is a lane, a turning connector and the lane after it; a lead vehicle drives
-    ``lead_gap`` metres ahead at the same speed. Frames carry blank images of ``image_size``
-    (width, height) for the six-camera rig. Returns ``(info, frames, road_map)`` in the types of
-    ``bevad.logs.records`` so it can be written with ``bevad.logs.writer``.
-    """
-    import bevad
-    from bevad.logs.records import EgoState, EpisodeInfo, Frame, ObjectState
-    from bevad.world.maps import make_map
-    from bevad.world.rig import RigConfig, build_rig
-
-    cameras = build_rig(RigConfig(width=image_size[0], height=image_size[1]))
-    blank = np.zeros((len(cameras), image_size[1], image_size[0], 3), dtype=np.uint8)
-
-    road_map = make_map(map_id)
-    lanes = road_map.lanes
-    chain = None
-    for lane in sorted(lanes.values(), key=lambda ln: ln.id):
-        if lane.is_connector or lane.kind != "driving" or lane.length < 60:
-            continue
-        for c in lane.successors:
-            conn = lanes[c]
-            if conn.turn in ("left", "right") and conn.successors:
-                nxt = lanes[conn.successors[0]]
-                if nxt.length > 60:
-                    chain = [lane, conn, nxt]
-                    break
-        if chain:
-            break
-    if chain is None:  # pragma: no cover - every built-in map has turns
-        raise ValueError(f"map {map_id!r} has no lane -> turn -> lane chain")
-    raw = LineString(
-        np.concatenate([chain[0].centerline, chain[1].centerline[1:], chain[2].centerline[1:]])
-    )
-    # Drivers do not follow the kinks where lane and connector centerlines meet: resample at
-    # 0.5 m and smooth with a 12 m moving average (ends kept) for a continuous curvature.
-    dense = shapely.get_coordinates(
-        shapely.line_interpolate_point(raw, np.arange(0.0, raw.length, 0.5))
-    )
-    k = 24
-    padded = np.concatenate([np.repeat(dense[:1], k, 0), dense, np.repeat(dense[-1:], k, 0)])
-    kernel = np.ones(2 * k + 1) / (2 * k + 1)
-    smooth = np.stack([np.convolve(padded[:, d], kernel, mode="valid") for d in range(2)], -1)
-    pts = smooth[::4]
-    line = LineString(pts)
-    s_start = max(chain[0].length - speed * 4.0, 0.0)
-
-    def pose_at(s: float) -> np.ndarray:
-        p = np.array(line.interpolate(s).coords[0])
-        q = np.array(line.interpolate(s + 0.5).coords[0])
-        return np.array([p[0], p[1], np.arctan2(q[1] - p[1], q[0] - p[0])])
-
-    frames = []
-    dt = 0.1
-    for i in range(num_frames):
-        s = s_start + speed * i * dt
-        pose = pose_at(s)
-        h_prev, h_next = pose_at(s - speed * dt)[2], pose_at(s + speed * dt)[2]
-        yaw_rate = float(np.angle(np.exp(1j * (h_next - h_prev)))) / (2 * dt)
-        lead = pose_at(s + lead_gap)
-        lead_c = lead[:2] + 1.3 * np.array([np.cos(lead[2]), np.sin(lead[2])])
-        obj = ObjectState(
-            1,
-            "vehicle",
-            "car",
-            np.r_[lead_c, 0.8],
-            np.array([4.6, 1.9, 1.6]),
-            float(lead[2]),
-            speed * np.array([np.cos(lead[2]), np.sin(lead[2])]),
-        )
-        frames.append(
-            Frame(
-                timestamp_ns=i * 100_000_000,
-                index=i,
-                ego=EgoState(
-                    pose, speed, np.array([speed, 0.0]), np.array([0.0, speed * yaw_rate]), yaw_rate
-                ),
-                command=3,
-                navsim_command=1,
-                objects=[obj],
-                traffic_lights=[],
-                expert_plan=np.zeros((0, 3)),
-                control={"steer": 0.0, "throttle": 0.0, "brake": 0.0},
-                images=blank,
-            )
-        )
-    info = EpisodeInfo(
-        scenario="TestTurn",
-        abilities=[],
-        parameters={"speed": speed},
-        map_id=map_id,
-        seed=0,
-        route=pts,
-        route_lane_ids=[ln.id for ln in chain],
-        cameras=cameras,
-        software_version=bevad.__version__,
-    )
-    return info, frames, road_map

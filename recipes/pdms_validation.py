@@ -26,8 +26,8 @@ class PDMSValidator:
     """
 
     def __init__(self, logs: list[Path], max_scenes: int = 16):
+        from bevad.navsim_scenes import scenes_from_log
         from navsim_adapter.pdm_closed import plan_pdm_closed_batch
-        from navsim_adapter.world_scenes import scenes_from_log
 
         scenes = []
         for path in logs:

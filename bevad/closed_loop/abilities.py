@@ -17,10 +17,21 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-if TYPE_CHECKING:
-    from bevad.closed_loop.metrics import RouteRecord
+
+class AbilityRecord(Protocol):
+    """What :func:`ability_scores` reads of a route (:class:`bevad.closed_loop.metrics.RouteRecord`)."""
+
+    route_id: str
+    abilities: list[str] | None
+
+    @property
+    def success(self) -> bool: ...
+
+    @property
+    def junction_passed(self) -> bool: ...
+
 
 __all__ = ["ABILITIES", "abilities_for_scenario", "ability_scores", "route_key", "scenario_type"]
 
@@ -97,7 +108,7 @@ def route_key(route_id: str) -> str:
 
 
 def ability_scores(
-    records: Iterable[RouteRecord],
+    records: Iterable[AbilityRecord],
     *,
     version: str = "0.0.3",
 ) -> dict[str, float]:

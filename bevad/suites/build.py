@@ -135,10 +135,10 @@ def _episode(job: tuple) -> tuple[list[dict], dict, dict]:
     log, or from simulating the instance (the same frames without images: collect runs the same
     world with the same seed; ``tests/suites`` checks they agree).
     """
+    from bevad.navsim_scenes import _builtin_map_api, scenes_from_frames, scenes_from_log
     from bevad.world.scenarios import ScenarioInstance
     from bevad.world.sim import simulate_episode
     from navsim_adapter.scene_io import scene_to_dict
-    from navsim_adapter.world_scenes import _builtin_map_api, scenes_from_frames, scenes_from_log
 
     name, inst, stride, path = job
     if path is not None:
@@ -212,8 +212,8 @@ def curate_worldtest(
             episodes are all in ``cache`` (a build stopped early; the rest is dropped from the
             file, never left half-scored).
     """
+    from bevad.navsim_scenes import _builtin_map_api
     from navsim_adapter.scene_io import save_scenes, scene_from_dict
-    from navsim_adapter.world_scenes import _builtin_map_api
 
     suite = load_suite(f"worldtest-{version}")
     if episodes is not None:
@@ -295,11 +295,11 @@ def fit_ego_mlp(out: Path, episodes: int = 96, seed: int = MLP_SEED, epochs: int
     """Fit the ego-status MLP on expert episodes of the training maps (simulated, no images)."""
     import torch
 
+    from bevad.navsim_scenes import _builtin_map_api, scenes_from_frames
     from bevad.world.maps import TRAIN_MAPS
     from bevad.world.routes import sample_instances
     from bevad.world.sim import simulate_episode
     from navsim_adapter.baselines import EgoStatusMLP, ego_status_features
-    from navsim_adapter.world_scenes import _builtin_map_api, scenes_from_frames
 
     torch.manual_seed(seed)
     feats, targets = [], []

@@ -35,7 +35,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from bevad.suites.files import Suite, SuiteError, load_suite
+from bevad.suites.files import Suite, SuiteError, is_suite, load_suite
 
 __all__ = [
     "CurationRule",
@@ -203,3 +203,41 @@ def select_scenes(scenes: Sequence, suite: Suite | str = "worldtest") -> list:
             f"{suite.data['stride']}?)"
         )
     return [by_token[t] for t in tokens]
+
+
+def resolve_split(split: str | None, sources, *, stride: int, metric_cache=None):
+    """``bevad score --split``: a shipped worldtest version checks and narrows ``--scenes``.
+
+    The ``bevad.scene_splits`` entry point (navsim_adapter never imports the suites itself).
+
+    Args:
+        split: the ``--split`` value (None or a name that is not a shipped suite: not ours).
+        sources: the ``--scenes`` paths (world logs, or saved ``*.scenes.pkl`` files).
+        stride: the ``--stride`` the scenes are cut at (must be the suite's).
+        metric_cache: the ``--metric-cache`` directory, if any (refused: worldtest scores logs).
+
+    Returns:
+        None if ``split`` is not a shipped suite, else ``(full name, sources, select)``: the
+        split's logs under ``sources`` and :func:`select_scenes` for this suite.
+    """
+    if not is_suite(split):
+        return None
+    suite = load_suite(split)
+    if suite.name != "worldtest":
+        raise ValueError(
+            f"--split {split} is the closed-loop benchmark: bevad drive --routes worldbench"
+        )
+    if metric_cache or not sources:
+        raise ValueError(f"--split {split} scores world logs: give --scenes DIR, no cache")
+    if stride != suite.data["stride"]:
+        raise ValueError(
+            f"{suite.full_name} has scenes every {suite.data['stride']} frames, "
+            f"got --stride {stride}"
+        )
+
+    def select(scenes):
+        return select_scenes(scenes, suite)
+
+    if all(str(src).endswith(".scenes.pkl") for src in sources):
+        return suite.full_name, sources, select  # saved scenes (no logs); tokens still checked
+    return suite.full_name, log_paths(sources, suite), select

@@ -160,8 +160,8 @@ def test_v2_red_lights_from_the_cached_observation(tmp_path):
 
 @pytest.fixture(scope="module")
 def world_scenes():
-    from navsim_adapter.testing import world_episode
-    from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
+    from bevad.navsim_scenes import map_api_from_roadmap, scenes_from_frames
+    from bevad.world.testing import world_episode
 
     info, frames, rm = world_episode("town01", num_frames=120, image_size=(8, 8))
     scenes = scenes_from_frames(frames, info, map_api_from_roadmap(rm), "ep0", stride=10)

@@ -189,8 +189,8 @@ def test_simulated_scenes_equal_the_collected_logs_scenes(tmp_path):
     ``bevad collect --split worldtest`` writes hold the same scenes."""
     import numpy as np
 
+    from bevad.navsim_scenes import _builtin_map_api, scenes_from_frames, scenes_from_log
     from bevad.world.sim import simulate_episode
-    from navsim_adapter.world_scenes import _builtin_map_api, scenes_from_frames, scenes_from_log
 
     (path,) = _collect(tmp_path, [1], max_frames=80)
     inst = load_suite("worldtest").instances[1]

@@ -9,12 +9,12 @@ seed, so the simulation reproduces it) and the frame it starts at. The full meas
 import functools
 import json
 
+from bevad.navsim_scenes import map_api_from_roadmap, scenes_from_frames
 from bevad.world.collect import WorldSource
 from bevad.world.lane_graph import RoadMap
 from bevad.world.sim import World
 from navsim_adapter.baselines import load_planner
 from navsim_adapter.runner import score_scenes
-from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames
 
 SEED = 1
 

@@ -1,5 +1,10 @@
 """Scoring scenes from the built-in world: its maps (``RoadMap``) and its MCAP episode logs.
 
+This is the bevad side of the bridge to :mod:`navsim_adapter` (which never imports the world):
+``navsim_adapter.scene_io.load_scenes`` reaches :func:`scenes_from_log` for ``.mcap`` files
+through the ``bevad.scene_readers`` entry point, as it reaches BevAD checkpoints through
+``bevad.planner_loaders`` (:mod:`bevad.navsim_planner`).
+
 A world log has 10 Hz frames. The scene at frame ``i`` uses frames ``i-15, i-10, i-5, i`` as the
 2 Hz history (agent input, EPDMS HC), ``i+5 ... i+40`` as the logged 8-pose future, and
 ``i ... i+50`` directly as the 51-step 10 Hz observation (NAVSIM interpolates 2 Hz annotations to
@@ -22,6 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from bevad.geometry import world_to_local_poses
+from bevad.logs.reader import LogError, LogReader, skip_message
+from bevad.world.lane_graph import RoadMap
+from bevad.world.maps import make_map
 from navsim_adapter.map_api import MapAPI
 from navsim_adapter.scene import AgentInput, EgoInit, Observation, Scene
 
@@ -76,8 +84,6 @@ def map_api_from_roadmap(road_map) -> MapAPI:
 
 @functools.lru_cache(maxsize=8)
 def _builtin_map_api(map_id: str) -> MapAPI:
-    from bevad.world.maps import make_map
-
     return map_api_from_roadmap(make_map(map_id))
 
 
@@ -242,16 +248,12 @@ def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False)
     cannot be read (damaged, cut, not a log) gives no scenes and the warning ``bevad convert``
     gives for it, so one bad log does not stop scoring the others.
     """
-    from bevad.logs.reader import LogError, LogReader, skip_message
-
     try:
         reader = LogReader(path, decode_images=cameras)
     except LogError as err:
         log.warning(skip_message(path, err))
         return []
     if reader.map_dict is not None:
-        from bevad.world.lane_graph import RoadMap
-
         map_api = map_api_from_roadmap(RoadMap.from_dict(reader.map_dict))
     else:
         map_api = _builtin_map_api(reader.info.map_id)

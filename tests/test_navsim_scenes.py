@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from bevad.navsim_scenes import map_api_from_roadmap, scenes_from_frames, scenes_from_log
+from bevad.world.testing import world_episode
 from navsim_adapter.pdms import ScorerConfig, average_row, reference_poses, score_batch
-from navsim_adapter.testing import world_episode
-from navsim_adapter.world_scenes import map_api_from_roadmap, scenes_from_frames, scenes_from_log
 
 
 @pytest.fixture(scope="module")
