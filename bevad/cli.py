@@ -42,7 +42,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "cache a frozen perception's BEV features in a dataset (planner-only training)",
     ),
     "train": ("recipes.cli", "imitation learning with a recipe config"),
-    "validate": ("recipes.cli", "check configs: every bad key, value and component"),
+    "validate": ("recipes.cli", "check configs: every bad key and value"),
     "demo": ("bevad.demo", "run the whole flow small, on one CPU machine"),
     "study": ("bevad.study", "PDMS and DS of planners against steps and data size"),
     "drive": (

@@ -1,4 +1,4 @@
-"""Structured configs: dataclass schemas, YAML files, dotted overrides, components.
+"""Structured configs: dataclass schemas, YAML files, dotted overrides.
 
 Every job has a dataclass schema. :func:`load_config` merges, in order, the schema defaults, an
 optional YAML file and ``key.sub=value`` overrides from the command line (OmegaConf does the merge
@@ -6,14 +6,8 @@ and the type conversion, so we do not maintain a parser). An unknown key or a va
 type raises :class:`ConfigError` naming the key and listing the valid ones. :func:`save_config`
 writes the resolved config next to a run's outputs.
 
-Recipe configs may also name components torchtune-style::
-
-    planner:
-      _component_: bevad.modules.planners.DiffusionPlanner
-      num_steps: 2
-
-:func:`instantiate` builds them (run-time objects are passed at the call) and
-:func:`check_components` reports every bad import path and unknown argument in one go.
+Extension points are registries by name (``planner.kind``, ``planner.representation``, presets),
+not import paths in the config, so a config names only data.
 
 Examples:
     >>> from dataclasses import dataclass
@@ -28,8 +22,6 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import inspect
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -38,18 +30,14 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
 __all__ = [
-    "COMPONENT_KEY",
     "ConfigError",
-    "check_components",
     "config_to_dict",
-    "instantiate",
     "load_config",
     "load_yaml",
     "save_config",
 ]
 
 T = TypeVar("T")
-COMPONENT_KEY = "_component_"
 
 
 class ConfigError(ValueError):
@@ -151,80 +139,3 @@ def save_config(cfg: Any, directory: str | Path, name: str = "config.yaml") -> P
     tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(config_to_dict(cfg))))
     tmp.replace(out)
     return out
-
-
-def _import(path: str) -> Any:
-    module_name, _, attr = path.rpartition(".")
-    if not module_name:
-        raise ConfigError(f"component path '{path}' must be a dotted path like pkg.module.Name")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise ConfigError(
-            f"cannot import module '{module_name}' for component '{path}': {err}"
-        ) from err
-    if not hasattr(module, attr):
-        raise ConfigError(f"module '{module_name}' has no attribute '{attr}' (component '{path}')")
-    return getattr(module, attr)
-
-
-def _as_plain(node: Any) -> Any:
-    if isinstance(node, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(node, resolve=True)
-    return node
-
-
-def instantiate(node: Mapping | DictConfig, *args: Any, **kwargs: Any) -> Any:
-    """Build the object a ``_component_`` mapping describes; nested components are built too.
-
-    Run-time objects (a model, a dataset) are passed as ``args``/``kwargs`` and win over the
-    config's own arguments.
-    """
-    node = _as_plain(node)
-    if not isinstance(node, Mapping) or COMPONENT_KEY not in node:
-        raise ConfigError(f"expected a mapping with a '{COMPONENT_KEY}' key, got {node!r}")
-    target = _import(node[COMPONENT_KEY])
-    params = {
-        k: instantiate(v) if isinstance(v, Mapping) and COMPONENT_KEY in v else v
-        for k, v in node.items()
-        if k != COMPONENT_KEY
-    }
-    params.update(kwargs)
-    return target(*args, **params)
-
-
-def check_components(node: Any, where: str = "") -> list[str]:
-    """Every bad component path and unknown argument under ``node``, one line each."""
-    node = _as_plain(node)
-    problems: list[str] = []
-    if isinstance(node, Mapping):
-        if COMPONENT_KEY in node:
-            try:
-                target = _import(node[COMPONENT_KEY])
-            except ConfigError as err:
-                problems.append(f"{where or '<root>'}: {err}")
-            else:
-                problems += _check_arguments(target, node, where)
-        for k, v in node.items():
-            if k != COMPONENT_KEY:
-                problems += check_components(v, f"{where}.{k}" if where else str(k))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            problems += check_components(v, f"{where}[{i}]")
-    return problems
-
-
-def _check_arguments(target: Any, node: Mapping, where: str) -> list[str]:
-    try:
-        sig = inspect.signature(target)
-    except (TypeError, ValueError):
-        return []
-    params = sig.parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return []
-    valid = [n for n, p in params.items() if p.kind is not inspect.Parameter.VAR_POSITIONAL]
-    return [
-        f"{where or '<root>'}: {node[COMPONENT_KEY]} has no argument '{k}' (valid: {', '.join(valid)})"
-        for k in node
-        if k != COMPONENT_KEY and k not in params
-    ]

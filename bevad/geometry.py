@@ -29,7 +29,14 @@ import numpy as np
 import torch
 
 __all__ = [
+    "PACIFICA_COG_FROM_REAR_AXLE",
+    "PACIFICA_FRONT_LENGTH",
+    "PACIFICA_HEIGHT",
+    "PACIFICA_LENGTH",
     "PACIFICA_REAR_AXLE_TO_CENTER",
+    "PACIFICA_REAR_LENGTH",
+    "PACIFICA_WHEEL_BASE",
+    "PACIFICA_WIDTH",
     "backproject_pixels",
     "camera_to_ego",
     "center_to_rear_axle",
@@ -47,8 +54,17 @@ __all__ = [
     "wrap_angle",
 ]
 
-#: nuPlan Pacifica: length / 2 - rear length = 5.176 / 2 - 1.127 (``pdms.md`` 3.1).
-PACIFICA_REAR_AXLE_TO_CENTER = 1.461
+# The ego vehicle: nuPlan's Pacifica (``get_pacifica_parameters()``, ``pdms.md`` 3.1), metres.
+# The one source of the ego geometry: the world's dynamics, the log writer and the scorer use it.
+PACIFICA_FRONT_LENGTH = 4.049  # rear axle -> front bumper
+PACIFICA_REAR_LENGTH = 1.127  # rear axle -> rear bumper
+PACIFICA_WIDTH = 1.1485 * 2.0  # 2.297
+PACIFICA_HEIGHT = 1.777
+PACIFICA_WHEEL_BASE = 3.089
+PACIFICA_COG_FROM_REAR_AXLE = 1.67
+PACIFICA_LENGTH = PACIFICA_FRONT_LENGTH + PACIFICA_REAR_LENGTH  # 5.176
+#: length / 2 - rear length = 5.176 / 2 - 1.127 = 1.461
+PACIFICA_REAR_AXLE_TO_CENTER = PACIFICA_LENGTH / 2.0 - PACIFICA_REAR_LENGTH
 
 # Columns are the OpenCV camera axes (x right, y down, z forward) written in a forward-looking
 # ego-aligned frame (x forward, y left, z up).

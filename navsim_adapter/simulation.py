@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bevad import geometry as G
 from bevad.geometry import local_to_world_poses, wrap_angle
 
 __all__ = [
@@ -54,12 +55,12 @@ class StateIndex:
 class VehicleParameters:
     """nuPlan ``get_pacifica_parameters()`` (``pdms.md`` 3.1)."""
 
-    width: float = 1.1485 * 2.0
-    front_length: float = 4.049
-    rear_length: float = 1.127
-    wheel_base: float = 3.089
-    cog_position_from_rear_axle: float = 1.67
-    height: float = 1.777
+    width: float = G.PACIFICA_WIDTH
+    front_length: float = G.PACIFICA_FRONT_LENGTH
+    rear_length: float = G.PACIFICA_REAR_LENGTH
+    wheel_base: float = G.PACIFICA_WHEEL_BASE
+    cog_position_from_rear_axle: float = G.PACIFICA_COG_FROM_REAR_AXLE
+    height: float = G.PACIFICA_HEIGHT
 
     @property
     def length(self) -> float:

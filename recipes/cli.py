@@ -130,7 +130,7 @@ def add_parser(subparsers) -> None:
         help="check the config and output_dir, build the policy, stop",
     )
     p.set_defaults(func=_train, free_words="words")
-    v = subparsers.add_parser("validate", help="check configs: every bad key, value and component")
+    v = subparsers.add_parser("validate", help="check configs: every bad key and value")
     v.add_argument("configs", nargs="+", help="YAML configs or shipped names")
     v.add_argument("--override", dest="overrides", action="append", default=[], help="key=value")
     v.set_defaults(func=_validate)

@@ -50,6 +50,7 @@ from recipes.config import TrainConfig, config_warnings, load_train_config
 from recipes.run_dir import check_run_dir, clear_run, trim_logs_after
 from recipes.validation import L2_METRICS, open_loop_metrics
 from tensordict_specs import keys as K
+from tensordict_specs.specs import Horizons
 
 log = logging.getLogger(__name__)
 
@@ -157,10 +158,18 @@ class ILRecipe:
             log.info("PDMS validation on %d held-out scenes", len(self.pdms))
 
     def _check_data_matches_policy(self) -> None:
+        """The dataset's contract against the policy's: plan horizons, cameras and image size."""
+        contract = self.buffer.dataset.contract_config()
+        differ = Horizons.of(self.cfg.policy.planner).mismatches(Horizons.of(contract))
+        if differ:
+            raise ConfigError(
+                "the policy's plan horizons differ from the dataset's (policy vs dataset): "
+                + "; ".join(differ)
+                + "; set policy.planner.<name> to the dataset's value (or convert again)"
+            )
         perception = self.cfg.policy.perception
         if perception is None:
             return
-        contract = self.buffer.dataset.contract_config()
         want = (perception.num_cameras, perception.image_height, perception.image_width)
         have = (contract.num_cameras, contract.image_height, contract.image_width)
         if want != have:

@@ -67,6 +67,11 @@ PLAN_TRAJECTORY = (PLAN, "trajectory")  # float32 [N_t, 3] (x, y, heading)
 PLAN_TRAJECTORY_VALID = (PLAN, "trajectory_valid")  # bool [N_t]
 PLAN_NAVSIM_TRAJECTORY = (PLAN, "navsim_trajectory")  # float32 [8, 3]
 PLAN_NORMALIZED = (PLAN, "normalized")  # sub-tensordict: the planner's normalised groups
+# one entry per plan representation group, float32 [N_g, c_g] in the representation's units
+PLAN_NORMALIZED_PATH = (*PLAN_NORMALIZED, "path")  # disentangled: [N_p, 2]
+PLAN_NORMALIZED_DISTANCE = (*PLAN_NORMALIZED, "distance")  # disentangled: [N_t, 1]
+PLAN_NORMALIZED_TRAJECTORY = (*PLAN_NORMALIZED, "trajectory")  # entangled: [N_t, 4]
+PLAN_NORMALIZED_NAVSIM_TRAJECTORY = (*PLAN_NORMALIZED, "navsim_trajectory")  # navsim: [8, 4]
 PLAN_AUX_PATH = (PLAN, "aux_path")  # float32 [N_p, 2], deformable layer's intermediate path, m
 DET = "det"
 DET_LOGITS = (DET, "logits")  # float32 [Q, N_cls]

@@ -13,7 +13,8 @@ Examples:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
@@ -21,7 +22,10 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unboun
 from tensordict_specs import keys as K
 
 __all__ = [
+    "HORIZONS",
+    "NUM_CAMERAS",
     "ContractConfig",
+    "Horizons",
     "action_spec",
     "frame_spec",
     "model_output_spec",
@@ -29,6 +33,50 @@ __all__ = [
     "plan_spec",
     "target_spec",
 ]
+
+
+@dataclass(frozen=True)
+class Horizons:
+    """The plan horizons: the one source of their defaults.
+
+    The contract (:class:`ContractConfig`), the targets (``bevad.data.targets.TargetConfig``)
+    and the planner (``bevad.modules.configuration_bevad.PlannerConfig``) each carry these six
+    fields (flat, so configs and overrides name them directly) with these defaults;
+    :meth:`of` reads them back from any of the three and :meth:`mismatches` compares two.
+
+    Examples:
+        >>> Horizons.of(ContractConfig()) == HORIZONS
+        True
+        >>> HORIZONS.mismatches(Horizons(num_path_points=20))
+        ['num_path_points: 30 vs 20']
+    """
+
+    num_trajectory_steps: int = 15
+    trajectory_dt: float = 0.2
+    num_path_points: int = 30
+    path_spacing: float = 1.0
+    num_navsim_poses: int = 8
+    navsim_dt: float = 0.5
+
+    @classmethod
+    def of(cls, config: Any) -> Horizons:
+        """The horizon fields of ``config`` (any object with the six attributes)."""
+        return cls(**{f.name: getattr(config, f.name) for f in fields(cls)})
+
+    def mismatches(self, other: Horizons) -> list[str]:
+        """``"name: mine vs theirs"`` for every field that differs."""
+        return [
+            f"{f.name}: {getattr(self, f.name)} vs {getattr(other, f.name)}"
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(other, f.name)
+        ]
+
+
+#: the default horizons (paper / NAVSIM)
+HORIZONS = Horizons()
+#: cameras of the default rig (``bevad.world.rig.default_mounts``, nuScenes layout); the default of
+#: the contract and of the perception config (a test checks the rig has this many)
+NUM_CAMERAS = 6
 
 
 @dataclass
@@ -54,15 +102,15 @@ class ContractConfig:
         num_queries: Q, detection queries.
     """
 
-    num_cameras: int = 6
+    num_cameras: int = NUM_CAMERAS
     image_height: int = 128
     image_width: int = 256
-    num_trajectory_steps: int = 15
-    trajectory_dt: float = 0.2
-    num_path_points: int = 30
-    path_spacing: float = 1.0
-    num_navsim_poses: int = 8
-    navsim_dt: float = 0.5
+    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
+    trajectory_dt: float = HORIZONS.trajectory_dt
+    num_path_points: int = HORIZONS.num_path_points
+    path_spacing: float = HORIZONS.path_spacing
+    num_navsim_poses: int = HORIZONS.num_navsim_poses
+    navsim_dt: float = HORIZONS.navsim_dt
     max_boxes: int = 64
     bev_channels: int = 256
     bev_height: int = 100

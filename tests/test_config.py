@@ -3,7 +3,7 @@ from dataclasses import dataclass, field
 import pytest
 import yaml
 
-from bevad.config import ConfigError, check_components, instantiate, load_config, save_config
+from bevad.config import ConfigError, load_config, save_config
 
 
 @dataclass
@@ -64,18 +64,3 @@ def test_save_config_roundtrip(tmp_path):
         "optim": {"lr": 2e-4, "weight_decay": 0.01},
     }
     assert load_config(Job, out) == cfg
-
-
-def test_instantiate_and_check_components():
-    node = {"_component_": "collections.OrderedDict", "a": 1}
-    assert instantiate(node, b=2) == {"a": 1, "b": 2}
-    bad = {
-        "x": {"_component_": "bevad.geometry.nothing_here"},
-        "y": {"_component_": "tensordict_specs.ContractConfig", "num_cams": 3},
-        "z": [{"_component_": "no_such_module.Thing"}],
-    }
-    problems = check_components(bad)
-    assert len(problems) == 3
-    assert problems[0].startswith("x: module 'bevad.geometry' has no attribute 'nothing_here'")
-    assert problems[1].startswith("y: tensordict_specs.ContractConfig has no argument 'num_cams'")
-    assert problems[2].startswith("z[0]: cannot import module 'no_such_module'")

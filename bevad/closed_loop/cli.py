@@ -219,18 +219,13 @@ def _drive(args: argparse.Namespace) -> int:
             failures_path.write_text(
                 "".join(json.dumps(f, sort_keys=True) + "\n" for f in failures)
             )
+        from bevad.world.rig import default_mounts  # here: the module stays free of torch
+
         path = write_results_json(
             out / "results.json",
             records,
             len(routes),
-            sensors=[
-                "CAM_FRONT",
-                "CAM_FRONT_LEFT",
-                "CAM_FRONT_RIGHT",
-                "CAM_BACK",
-                "CAM_BACK_LEFT",
-                "CAM_BACK_RIGHT",
-            ],
+            sensors=[mount.name for mount in default_mounts()],
         )
         doc = _summary_dict(summary)
         doc["route_failures"] = [{k: v for k, v in f.items() if k != "traceback"} for f in failures]

@@ -25,7 +25,7 @@ Examples:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from tensordict.nn import TensorDictModuleBase
 from bevad.control.conversions import trajectory_to_path, trajectory_to_speed
 from bevad.control.pid import ControllerConfig, LateralController, LongitudinalController
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.keys import key_name
 
 __all__ = ["ControlKeys", "PIDControl", "StreamController"]
@@ -110,7 +111,7 @@ class StreamController:
         return steer, throttle, brake
 
 
-class PIDControl(TensorDictModuleBase):
+class PIDControl(AcceptedKeysMixin, TensorDictModuleBase):
     """Batched closed-loop controller over plan keys (BevAD's PID pair, per stream).
 
     Args:
@@ -121,7 +122,10 @@ class PIDControl(TensorDictModuleBase):
 
     Shapes: plan.path ``[*B, N_p, 2]``, plan.speed ``[*B, N_t]``, plan.trajectory ``[*B, N_t, 3]``,
     obs.ego.speed ``[*B, 1]``, is_init ``[*B, 1]`` (optional) -> actions ``[*B, 1]``.
+    Keys: :class:`ControlKeys`, renamed with ``set_keys`` (:mod:`tensordict_specs.accepted_keys`).
     """
+
+    _AcceptedKeys = ControlKeys
 
     def __init__(
         self,
@@ -137,25 +141,14 @@ class PIDControl(TensorDictModuleBase):
         self.cfg = cfg or ControllerConfig()
         self.representation = representation
         self.trajectory_dt = float(trajectory_dt)
-        self.keys = ControlKeys()
         self.streams: list[StreamController] = []
-        self._sync_keys()
+        self._init_keys()
 
-    def _sync_keys(self) -> None:
-        k = self.keys
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
         plan = [k.trajectory] if self.representation == "trajectory" else [k.path, k.speed]
         self.in_keys = [*plan, k.ego_speed]
         self.out_keys = [k.steer, k.throttle, k.brake]
-
-    def set_keys(self, **renames: tuple | str) -> PIDControl:
-        """Rename keys, e.g. ``set_keys(path=("plan", "smoothed_path"))``; returns ``self``."""
-        valid = [f.name for f in fields(ControlKeys)]
-        for name, key in renames.items():
-            if name not in valid:
-                raise ValueError(f"PIDControl.set_keys: unknown key {name!r}; accepted: {valid}")
-            setattr(self.keys, name, key)
-        self._sync_keys()
-        return self
 
     def reset(self) -> None:
         """Forget every stream's state (the next call starts fresh)."""
@@ -177,7 +170,7 @@ class PIDControl(TensorDictModuleBase):
         return value.reshape(n, *expected).numpy()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        k = self.keys
+        k = self.tensor_keys
         batch = tuple(tensordict.batch_size)
         n = int(np.prod(batch)) if batch else 1
         if len(self.streams) != n:

@@ -39,6 +39,7 @@ import numpy as np
 
 from bevad.geometry import world_to_local_poses, wrap_angle
 from tensordict_specs import keys as K
+from tensordict_specs.specs import HORIZONS
 
 __all__ = [
     "DenseTrack",
@@ -76,12 +77,12 @@ class TargetConfig:
             gives only the head's position; this is the size the renderer draws).
     """
 
-    num_trajectory_steps: int = 15
-    trajectory_dt: float = 0.2
-    num_path_points: int = 30
-    path_spacing: float = 1.0
-    num_navsim_poses: int = 8
-    navsim_dt: float = 0.5
+    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
+    trajectory_dt: float = HORIZONS.trajectory_dt
+    num_path_points: int = HORIZONS.num_path_points
+    path_spacing: float = HORIZONS.path_spacing
+    num_navsim_poses: int = HORIZONS.num_navsim_poses
+    navsim_dt: float = HORIZONS.navsim_dt
     max_boxes: int = 64
     bev_range: float = 40.0
     path_subdivisions: int = 16

@@ -56,7 +56,12 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 import bevad
-from bevad.geometry import PACIFICA_REAR_AXLE_TO_CENTER
+from bevad.geometry import (
+    PACIFICA_HEIGHT,
+    PACIFICA_LENGTH,
+    PACIFICA_REAR_AXLE_TO_CENTER,
+    PACIFICA_WIDTH,
+)
 from bevad.logs import foxglove_map
 from bevad.logs import schema as S
 from bevad.logs.records import CameraSpec, EpisodeInfo, Frame, StaticScene
@@ -89,7 +94,7 @@ JPEG_SAMPLING = {
     "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
 }
 #: the ego box drawn in Foxglove: nuPlan's Pacifica (length, width, height), centre ahead of the axle
-_EGO_SIZE = (5.176, 2.297, 1.777)
+_EGO_SIZE = (PACIFICA_LENGTH, PACIFICA_WIDTH, PACIFICA_HEIGHT)
 _LIGHT_COLOURS = {"red": (1.0, 0.1, 0.1), "yellow": (1.0, 0.85, 0.1), "green": (0.1, 1.0, 0.2)}
 
 

@@ -30,15 +30,18 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from bevad.config import config_to_dict, load_config
 from bevad.modules.memory import PerceptionConfig
+from bevad.modules.representations import REPRESENTATIONS
 from bevad.modules.tokenizer import SceneTokenizerConfig
+from tensordict_specs.specs import HORIZONS
 
 __all__ = [
+    "PLANNERS",
     "PRESETS",
     "DetectionConfig",
     "LossConfig",
@@ -48,11 +51,14 @@ __all__ = [
     "PolicyConfigError",
     "SceneConfig",
     "policy_config",
+    "register_planner",
     "register_preset",
 ]
 
-PLANNER_KINDS = ("diffusion", "point")
-REPRESENTATION_NAMES = ("disentangled", "entangled", "navsim")
+#: planner kind -> its ``nn.Module`` class, filled by :func:`register_planner` (the module
+#: ``bevad.modules.planners`` registers ``diffusion`` and ``point``); ``PlannerConfig.kind`` and
+#: ``make_planner`` read it.
+PLANNERS: dict[str, type] = {}
 SOLVERS = ("ddim", "dpm2m")
 
 
@@ -84,12 +90,25 @@ def _heads_divide_width(obj: Any) -> None:
         )
 
 
-def _choice(obj: Any, name: str, choices: Sequence[str]) -> None:
+def _choice(obj: Any, name: str, choices: Iterable[str]) -> None:
     value = getattr(obj, name)
     if value not in choices:
         raise PolicyConfigError(
-            f"{type(obj).__name__}.{name} = {value!r} is not one of {', '.join(choices)}"
+            f"{type(obj).__name__}.{name} = {value!r} is not one of {', '.join(sorted(choices))}"
         )
+
+
+def register_planner(kind: str) -> Callable[[type], type]:
+    """Class decorator: make ``kind`` a valid ``planner.kind``, built by ``make_planner``.
+
+    The class is called as ``cls(head, planner, scene)`` with the three configs.
+    """
+
+    def wrap(cls: type) -> type:
+        PLANNERS[kind] = cls
+        return cls
+
+    return wrap
 
 
 @dataclass
@@ -160,8 +179,9 @@ class PlannerConfig:
     """Planner kind, plan representation and the DDIM settings.
 
     Args:
-        kind: ``diffusion`` or ``point`` (point estimator).
-        representation: ``disentangled`` (path + speed), ``entangled`` or ``navsim``.
+        kind: ``diffusion`` or ``point`` (point estimator); any kind of :data:`PLANNERS`.
+        representation: ``disentangled`` (path + speed), ``entangled`` or ``navsim``; any name
+            of ``bevad.modules.representations.REPRESENTATIONS``.
         num_path_points: N_p.
         path_spacing: metres between path points.
         num_trajectory_steps: N_t.
@@ -183,12 +203,12 @@ class PlannerConfig:
 
     kind: str = "diffusion"
     representation: str = "disentangled"
-    num_path_points: int = 30
-    path_spacing: float = 1.0
-    num_trajectory_steps: int = 15
-    trajectory_dt: float = 0.2
-    num_navsim_poses: int = 8
-    navsim_dt: float = 0.5
+    num_path_points: int = HORIZONS.num_path_points
+    path_spacing: float = HORIZONS.path_spacing
+    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
+    trajectory_dt: float = HORIZONS.trajectory_dt
+    num_navsim_poses: int = HORIZONS.num_navsim_poses
+    navsim_dt: float = HORIZONS.navsim_dt
     num_commands: int = 6
     num_train_timesteps: int = 1000
     beta_start: float = 1e-4
@@ -201,8 +221,8 @@ class PlannerConfig:
     deterministic_seed: int = 0
 
     def __post_init__(self) -> None:
-        _choice(self, "kind", PLANNER_KINDS)
-        _choice(self, "representation", REPRESENTATION_NAMES)
+        _choice(self, "kind", PLANNERS)
+        _choice(self, "representation", REPRESENTATIONS)
         _choice(self, "solver", SOLVERS)
         _positive(
             self,

@@ -16,6 +16,8 @@ Notation: B batch (leading dims flattened), Q queries, L decoder layers, M targe
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -28,6 +30,7 @@ from bevad.modules.configuration_bevad import DetectionConfig
 from bevad.modules.deformable import DeformableAttention
 from bevad.modules.loss_reduction import mean_denominator
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.validate import ContractError
 
 __all__ = [
@@ -178,32 +181,45 @@ class DetectionHead(nn.Module):
         return torch.stack(all_logits, 1), torch.stack(all_codes, 1)
 
 
-class DetectionModule(TensorDictModuleBase):
+class DetectionModule(AcceptedKeysMixin, TensorDictModuleBase):
     """TensorDict wrapper of :class:`DetectionHead`: ``bev.features`` -> ``det.*``.
+
+    Keys are renamed with ``set_keys`` (names: the fields of ``_AcceptedKeys``).
 
     Args:
         head: the detection head.
         bev_channels: C expected in ``bev.features``.
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        bev: str | tuple = K.BEV_FEATURES
+        logits: str | tuple = K.DET_LOGITS
+        boxes: str | tuple = K.DET_BOXES
+        box_velocity: str | tuple = K.DET_BOX_VELOCITY
+        layer_logits: str | tuple = K.DET_LAYER_LOGITS
+        layer_codes: str | tuple = K.DET_LAYER_CODES
+
     def __init__(self, head: DetectionHead, bev_channels: int):
         super().__init__()
         self.head, self.bev_channels = head, bev_channels
-        self.in_keys = [K.BEV_FEATURES]
-        self.out_keys = [
-            K.DET_LOGITS, K.DET_BOXES, K.DET_BOX_VELOCITY, K.DET_LAYER_LOGITS, K.DET_LAYER_CODES
-        ]  # fmt: skip
+        self._init_keys()
+
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = [k.bev]
+        self.out_keys = [k.logits, k.boxes, k.box_velocity, k.layer_logits, k.layer_codes]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Write the detection keys into ``td``."""
-        lead = td.batch_size
-        bev = td.get(K.BEV_FEATURES, None)
+        lead, k = td.batch_size, self.tensor_keys
+        bev = td.get(k.bev, None)
         if bev is None:
-            raise ContractError([f"{K.key_name(K.BEV_FEATURES)}: missing"], "DetectionModule")
+            raise ContractError([f"{K.key_name(k.bev)}: missing"], "DetectionModule")
         if bev.dim() != len(lead) + 3 or bev.shape[-3] != self.bev_channels:
             raise ContractError(
                 [
-                    f"{K.key_name(K.BEV_FEATURES)}: shape {list(bev.shape)}, expected "
+                    f"{K.key_name(k.bev)}: shape {list(bev.shape)}, expected "
                     f"[..., {self.bev_channels}, H, W]"
                 ],
                 "DetectionModule",
@@ -213,11 +229,11 @@ class DetectionModule(TensorDictModuleBase):
         def put(key, value):
             td.set(key, value.reshape(*lead, *value.shape[1:]))
 
-        put(K.DET_LAYER_LOGITS, logits)
-        put(K.DET_LAYER_CODES, codes)
-        put(K.DET_LOGITS, logits[:, -1])
-        put(K.DET_BOXES, codes_to_boxes(codes[:, -1]))
-        put(K.DET_BOX_VELOCITY, codes[:, -1, :, 8:10])
+        put(k.layer_logits, logits)
+        put(k.layer_codes, codes)
+        put(k.logits, logits[:, -1])
+        put(k.boxes, codes_to_boxes(codes[:, -1]))
+        put(k.box_velocity, codes[:, -1, :, 8:10])
         return td
 
 

@@ -14,6 +14,8 @@ Every term is already weighted; :meth:`BevADLoss.total` sums the ``loss_*`` entr
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
@@ -24,9 +26,10 @@ from bevad.modules.detection import detection_losses
 from bevad.modules.loss_reduction import mean_denominator
 from bevad.modules.representations import PlanRepresentation
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.validate import ContractError
 
-__all__ = ["GROUP_LOSS_NAMES", "BevADLoss", "masked_smooth_l1"]
+__all__ = ["GROUP_LOSS_NAMES", "BevADLoss", "LossKeys", "masked_smooth_l1"]
 
 #: loss name of each plan group
 GROUP_LOSS_NAMES = {
@@ -61,8 +64,33 @@ def masked_smooth_l1(
     return (per_point * valid).sum() / mean_denominator(valid.sum()).to(per_point)
 
 
-class BevADLoss(TensorDictModuleBase):
+@dataclass
+class LossKeys:
+    """Keys :class:`BevADLoss` reads (rename with ``set_keys``).
+
+    The plan groups (``path`` ... ``navsim_trajectory``, under ``plan.normalized``) are read for
+    the representation's groups only; its targets are the representation's ``target_keys``.
+    """
+
+    path: str | tuple = K.PLAN_NORMALIZED_PATH
+    distance: str | tuple = K.PLAN_NORMALIZED_DISTANCE
+    trajectory: str | tuple = K.PLAN_NORMALIZED_TRAJECTORY
+    navsim_trajectory: str | tuple = K.PLAN_NORMALIZED_NAVSIM_TRAJECTORY
+    aux_path: str | tuple = K.PLAN_AUX_PATH
+    aux_path_target: str | tuple = K.TARGET_PATH
+    aux_path_valid: str | tuple = K.TARGET_PATH_VALID
+    det_layer_logits: str | tuple = K.DET_LAYER_LOGITS
+    det_layer_codes: str | tuple = K.DET_LAYER_CODES
+    boxes: str | tuple = K.TARGET_BOXES
+    labels: str | tuple = K.TARGET_LABELS
+    box_mask: str | tuple = K.TARGET_BOX_MASK
+    box_velocity: str | tuple = K.TARGET_BOX_VELOCITY
+
+
+class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
     """Reads the planner's ``plan.normalized`` groups (and ``det.*``) plus targets; returns terms.
+
+    Keys: :class:`LossKeys`, renamed with ``set_keys`` (:mod:`tensordict_specs.accepted_keys`).
 
     Args:
         representation: the planner's representation (group names and target encoding).
@@ -80,6 +108,8 @@ class BevADLoss(TensorDictModuleBase):
         (['loss_path', 'loss_speed'], 50.0)
     """
 
+    _AcceptedKeys = LossKeys
+
     def __init__(
         self,
         representation: PlanRepresentation,
@@ -90,16 +120,16 @@ class BevADLoss(TensorDictModuleBase):
         self.representation = representation
         self.loss_config = loss or LossConfig()
         self.detection_config = detection
-        rep = representation
-        self.in_keys = [K.PLAN_NORMALIZED + (g,) for g in rep.groups] + [
+        self._init_keys()
+
+    def _refresh_keys(self) -> None:
+        rep, k = self.representation, self.tensor_keys
+        self.in_keys = [getattr(k, g) for g in rep.groups] + [
             key for pair in rep.target_keys.values() for key in pair if key is not None
         ]
         self.out_keys = sorted({GROUP_LOSS_NAMES[g] for g in rep.groups})
-        if detection is not None:
-            self.in_keys += [
-                K.DET_LAYER_LOGITS, K.DET_LAYER_CODES, K.TARGET_BOXES, K.TARGET_LABELS,
-                K.TARGET_BOX_MASK,
-            ]  # fmt: skip
+        if self.detection_config is not None:
+            self.in_keys += [k.det_layer_logits, k.det_layer_codes, k.boxes, k.labels, k.box_mask]
             self.out_keys += [
                 "loss_det_cls",
                 "loss_det_box",
@@ -118,47 +148,45 @@ class BevADLoss(TensorDictModuleBase):
         Raises:
             ContractError: naming every missing prediction or target key.
         """
-        rep, w = self.representation, self.loss_config
+        rep, w, k = self.representation, self.loss_config, self.tensor_keys
         required = list(self.in_keys)
         missing = [
-            f"{K.key_name(k)}: missing"
-            for k in required
-            if td.get(k, None) is None and k not in _OPTIONAL
+            f"{K.key_name(key)}: missing"
+            for key in required
+            if td.get(key, None) is None and key not in _OPTIONAL
         ]
         if missing:
             raise ContractError(missing, "BevADLoss")
         flat = td.reshape(-1) if td.batch_dims else td.unsqueeze(0)
         targets = {
-            k: flat.get(k)
+            key: flat.get(key)
             for pair in rep.target_keys.values()
-            for k in pair
-            if k in flat.keys(True)
+            for key in pair
+            if key in flat.keys(True)
         }
         x0 = rep.encode(targets)
         valid = rep.valid(targets)
         out = {}
         for g in rep.groups:
-            term = w.plan_weight * masked_smooth_l1(
-                flat.get(K.PLAN_NORMALIZED + (g,)), x0[g], valid[g]
-            )
+            term = w.plan_weight * masked_smooth_l1(flat.get(getattr(k, g)), x0[g], valid[g])
             name = GROUP_LOSS_NAMES[g]
             out[name] = out.get(name, 0.0) + term
-        aux = flat.get(K.PLAN_AUX_PATH, None)
-        if aux is not None and K.TARGET_PATH in flat.keys(True):
+        aux = flat.get(k.aux_path, None)
+        if aux is not None and k.aux_path_target in flat.keys(True):
             out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(
-                aux, flat.get(K.TARGET_PATH), flat.get(K.TARGET_PATH_VALID, None)
+                aux, flat.get(k.aux_path_target), flat.get(k.aux_path_valid, None)
             )
         if self.detection_config is not None:
             det = detection_losses(
-                flat.get(K.DET_LAYER_LOGITS),
-                flat.get(K.DET_LAYER_CODES),
-                flat.get(K.TARGET_BOXES),
-                flat.get(K.TARGET_LABELS),
-                flat.get(K.TARGET_BOX_MASK),
+                flat.get(k.det_layer_logits),
+                flat.get(k.det_layer_codes),
+                flat.get(k.boxes),
+                flat.get(k.labels),
+                flat.get(k.box_mask),
                 self.detection_config,
-                flat.get(K.TARGET_BOX_VELOCITY, None),
+                flat.get(k.box_velocity, None),
             )
-            out.update({k: w.det_weight * v for k, v in det.items()})
+            out.update({name: w.det_weight * v for name, v in det.items()})
         return TensorDict(out, batch_size=[])
 
 

@@ -58,6 +58,7 @@ from bevad.modules.backbone import BackboneConfig, ImageEncoder, ImageEncoderMod
 from bevad.modules.bev_encoder import BEVEncoder, BEVEncoderConfig, BEVEncoderModule, BEVGrid
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
+from tensordict_specs.specs import NUM_CAMERAS
 
 __all__ = [
     "BEVMemory",
@@ -321,7 +322,7 @@ class PerceptionConfig:
         validate_inputs: check the input keys against the contract on every call.
     """
 
-    num_cameras: int = 6
+    num_cameras: int = NUM_CAMERAS
     image_height: int = 448
     image_width: int = 800
     backbone: BackboneConfig = field(default_factory=BackboneConfig.paper)
@@ -338,7 +339,7 @@ class PerceptionConfig:
 
     @classmethod
     def tiny(
-        cls, image_height: int = 128, image_width: int = 256, num_cameras: int = 6
+        cls, image_height: int = 128, image_width: int = 256, num_cameras: int = NUM_CAMERAS
     ) -> PerceptionConfig:
         """Small enough to train on a CPU: tiny ResNet, 64-wide 32 x 32 BEV over +-32 m."""
         return cls(

@@ -20,6 +20,7 @@ Notation: B batch (any leading dims are flattened), N_tok tokens, D width, N_q q
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -28,11 +29,18 @@ from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from bevad.modules.configuration_bevad import PlannerConfig, PlanningHeadConfig, SceneConfig
+from bevad.modules.configuration_bevad import (
+    PLANNERS,
+    PlannerConfig,
+    PlanningHeadConfig,
+    SceneConfig,
+    register_planner,
+)
 from bevad.modules.ddim import DDIMScheduler
 from bevad.modules.planning_head import ConditionEmbedder, PlanningHead, WaypointDecoder
 from bevad.modules.representations import PlanRepresentation, make_representation
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.validate import ContractError
 
 __all__ = ["DiffusionPlanner", "PlannerModule", "PointPlanner", "SceneContext", "make_planner"]
@@ -165,6 +173,7 @@ class _PlannerBase(nn.Module):
         return self._decode(hidden), aux
 
 
+@register_planner("point")
 class PointPlanner(_PlannerBase):
     """Point estimator: learned queries regress the normalised plan in one pass.
 
@@ -191,6 +200,7 @@ class PointPlanner(_PlannerBase):
         return self._run_head(self.queries.expand(b, -1, -1), ctx)
 
 
+@register_planner("diffusion")
 class DiffusionPlanner(_PlannerBase):
     """Diffusion planner: an x0-predicting denoiser conditioned on command, speed and step.
 
@@ -290,12 +300,23 @@ class DiffusionPlanner(_PlannerBase):
 
 
 def make_planner(head: PlanningHeadConfig, planner: PlannerConfig, scene: SceneConfig):
-    """The planner ``nn.Module`` named by ``planner.kind``."""
-    cls = DiffusionPlanner if planner.kind == "diffusion" else PointPlanner
-    return cls(head, planner, scene)
+    """The planner ``nn.Module`` registered for ``planner.kind`` (:func:`register_planner`)."""
+    return PLANNERS[planner.kind](head, planner, scene)
 
 
-class PlannerModule(TensorDictModuleBase):
+@dataclass
+class PlannerKeys:
+    """Keys :class:`PlannerModule` reads (rename with ``set_keys``); it writes the plan keys."""
+
+    tokens: str | tuple = K.SCENE_TOKENS
+    mask: str | tuple = K.SCENE_MASK
+    positions: str | tuple = K.SCENE_POSITIONS
+    command: str | tuple = K.OBS_COMMAND
+    speed: str | tuple = K.OBS_EGO_SPEED
+    bev: str | tuple = K.BEV_FEATURES
+
+
+class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
     """TensorDict wrapper: scene + ego inputs -> plan keys, for any leading batch dims.
 
     In training mode, with the representation's targets present (``target.path`` and
@@ -325,35 +346,13 @@ class PlannerModule(TensorDictModuleBase):
         torch.Size([2, 3, 15, 3])
     """
 
-    #: input names accepted by :meth:`set_keys`
-    default_keys = {
-        "tokens": K.SCENE_TOKENS,
-        "mask": K.SCENE_MASK,
-        "positions": K.SCENE_POSITIONS,
-        "command": K.OBS_COMMAND,
-        "speed": K.OBS_EGO_SPEED,
-        "bev": K.BEV_FEATURES,
-    }
+    _AcceptedKeys = PlannerKeys
 
     def __init__(self, planner: PointPlanner | DiffusionPlanner, *, use_positions: bool = True):
         super().__init__()
         self.planner = planner
         self.use_positions = use_positions
-        self.keys = dict(self.default_keys)
-        self._refresh_keys()
-
-    def set_keys(self, **names) -> PlannerModule:
-        """Rename inputs, e.g. ``set_keys(command=("obs", "navsim_command"))``.
-
-        Raises:
-            KeyError: on an unknown name, listing the accepted ones.
-        """
-        for name, key in names.items():
-            if name not in self.keys:
-                raise KeyError(f"unknown planner key name {name!r}; accepted: {sorted(self.keys)}")
-            self.keys[name] = K.parse_key(key)
-        self._refresh_keys()
-        return self
+        self._init_keys()
 
     def _refresh_keys(self) -> None:
         names = (
@@ -369,10 +368,10 @@ class PlannerModule(TensorDictModuleBase):
         rep = self.planner.representation
         # targets are read too, in training, but stay out of in_keys: inference does not need them
         # and select_subsequence(in_keys=...) should not ask for them.
-        self.in_keys = [self.keys[n] for n in names]
+        self.in_keys = [getattr(self.tensor_keys, n) for n in names]
         self.out_keys = [
             K.PLAN_PATH, K.PLAN_SPEED, K.PLAN_DISTANCE, K.PLAN_TRAJECTORY, K.PLAN_TRAJECTORY_VALID,
-            *[K.PLAN_NORMALIZED + (g,) for g in self.planner.groups],
+            *[(*K.PLAN_NORMALIZED, g) for g in self.planner.groups],
         ]  # fmt: skip
         if rep.name == "navsim":
             self.out_keys.append(K.PLAN_NAVSIM_TRAJECTORY)
@@ -393,41 +392,42 @@ class PlannerModule(TensorDictModuleBase):
         lead = len(td.batch_size)
         d = self.planner.head_config.d_model
         problems = []
-        got = {name: td.get(key, None) for name, key in self.keys.items()}
+        keys = dataclasses.asdict(self.tensor_keys)
+        got = {name: td.get(key, None) for name, key in keys.items()}
         need = ["tokens", "mask", "command", "speed"] + (
             ["bev"] if self.planner.head.has_bev_attention else []
         )
         for name in need:
             if got[name] is None:
-                problems.append(f"{K.key_name(self.keys[name])}: missing")
+                problems.append(f"{K.key_name(keys[name])}: missing")
         tokens, mask = got["tokens"], got["mask"]
         if tokens is not None and (tokens.dim() != lead + 2 or tokens.shape[-1] != d):
             problems.append(
-                f"{K.key_name(self.keys['tokens'])}: shape {list(tokens.shape)}, expected "
+                f"{K.key_name(keys['tokens'])}: shape {list(tokens.shape)}, expected "
                 f"[{', '.join(map(str, td.batch_size))}, N_tok, {d}]"
             )
         elif tokens is not None and mask is not None and mask.shape != tokens.shape[:-1]:
             problems.append(
-                f"{K.key_name(self.keys['mask'])}: shape {list(mask.shape)}, expected "
+                f"{K.key_name(keys['mask'])}: shape {list(mask.shape)}, expected "
                 f"{list(tokens.shape[:-1])} (one flag per token)"
             )
         if mask is not None and mask.dtype != torch.bool:
-            problems.append(f"{K.key_name(self.keys['mask'])}: dtype {mask.dtype}, expected bool")
+            problems.append(f"{K.key_name(keys['mask'])}: dtype {mask.dtype}, expected bool")
         n_cmd = self.planner.planner_config.num_commands
         if got["command"] is not None and got["command"].shape[-1] != n_cmd:
             problems.append(
-                f"{K.key_name(self.keys['command'])}: shape {list(got['command'].shape)}, "
+                f"{K.key_name(keys['command'])}: shape {list(got['command'].shape)}, "
                 f"expected [..., {n_cmd}]"
             )
         if got["speed"] is not None and got["speed"].shape[-1] != 1:
             problems.append(
-                f"{K.key_name(self.keys['speed'])}: shape {list(got['speed'].shape)}, expected [..., 1]"
+                f"{K.key_name(keys['speed'])}: shape {list(got['speed'].shape)}, expected [..., 1]"
             )
         bev = got["bev"] if self.planner.head.has_bev_attention else None
         c = self.planner.scene_config.bev_channels
         if bev is not None and (bev.dim() != lead + 3 or bev.shape[-3] != c):
             problems.append(
-                f"{K.key_name(self.keys['bev'])}: shape {list(bev.shape)}, expected [..., {c}, H, W]"
+                f"{K.key_name(keys['bev'])}: shape {list(bev.shape)}, expected [..., {c}, H, W]"
             )
         if problems:
             raise ContractError(problems, where=type(self.planner).__name__)

@@ -51,6 +51,7 @@ from torch import nn
 
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 
 __all__ = [
     "PATCH_PRESETS",
@@ -313,18 +314,31 @@ class SceneTokenizer(nn.Module):
         return tokens, mask.unsqueeze(0).expand(b, -1), pos
 
 
-class SceneTokenizerModule(TensorDictModuleBase):
+class SceneTokenizerModule(AcceptedKeysMixin, TensorDictModuleBase):
     """Reads ``bev.features`` ``[..., C, H, W]``; writes ``scene.tokens``, ``scene.mask``, ``scene.positions``.
+
+    Keys are renamed with ``set_keys(bev=..., tokens=..., mask=..., positions=...)``.
 
     Args:
         tokenizer: the :class:`SceneTokenizer`.
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        bev: str | tuple = K.BEV_FEATURES
+        tokens: str | tuple = K.SCENE_TOKENS
+        mask: str | tuple = K.SCENE_MASK
+        positions: str | tuple = K.SCENE_POSITIONS
+
     def __init__(self, tokenizer: SceneTokenizer):
         super().__init__()
         self.tokenizer = tokenizer
-        self.in_keys = [K.BEV_FEATURES]
-        self.out_keys = [K.SCENE_TOKENS, K.SCENE_MASK, K.SCENE_POSITIONS]
+        self._init_keys()
+
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = [k.bev]
+        self.out_keys = [k.tokens, k.mask, k.positions]
 
     @classmethod
     def from_config(cls, cfg: SceneTokenizerConfig) -> SceneTokenizerModule:
@@ -333,10 +347,10 @@ class SceneTokenizerModule(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Write the scene keys into ``td`` (any leading batch dims)."""
-        cfg = self.tokenizer.cfg
-        bev = td.get(K.BEV_FEATURES, None)
+        cfg, k = self.tokenizer.cfg, self.tensor_keys
+        bev = td.get(k.bev, None)
         want = (cfg.in_dim, cfg.bev_height, cfg.bev_width)
-        name = K.key_name(K.BEV_FEATURES)
+        name = K.key_name(k.bev)
         if bev is None:
             raise ContractError(
                 [f"{name}: missing (run the BEV encoder first)"], type(self).__name__
@@ -351,7 +365,7 @@ class SceneTokenizerModule(TensorDictModuleBase):
         lead = td.batch_size
         n = math.prod(lead) if lead else 1
         tokens, mask, pos = self.tokenizer(bev.reshape(n, *want))
-        td.set(K.SCENE_TOKENS, tokens.view(*lead, *tokens.shape[1:]))
-        td.set(K.SCENE_MASK, mask.reshape(*lead, mask.shape[-1]))
-        td.set(K.SCENE_POSITIONS, pos.reshape(*lead, *pos.shape[1:]))
+        td.set(k.tokens, tokens.view(*lead, *tokens.shape[1:]))
+        td.set(k.mask, mask.reshape(*lead, mask.shape[-1]))
+        td.set(k.positions, pos.reshape(*lead, *pos.shape[1:]))
         return td

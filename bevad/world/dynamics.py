@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bevad import geometry as G
 from bevad.logs.records import EgoState
 
 __all__ = ["PACIFICA", "ControlError", "KinematicBicycle", "VehicleParams", "controls_from_targets"]
@@ -34,11 +35,11 @@ class ControlError(ValueError):
 class VehicleParams:
     """Ego geometry and actuator limits (geometry: nuPlan Pacifica, ``pdms.md`` 3.1)."""
 
-    length: float = 5.176
-    width: float = 2.297
-    height: float = 1.777
-    wheelbase: float = 3.089
-    rear_axle_to_center: float = 1.461
+    length: float = G.PACIFICA_LENGTH
+    width: float = G.PACIFICA_WIDTH
+    height: float = G.PACIFICA_HEIGHT
+    wheelbase: float = G.PACIFICA_WHEEL_BASE
+    rear_axle_to_center: float = G.PACIFICA_REAR_AXLE_TO_CENTER
     max_steer: float = 0.7  # rad at steer = 1
     max_accel: float = 4.0  # m/s^2 at throttle = 1
     max_decel: float = 8.0  # m/s^2 at brake = 1

@@ -118,7 +118,7 @@ def test_set_keys_renames_inputs():
     module.set_keys(tokens="my_tokens")
     assert "my_tokens" in module.in_keys
     assert module(td)[K.PLAN_PATH].shape == (2, 30, 2)
-    with pytest.raises(KeyError, match="unknown planner key name 'tokenz'"):
+    with pytest.raises(ValueError, match="unknown key .tokenz.; accepted"):
         module.set_keys(tokenz="x")
 
 
@@ -165,6 +165,18 @@ def test_point_and_diffusion_classes():
     assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), DiffusionPlanner)
     cfg = policy_config("tiny", ["planner.kind=point"])
     assert isinstance(make_planner(cfg.head, cfg.planner, cfg.scene), PointPlanner)
+
+
+def test_a_registered_planner_kind_is_a_valid_config_and_is_built(monkeypatch):
+    from bevad.modules import configuration_bevad as C
+
+    class TinyPoint(PointPlanner):
+        pass
+
+    monkeypatch.setitem(C.PLANNERS, "tiny_point", None)  # removed again after the test
+    assert C.register_planner("tiny_point")(TinyPoint) is TinyPoint
+    cfg = policy_config("tiny", ["planner.kind=tiny_point"])
+    assert type(make_planner(cfg.head, cfg.planner, cfg.scene)) is TinyPoint
 
 
 def test_scene_cache_gives_the_same_samples():

@@ -92,6 +92,9 @@ def test_dataset_and_policy_must_agree(tiny_dataset, tmp_path):
         ConfigError, match=r"dataset has 6 cameras at 32x64 but the policy expects 6 at 64x64"
     ):
         ILRecipe(cfg).setup()
+    cfg = _cfg(tiny_dataset, tmp_path / "h", "policy.planner.num_path_points=20")
+    with pytest.raises(ConfigError, match=r"plan horizons differ .*num_path_points: 20 vs 30"):
+        ILRecipe(cfg).setup()
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,9 @@
-"""The privileged expert completes its routes without collision or red-light infraction."""
+"""The privileged expert completes its routes without collision or red-light infraction.
+
+Three success rates, each a different path: the world stepped alone on one instance per
+scenario (seed 123) and on six per scenario (seed 2026), and the closed-loop stack (TorchRL env,
+driver, Leaderboard metrics) on the held-out routes.
+"""
 
 from collections import defaultdict
 
@@ -76,3 +81,38 @@ def test_parking_exit_waits_for_a_gap_instead_of_postponing_past_the_parked_car(
     outcome = world.info.outcome
     assert held, "the expert should have stopped to wait for the gap"
     assert outcome["success"], outcome
+
+
+@pytest.mark.slow
+def test_expert_success_rate_on_heldout_routes():
+    from bevad.closed_loop.driver import ExpertAgent, drive
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.closed_loop.metrics import summarize
+    from bevad.world.routes import heldout_split
+
+    routes = heldout_split(16, seed=10_000)  # one route of each scenario type
+    # Leaderboard rules, wrong-lane included: passing a blocked lane through the oncoming lane
+    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA. Since the plain bends
+    # changed town07 (commit 23c7126) one more route fails: in VehicleOpensDoor the door opens
+    # 10 m ahead of the bumper at 12 m/s (more than the expert's stopping distance) while the
+    # left lane is busy, and the expert brakes instead of nudging within its lane (measured:
+    # 14 / 16; docs/world.md, "Known expert limits"). Any other failure is a regression.
+    known = {"ConstructionObstacle", "VehicleOpensDoor"}
+    cfg = EnvConfig(render=False)
+    records = drive(routes, ExpertAgent(), cfg, num_envs=8, progress=False)
+    summary = summarize(records)
+    print("\nexpert on heldout_split(16, seed=10000):")
+    print(summary.table())
+    for r in records:
+        if not r.success:
+            print(
+                "  failed:",
+                r.route_id,
+                r.scenario_name,
+                r.status,
+                {k: v for k, v in r.infractions.items() if v},
+            )
+    assert summary.num_records == 16
+    failed = {r.scenario_name for r in records if not r.success}
+    assert failed <= known, f"new expert failures: {sorted(failed - known)}"
+    assert summary.success_rate >= 14 / 16

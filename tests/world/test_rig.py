@@ -18,6 +18,10 @@ def test_default_rig_is_six_nuscenes_cameras():
         "CAM_BACK_RIGHT",
     ]
     assert all((c.height, c.width) == (128, 256) for c in rig)
+    # the contract's and the perception config's default camera count is the rig's
+    from tensordict_specs.specs import NUM_CAMERAS
+
+    assert len(rig) == NUM_CAMERAS
     # optical axes (third column of cam2ego) point along each camera's yaw in the ego frame
     for cam, yaw in zip(rig, (0, 55, -55, 180, 110, -110), strict=False):
         axis = cam.cam2ego[:3, 2]
