@@ -222,6 +222,7 @@ def run_score(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    workers = args.workers or os.cpu_count() or 1
     if args.chunk_size < 1 or args.stride < 1:
         raise ValueError("--chunk-size and --stride must be >= 1")
     cfg = _config(args)
@@ -242,7 +243,13 @@ def run_score(args: argparse.Namespace) -> int:
         from navsim_adapter.metric_cache import scenes_for_scoring
 
         log_scenes = (
-            load_scenes(args.scenes, stride=args.stride, map_provider=provider, cameras=cameras)
+            load_scenes(
+                args.scenes,
+                stride=args.stride,
+                map_provider=provider,
+                cameras=cameras,
+                workers=workers,
+            )
             if args.scenes
             else None
         )
@@ -251,12 +258,14 @@ def run_score(args: argparse.Namespace) -> int:
             log_scenes,
             args.cache_module,
             progress=not args.no_progress,
-            workers=args.workers or os.cpu_count() or 1,
+            workers=workers,
         )
         for note in notes:
             print(f"metric cache: {note}", file=sys.stderr)
     else:
-        scenes = load_scenes(sources, stride=args.stride, map_provider=provider, cameras=cameras)
+        scenes = load_scenes(
+            sources, stride=args.stride, map_provider=provider, cameras=cameras, workers=workers
+        )
     if select is not None:
         scenes = select(scenes)
     if not scenes and args.metric_cache:

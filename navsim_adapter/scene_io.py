@@ -16,7 +16,9 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
+import multiprocessing as mp
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -133,12 +135,17 @@ def _expand(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
+def _read_world_log(path: Path, *, stride: int, cameras: bool) -> list[Scene]:
+    return scene_reader(".mcap")(path, stride=stride, cameras=cameras)
+
+
 def load_scenes(
     paths: Iterable[str | Path],
     *,
     stride: int = 5,
     map_provider=None,
     cameras: bool = False,
+    workers: int = 1,
 ) -> list[Scene]:
     """Scenes from world logs (``.mcap``), scene files (``.scenes.pkl``) or OpenScene logs (``.pkl``).
 
@@ -149,14 +156,25 @@ def load_scenes(
             :func:`navsim_adapter.openscene.nuplan_map_provider`).
         cameras: world logs: keep the decoded images and calibration in the agent input (for
             camera planners, ``Planner.requires_cameras``).
+        workers: world logs are read by this many processes, one log per task (decoding a log
+            costs ~50x pickling its scenes back, and the parent would otherwise read them all
+            while the scoring pool waits).
 
     Returns:
         Every scene, in file order.
     """
+    files = list(_expand(paths))
+    logs = [p for p in files if p.suffix == ".mcap"]
+    read = functools.partial(_read_world_log, stride=stride, cameras=cameras)
+    if workers > 1 and len(logs) > 1:
+        with mp.get_context("fork").Pool(min(workers, len(logs))) as pool:
+            world = dict(zip(logs, pool.imap(read, logs), strict=True))
+    else:
+        world = {}
     scenes: list[Scene] = []
-    for path in _expand(paths):
+    for path in files:
         if path.suffix == ".mcap":
-            scenes.extend(scene_reader(".mcap")(path, stride=stride, cameras=cameras))
+            scenes.extend(world[path] if path in world else read(path))
         elif path.name.endswith(SCENE_FILE_SUFFIX):
             scenes.extend(_load_scene_file(path))
         else:

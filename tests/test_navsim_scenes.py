@@ -83,3 +83,21 @@ def test_log_round_trip_and_human_beats_constant_velocity(episode, tmp_path):
     assert human["score"] > 0.85
     assert const["score"] < 0.6
     assert human["nc"] == 1.0 and human["dac"] == 1.0
+
+
+def test_world_logs_read_by_a_pool_equal_the_serial_read(tmp_path):
+    """``load_scenes(workers=2)`` reads one log per process: same scenes, same order."""
+    from bevad.logs.writer import write_episode
+    from navsim_adapter.scene_io import load_scenes
+
+    paths = []
+    for i, town in enumerate(("town02", "town03", "town01")):
+        info, frames, road_map = world_episode(town, num_frames=80)
+        paths.append(write_episode(tmp_path / f"ep{i}.mcap", info, frames, road_map.to_dict()))
+    serial, pooled = load_scenes(paths), load_scenes(paths, workers=2)
+    assert len(serial) > 6
+    assert [s.token for s in pooled] == [s.token for s in serial]
+    for a, b in zip(serial, pooled, strict=True):
+        np.testing.assert_array_equal(a.human_future, b.human_future)
+        np.testing.assert_array_equal(a.observation.xy, b.observation.xy)
+        assert a.route_lane_ids == b.route_lane_ids
