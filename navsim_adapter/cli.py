@@ -207,7 +207,15 @@ def _split(args: argparse.Namespace):
     """
     if args.split is None:
         return None, args.scenes, None
-    for resolve in load_entry_points(SCENE_SPLITS).values():
+    resolvers = load_entry_points(SCENE_SPLITS)
+    if not resolvers:
+        log.warning(
+            "no %r entry point is installed (pip install -e . again?): --split %s is only a "
+            "leaderboard label, no scenes are checked or selected",
+            SCENE_SPLITS,
+            args.split,
+        )
+    for resolve in resolvers.values():
         found = resolve(args.split, args.scenes, stride=args.stride, metric_cache=args.metric_cache)
         if found is not None:
             return found

@@ -292,3 +292,16 @@ def test_absurd_or_headless_plans_make_only_their_scene_invalid(scene_file, tmp_
     errors = {r["token"]: r["error"] for r in read_rows(tmp_path / "out.csv.errors.csv")}
     assert "reaches 4e+31 m" in errors["free"]
     assert "shape (8, 2)" in errors["blocked"]
+
+
+def test_a_split_without_its_plugin_is_only_a_label_and_says_so(monkeypatch, caplog):
+    import argparse
+
+    from navsim_adapter import cli
+
+    monkeypatch.setattr(cli, "load_entry_points", lambda group: {})
+    args = argparse.Namespace(split="worldtest", scenes=["logs"], stride=5, metric_cache=None)
+    with caplog.at_level("WARNING"):
+        assert cli._split(args) == ("worldtest", ["logs"], None)
+    assert "bevad.scene_splits" in caplog.text and "only a leaderboard label" in caplog.text
+    assert cli._split(argparse.Namespace(split=None, scenes=["x"])) == (None, ["x"], None)
