@@ -29,8 +29,8 @@ sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 from bench_pdms import build_scenes, timed, with_agents  # noqa: E402
 
 from navsim_adapter.baselines import ConstantVelocityPlanner  # noqa: E402
-from navsim_adapter.compiled_cache import compile_metric_cache  # noqa: E402
-from navsim_adapter.metric_cache import load_metric_cache_scenes, scenes_for_scoring  # noqa: E402
+from navsim_adapter.compiled_cache import compile_metric_cache, scenes_for_scoring  # noqa: E402
+from navsim_adapter.metric_cache import load_metric_cache_scenes  # noqa: E402
 from navsim_adapter.pdm_closed import plan_pdm_closed_batch  # noqa: E402
 from navsim_adapter.pdms import ScorerConfig  # noqa: E402
 from navsim_adapter.runner import score_scenes  # noqa: E402

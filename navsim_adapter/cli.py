@@ -248,7 +248,7 @@ def run_score(args: argparse.Namespace) -> int:
     # Camera planners (a BevAD checkpoint) need the images and calibration of world logs.
     cameras = bool(getattr(planner, "requires_cameras", False))
     if args.metric_cache:
-        from navsim_adapter.metric_cache import scenes_for_scoring
+        from navsim_adapter.compiled_cache import scenes_for_scoring
 
         log_scenes = (
             load_scenes(

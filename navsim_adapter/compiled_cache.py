@@ -38,6 +38,8 @@ from navsim_adapter.metric_cache import (
     find_cache_files,
     iter_metric_cache_scenes,
     link_previous,
+    load_metric_cache_scenes,
+    merge_log_scene,
 )
 from navsim_adapter.scene import OBJECT_TYPES, EgoInit, Observation, Scene
 
@@ -47,6 +49,7 @@ __all__ = [
     "CompiledMetricCache",
     "compile_metric_cache",
     "open_compiled",
+    "scenes_for_scoring",
 ]
 
 log = logging.getLogger(__name__)
@@ -452,3 +455,73 @@ def open_compiled(cache_dir: str | Path, store: str | Path | None = None):
             "`bevad compile-metric-cache`"
         )
     return CompiledMetricCache(path, manifest, arrays, meta)
+
+
+# -- what `bevad score --metric-cache` scores: the compiled store if intact, else the pickles --
+def _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes: list[str]):
+    """Scenes from the compiled store when it is intact and up to date, else from the pickles.
+
+    A damaged or stale store is refused with a note naming the reason (and the file).
+    """
+    try:
+        store = open_compiled(cache_dir)
+    except CompiledCacheError as err:
+        notes.append(f"compiled cache not used: {err}; reading the cache pickles instead")
+        store = None
+    if store is not None:
+        scenes = store.scenes(wanted)
+        log.info("metric cache: %d scenes from the compiled store %s", len(scenes), store.path)
+        keep = None if wanted is None else set(wanted)
+        errors = {t: e for t, e in store.errors.items() if keep is None or t in keep}
+        return scenes, errors
+    return load_metric_cache_scenes(
+        cache_dir, wanted, extra_modules=extra_modules, progress=progress, workers=workers
+    )
+
+
+def scenes_for_scoring(
+    cache_dir: str | Path,
+    log_scenes: Sequence[Scene] | None = None,
+    extra_modules: Sequence[str] = (),
+    *,
+    progress: bool = True,
+    workers: int = 1,
+) -> tuple[list[Scene], list[str]]:
+    """The scenes ``bevad score --metric-cache`` scores, and notes on the token sets.
+
+    With ``log_scenes`` (a planner on OpenScene logs), only tokens present in both the logs and
+    the cache are scored, in log order, as ``run_pdm_score.py`` does; the others are reported,
+    not fatal. Without, every cached token is scored (a submission then gives the plans).
+
+    Returns:
+        ``(scenes, notes)``; the notes name missing / unused tokens and unreadable cache files.
+    """
+    wanted = None if log_scenes is None else [s.token for s in log_scenes]
+    notes: list[str] = []
+    cached, errors = _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes)
+    if errors:
+        notes.append(
+            f"{len(errors)} cache files could not be read, skipped: {dict(list(errors.items())[:5])}"
+        )
+    if log_scenes is None:
+        no_human = [t for t, sc in cached.items() if not np.any(sc.human_future)]
+        if no_human:
+            notes.append(
+                f"{len(no_human)} cached tokens have no human future (v1.1 caches); v1.1 PDMS "
+                "does not need it, EPDMS's human filter does: give --scenes logs or "
+                "--no-human-filter for --version v2"
+            )
+        for note in notes:
+            log.warning("%s", note)
+        return list(cached.values()), notes
+    all_cached = set(find_cache_files(cache_dir))
+    missing = [s.token for s in log_scenes if s.token not in all_cached]
+    unused = sorted(all_cached - {s.token for s in log_scenes})
+    if missing:
+        notes.append(f"{len(missing)} scene tokens have no metric cache, skipped: {missing[:10]}")
+    if unused:
+        notes.append(f"{len(unused)} cached tokens are not in the scenes, unused: {unused[:10]}")
+    for note in notes:
+        log.warning("%s", note)
+    scenes = [merge_log_scene(cached[s.token], s) for s in log_scenes if s.token in cached]
+    return scenes, notes

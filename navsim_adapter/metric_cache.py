@@ -61,7 +61,6 @@ __all__ = [
     "load_cache_object",
     "load_metric_cache_scenes",
     "merge_log_scene",
-    "scenes_for_scoring",
 ]
 
 log = logging.getLogger(__name__)
@@ -664,74 +663,3 @@ def merge_log_scene(cache_scene: Scene, log_scene: Scene) -> Scene:
         ),
         previous_token=cache_scene.previous_token or log_scene.previous_token,
     )
-
-
-def _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes: list[str]):
-    """Scenes from the compiled store when it is intact and up to date, else from the pickles.
-
-    A damaged or stale store is refused with a note naming the reason (and the file).
-    """
-    from navsim_adapter.compiled_cache import CompiledCacheError, open_compiled
-
-    try:
-        store = open_compiled(cache_dir)
-    except CompiledCacheError as err:
-        notes.append(f"compiled cache not used: {err}; reading the cache pickles instead")
-        store = None
-    if store is not None:
-        scenes = store.scenes(wanted)
-        log.info("metric cache: %d scenes from the compiled store %s", len(scenes), store.path)
-        keep = None if wanted is None else set(wanted)
-        errors = {t: e for t, e in store.errors.items() if keep is None or t in keep}
-        return scenes, errors
-    return load_metric_cache_scenes(
-        cache_dir, wanted, extra_modules=extra_modules, progress=progress, workers=workers
-    )
-
-
-def scenes_for_scoring(
-    cache_dir: str | Path,
-    log_scenes: Sequence[Scene] | None = None,
-    extra_modules: Sequence[str] = (),
-    *,
-    progress: bool = True,
-    workers: int = 1,
-) -> tuple[list[Scene], list[str]]:
-    """The scenes ``bevad score --metric-cache`` scores, and notes on the token sets.
-
-    With ``log_scenes`` (a planner on OpenScene logs), only tokens present in both the logs and
-    the cache are scored, in log order, as ``run_pdm_score.py`` does; the others are reported,
-    not fatal. Without, every cached token is scored (a submission then gives the plans).
-
-    Returns:
-        ``(scenes, notes)``; the notes name missing / unused tokens and unreadable cache files.
-    """
-    wanted = None if log_scenes is None else [s.token for s in log_scenes]
-    notes: list[str] = []
-    cached, errors = _cached_scenes(cache_dir, wanted, extra_modules, progress, workers, notes)
-    if errors:
-        notes.append(
-            f"{len(errors)} cache files could not be read, skipped: {dict(list(errors.items())[:5])}"
-        )
-    if log_scenes is None:
-        no_human = [t for t, sc in cached.items() if not np.any(sc.human_future)]
-        if no_human:
-            notes.append(
-                f"{len(no_human)} cached tokens have no human future (v1.1 caches); v1.1 PDMS "
-                "does not need it, EPDMS's human filter does: give --scenes logs or "
-                "--no-human-filter for --version v2"
-            )
-        for note in notes:
-            log.warning("%s", note)
-        return list(cached.values()), notes
-    all_cached = set(find_cache_files(cache_dir))
-    missing = [s.token for s in log_scenes if s.token not in all_cached]
-    unused = sorted(all_cached - {s.token for s in log_scenes})
-    if missing:
-        notes.append(f"{len(missing)} scene tokens have no metric cache, skipped: {missing[:10]}")
-    if unused:
-        notes.append(f"{len(unused)} cached tokens are not in the scenes, unused: {unused[:10]}")
-    for note in notes:
-        log.warning("%s", note)
-    scenes = [merge_log_scene(cached[s.token], s) for s in log_scenes if s.token in cached]
-    return scenes, notes

@@ -117,10 +117,8 @@ def test_the_module_level_import_graph_has_no_cycle():
     assert _cycles(import_graph()) == []
 
 
-def test_imports_inside_functions_close_no_new_cycle():
-    # Known debt: metric_cache reads the compiled store lazily, which imports metric_cache.
-    known = [["navsim_adapter.compiled_cache", "navsim_adapter.metric_cache"]]
-    assert _cycles(import_graph(deep=True)) == known
+def test_imports_inside_functions_close_no_cycle_either():
+    assert _cycles(import_graph(deep=True)) == []
 
 
 def test_cycle_finder_finds_a_cycle():

@@ -10,8 +10,9 @@ from navsim_adapter.compiled_cache import (
     CompiledCacheError,
     compile_metric_cache,
     open_compiled,
+    scenes_for_scoring,
 )
-from navsim_adapter.metric_cache import load_metric_cache_scenes, scenes_for_scoring
+from navsim_adapter.metric_cache import load_metric_cache_scenes
 from navsim_adapter.pdm_closed import plan_pdm_closed
 from navsim_adapter.pdms import ScorerConfig, score_batch
 from navsim_adapter.testing import agent, straight_scene

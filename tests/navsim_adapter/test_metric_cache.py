@@ -8,6 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
+from navsim_adapter.compiled_cache import scenes_for_scoring
 from navsim_adapter.metric_cache import (
     DevkitMissingError,
     MetricCacheError,
@@ -16,7 +17,6 @@ from navsim_adapter.metric_cache import (
     load_cache_object,
     load_metric_cache_scenes,
     merge_log_scene,
-    scenes_for_scoring,
 )
 from navsim_adapter.pdm_closed import plan_pdm_closed
 from navsim_adapter.pdms import ScorerConfig, score_batch
