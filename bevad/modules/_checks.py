@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from tensordict import TensorDictBase
 from torchrl.data import Composite
@@ -22,10 +22,19 @@ def subspec(spec: Composite, keys: Sequence) -> Composite:
 
 
 @functools.lru_cache(maxsize=64)
-def _observation_subspec(num_cameras: int, height: int, width: int, keys: tuple) -> Composite:
+def _observation_subspec(
+    num_cameras: int, height: int, width: int, keys: tuple, names: tuple = ()
+) -> Composite:
     # building torchrl specs costs far more than checking a tensordict: build each one once
     cfg = ContractConfig(num_cameras=num_cameras, image_height=height, image_width=width)
-    return subspec(observation_spec(cfg), keys)
+    spec = subspec(observation_spec(cfg), keys)
+    if not names:
+        return spec
+    renamed = dict(names)
+    out = Composite()
+    for key in keys:
+        out[renamed.get(key, key)] = spec[key]
+    return out
 
 
 def check_observation(
@@ -36,6 +45,7 @@ def check_observation(
     image_size: tuple[int, int],
     where: str,
     extra_problems: Sequence[str] = (),
+    names: Mapping | None = None,
 ) -> None:
     """Raise :class:`ContractError` if any of the observation ``keys`` breaks the contract.
 
@@ -48,9 +58,12 @@ def check_observation(
         image_size: expected ``(H, W)``.
         where: the checking module's name, put at the start of the message.
         extra_problems: further problem lines found by the caller (e.g. a model-output key).
+        names: contract key -> the key the module reads instead (``set_keys``); the renamed
+            key is checked against the contract key's spec.
     """
+    renamed = tuple((k, v) for k, v in (names or {}).items() if k in keys and k != v)
     spec = _observation_subspec(
-        int(num_cameras), int(image_size[0]), int(image_size[1]), tuple(keys)
+        int(num_cameras), int(image_size[0]), int(image_size[1]), tuple(keys), renamed
     )
     problems = check(td, spec) + list(extra_problems)
     if problems:

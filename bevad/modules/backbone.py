@@ -34,6 +34,7 @@ from torch import nn
 from bevad.modules._checks import check_observation
 from bevad.modules.lora import apply_lora, lora_parameters
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 
 __all__ = [
     "BackboneConfig",
@@ -383,8 +384,10 @@ class ImageEncoder(nn.Module):
         return feats.view(*lead, *feats.shape[1:])
 
 
-class ImageEncoderModule(TensorDictModuleBase):
+class ImageEncoderModule(AcceptedKeysMixin, TensorDictModuleBase):
     """Reads ``obs.images`` uint8 ``[..., N_cam, 3, H, W]``, writes ``image.features``.
+
+    Keys are renamed with ``set_keys(images=..., image_features=...)``.
 
     Args:
         encoder: the :class:`ImageEncoder`.
@@ -412,16 +415,25 @@ class ImageEncoderModule(TensorDictModuleBase):
     ):
         super().__init__()
         self.encoder = encoder
-        self.in_keys = [K.OBS_IMAGES]
-        self.out_keys = [K.IMAGE_FEATURES]
         self.num_cameras, self.image_size = num_cameras, image_size
         self.validate_inputs = validate_inputs
+        self._init_keys()
+
+    @dataclass
+    class _AcceptedKeys:
+        images: str | tuple = K.OBS_IMAGES
+        image_features: str | tuple = K.IMAGE_FEATURES
+
+    def _refresh_keys(self) -> None:
+        self.in_keys = [self.tensor_keys.images]
+        self.out_keys = [self.tensor_keys.image_features]
 
     def check_inputs(self, td: TensorDictBase) -> None:
         """Raise the contract error naming ``obs.images`` if it is missing or misshapen."""
         if not self.validate_inputs:
             return
-        images = td.get(K.OBS_IMAGES, None)
+        key = self.tensor_keys.images
+        images = td.get(key, None)
         n = self.num_cameras or (
             images.shape[-4] if images is not None and images.dim() >= 4 else 1
         )
@@ -429,11 +441,17 @@ class ImageEncoderModule(TensorDictModuleBase):
             tuple(images.shape[-2:]) if images is not None and images.dim() >= 2 else (1, 1)
         )
         check_observation(
-            td, [K.OBS_IMAGES], num_cameras=n, image_size=(h, w), where=type(self).__name__
+            td,
+            [K.OBS_IMAGES],
+            num_cameras=n,
+            image_size=(h, w),
+            where=type(self).__name__,
+            names={K.OBS_IMAGES: key},
         )
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Write ``image.features`` ``[..., N_cam, C, h, w]`` into ``td``."""
         self.check_inputs(td)
-        td.set(K.IMAGE_FEATURES, self.encoder(td.get(K.OBS_IMAGES)))
+        k = self.tensor_keys
+        td.set(k.image_features, self.encoder(td.get(k.images)))
         return td

@@ -44,7 +44,9 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -56,6 +58,7 @@ from bevad.modules._checks import check_observation
 from bevad.modules.deformable import DeformableAttention, add_offsets, deformable_sample
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 
 __all__ = [
     "BEVEncoder",
@@ -215,14 +218,20 @@ class BEVEncoderConfig:
         return cls(**{"bev_height": 25, "bev_width": 25, **overrides})
 
 
-def ego_dynamics(td: TensorDictBase) -> torch.Tensor:
-    """``[..., 12]`` ego-dynamics vector: speed, velocity, acceleration, yaw rate, command."""
+def ego_dynamics(td: TensorDictBase, keys: Any = None) -> torch.Tensor:
+    """``[..., 12]`` ego-dynamics vector: speed, velocity, acceleration, yaw rate, command.
+
+    ``keys``: an object with ``ego_speed``, ``ego_velocity``, ``ego_acceleration``,
+    ``ego_yaw_rate`` and ``command`` key attributes (a module's ``tensor_keys``; None: the
+    contract's keys).
+    """
+    k = keys or BEVEncoderModule._AcceptedKeys()
     parts = [
-        td.get(K.OBS_EGO_SPEED),
-        td.get(K.OBS_EGO_VELOCITY),
-        td.get(K.OBS_EGO_ACCELERATION),
-        td.get(K.OBS_EGO_YAW_RATE),
-        td.get(K.OBS_COMMAND).float(),
+        td.get(k.ego_speed),
+        td.get(k.ego_velocity),
+        td.get(k.ego_acceleration),
+        td.get(k.ego_yaw_rate),
+        td.get(k.command).float(),
     ]
     return torch.cat([p.float() for p in parts], -1)
 
@@ -471,7 +480,7 @@ class BEVEncoder(nn.Module):
         return x.transpose(1, 2).reshape(b, c, h, w), visible.view(b, h, w)
 
 
-class BEVEncoderModule(TensorDictModuleBase):
+class BEVEncoderModule(AcceptedKeysMixin, TensorDictModuleBase):
     """Reads image features, calibration, ego state (and the aligned previous BEV); writes the BEV.
 
     Any leading batch dims are flattened: frames are independent here, the temporal link comes
@@ -484,6 +493,9 @@ class BEVEncoderModule(TensorDictModuleBase):
         num_cameras: expected N_cam (contract check; None = take it from the data).
         image_size: ``(H, W)`` used when ``obs.images`` is absent; otherwise its shape is used.
         validate_inputs: check the keys read against the contract on every call.
+
+    Keys are renamed with ``set_keys`` (names: the fields of ``_AcceptedKeys``); a renamed
+    observation key is still checked against the contract's spec of the key it replaces.
     """
 
     def __init__(
@@ -501,25 +513,47 @@ class BEVEncoderModule(TensorDictModuleBase):
             image_size,
             validate_inputs,
         )
-        self.in_keys = [
-            K.IMAGE_FEATURES,
-            K.OBS_INTRINSICS,
-            K.OBS_CAM2EGO,
-            K.OBS_EGO_SPEED,
-            K.OBS_EGO_VELOCITY,
-            K.OBS_EGO_ACCELERATION,
-            K.OBS_EGO_YAW_RATE,
-            K.OBS_COMMAND,
-        ]
-        self.out_keys = [K.BEV_FEATURES, K.BEV_VISIBLE]
+        self._init_keys()
+
+    @dataclass
+    class _AcceptedKeys:
+        image_features: str | tuple = K.IMAGE_FEATURES
+        intrinsics: str | tuple = K.OBS_INTRINSICS
+        cam2ego: str | tuple = K.OBS_CAM2EGO
+        ego_speed: str | tuple = K.OBS_EGO_SPEED
+        ego_velocity: str | tuple = K.OBS_EGO_VELOCITY
+        ego_acceleration: str | tuple = K.OBS_EGO_ACCELERATION
+        ego_yaw_rate: str | tuple = K.OBS_EGO_YAW_RATE
+        command: str | tuple = K.OBS_COMMAND
+        images: str | tuple = K.OBS_IMAGES  # read for its size only, when present
+        prev_features: str | tuple = K.BEV_PREV_FEATURES
+        prev_valid: str | tuple = K.BEV_PREV_VALID
+        bev: str | tuple = K.BEV_FEATURES
+        visible: str | tuple = K.BEV_VISIBLE
+
+    #: the accepted names read as inputs (``in_keys``), in order
+    _INPUTS = (
+        "image_features", "intrinsics", "cam2ego", "ego_speed", "ego_velocity",
+        "ego_acceleration", "ego_yaw_rate", "command",
+    )  # fmt: skip
+
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = [getattr(k, name) for name in self._INPUTS]
+        self.out_keys = [k.bev, k.visible]
+        defaults = self._AcceptedKeys()
+        # contract key -> the key read instead (the contract check validates renamed keys)
+        self._renamed = {
+            getattr(defaults, f.name): getattr(k, f.name) for f in dataclasses.fields(defaults)
+        }
 
     def _image_size(self, td: TensorDictBase) -> tuple[int, int]:
-        images = td.get(K.OBS_IMAGES, None)
+        images = td.get(self.tensor_keys.images, None)
         if images is not None:
             return int(images.shape[-2]), int(images.shape[-1])
         if self.image_size is None:
             raise ContractError(
-                [f"{K.key_name(K.OBS_IMAGES)}: missing (needed for the image size)"],
+                [f"{K.key_name(self.tensor_keys.images)}: missing (needed for the image size)"],
                 type(self).__name__,
             )
         return tuple(self.image_size)
@@ -537,16 +571,19 @@ class BEVEncoderModule(TensorDictModuleBase):
             features: also check ``image.features`` (off when checking a snippet before the
                 image encoder ran).
         """
-        feats = td.get(K.IMAGE_FEATURES, None) if features else None
+        k = self.tensor_keys
+        feats = td.get(k.image_features, None) if features else None
         n = self.num_cameras or (feats.shape[-4] if feats is not None and feats.dim() >= 4 else 1)
         if not features and self.num_cameras is None:
-            n = int(td.get(K.OBS_CAM2EGO).shape[-3]) if K.OBS_CAM2EGO in td.keys(True) else 1
-        keys = [k for k in self.in_keys if k != K.IMAGE_FEATURES]
-        if self.num_cameras is not None and K.OBS_IMAGES in td.keys(True):
+            n = int(td.get(k.cam2ego).shape[-3]) if k.cam2ego in td.keys(True) else 1
+        # contract keys of the observation inputs (the check reads their renamed keys)
+        defaults = self._AcceptedKeys()
+        keys = [getattr(defaults, name) for name in self._INPUTS if name != "image_features"]
+        if self.num_cameras is not None and k.images in td.keys(True):
             keys.append(K.OBS_IMAGES)
         problems = []
         c = self.encoder.cfg.embed_dim
-        name = K.key_name(K.IMAGE_FEATURES)
+        name = K.key_name(k.image_features)
         if not features:
             pass
         elif feats is None:
@@ -560,6 +597,7 @@ class BEVEncoderModule(TensorDictModuleBase):
             image_size=image_size,
             where=type(self).__name__,
             extra_problems=problems,
+            names=self._renamed,
         )
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -567,19 +605,19 @@ class BEVEncoderModule(TensorDictModuleBase):
         image_size = self._image_size(td)
         if self.validate_inputs:
             self.check_inputs(td, image_size)
-        lead = td.batch_size
-        feats = td.get(K.IMAGE_FEATURES)
+        lead, k = td.batch_size, self.tensor_keys
+        feats = td.get(k.image_features)
         flat = lambda t: t.reshape(-1, *t.shape[len(lead) :])  # noqa: E731
-        prev, prev_valid = td.get(K.BEV_PREV_FEATURES, None), td.get(K.BEV_PREV_VALID, None)
+        prev, prev_valid = td.get(k.prev_features, None), td.get(k.prev_valid, None)
         bev, visible = self.encoder(
             flat(feats),
-            flat(td.get(K.OBS_INTRINSICS)),
-            flat(td.get(K.OBS_CAM2EGO)),
+            flat(td.get(k.intrinsics)),
+            flat(td.get(k.cam2ego)),
             image_size=image_size,
-            dynamics=flat(ego_dynamics(td)) if self.encoder.cfg.use_dynamics else None,
+            dynamics=flat(ego_dynamics(td, k)) if self.encoder.cfg.use_dynamics else None,
             prev_bev=None if prev is None else flat(prev),
             prev_valid=None if prev_valid is None else flat(prev_valid).reshape(-1),
         )
-        td.set(K.BEV_FEATURES, bev.view(*lead, *bev.shape[1:]))
-        td.set(K.BEV_VISIBLE, visible.view(*lead, *visible.shape[1:]))
+        td.set(k.bev, bev.view(*lead, *bev.shape[1:]))
+        td.set(k.visible, visible.view(*lead, *visible.shape[1:]))
         return td

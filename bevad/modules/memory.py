@@ -44,6 +44,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -58,6 +59,7 @@ from bevad.modules.backbone import BackboneConfig, ImageEncoder, ImageEncoderMod
 from bevad.modules.bev_encoder import BEVEncoder, BEVEncoderConfig, BEVEncoderModule, BEVGrid
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
+from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.specs import NUM_CAMERAS
 
 __all__ = [
@@ -189,15 +191,15 @@ def warp_bev(bev: torch.Tensor, cur_to_prev: torch.Tensor, grid: BEVGrid) -> tor
     )
 
 
-def _bev_from_ego(td: TensorDictBase) -> torch.Tensor | None:
-    aug = td.get(K.AUG_BEV_FROM_EGO, None)
+def _bev_from_ego(td: TensorDictBase, k: MemoryKeys) -> torch.Tensor | None:
+    aug = td.get(k.aug_bev_from_ego, None)
     return None if aug is None else aug.float().detach()
 
 
-def _bev2world(td: TensorDictBase) -> torch.Tensor:
+def _bev2world(td: TensorDictBase, k: MemoryKeys) -> torch.Tensor:
     """``[B, 4, 4]`` pose of the frame the BEV is built in (the augmented BEV frame if any)."""
-    ego2world = td.get(K.OBS_EGO2WORLD).float()
-    aug = _bev_from_ego(td)
+    ego2world = td.get(k.ego2world).float()
+    aug = _bev_from_ego(td, k)
     return ego2world if aug is None else ego2world @ invert_se3(aug)
 
 
@@ -221,11 +223,25 @@ def _in_bev_frames(
     return se2_matrix(torch.stack([rel[..., 0, 3], rel[..., 1, 3], yaw], -1))
 
 
-def _speed_yaw(td: TensorDictBase) -> torch.Tensor:
-    return torch.cat([td.get(K.OBS_EGO_SPEED), td.get(K.OBS_EGO_YAW_RATE)], -1).float()
+def _speed_yaw(td: TensorDictBase, k: MemoryKeys) -> torch.Tensor:
+    return torch.cat([td.get(k.ego_speed), td.get(k.ego_yaw_rate)], -1).float()
 
 
-class BEVMemory(nn.Module):
+@dataclass
+class MemoryKeys:
+    """Keys :class:`BEVMemory` reads and writes (rename with ``set_keys``)."""
+
+    is_init: str | tuple = K.IS_INIT
+    ego2world: str | tuple = K.OBS_EGO2WORLD
+    ego_speed: str | tuple = K.OBS_EGO_SPEED
+    ego_yaw_rate: str | tuple = K.OBS_EGO_YAW_RATE
+    aug_bev_from_ego: str | tuple = K.AUG_BEV_FROM_EGO
+    prev_features: str | tuple = K.BEV_PREV_FEATURES
+    prev_valid: str | tuple = K.BEV_PREV_VALID
+    bev: str | tuple = K.BEV_FEATURES
+
+
+class BEVMemory(AcceptedKeysMixin, nn.Module):
     """The previous BEV of each stream (batch slot), detached, plus its pose.
 
     Args:
@@ -237,19 +253,28 @@ class BEVMemory(nn.Module):
     ``speed_yaw [B, 2]``, ``valid [B]``. A batch size change clears it (logged).
     """
 
+    _AcceptedKeys = MemoryKeys
+
     def __init__(self, cfg: MemoryConfig, grid: BEVGrid, channels: int):
         super().__init__()
         self.cfg, self.grid, self.channels = cfg, grid, channels
         self.reset()
+        self._init_keys()
+
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = [*self._read_keys(), k.bev]
+        self.out_keys = [k.prev_features, k.prev_valid]
 
     def reset(self) -> None:
         """Forget every stream."""
         self.bev = self.ego2world = self.speed_yaw = self.valid = self.bev_from_ego = None
 
     def _read_keys(self) -> list:
+        k = self.tensor_keys
         if self.cfg.ego_motion == "pose":
-            return [K.IS_INIT, K.OBS_EGO2WORLD]
-        return [K.IS_INIT, K.OBS_EGO_SPEED, K.OBS_EGO_YAW_RATE]
+            return [k.is_init, k.ego2world]
+        return [k.is_init, k.ego_speed, k.ego_yaw_rate]
 
     def read(self, td: TensorDictBase) -> TensorDictBase:
         """Write ``bev.prev_features`` ``[B, C, H, W]`` and ``bev.prev_valid`` ``[B, 1]``.
@@ -261,11 +286,12 @@ class BEVMemory(nn.Module):
         Returns:
             ``td``.
         """
-        missing = [K.key_name(k) for k in self._read_keys() if td.get(k, None) is None]
+        k = self.tensor_keys
+        missing = [K.key_name(key) for key in self._read_keys() if td.get(key, None) is None]
         if missing:
             raise ContractError([f"{m}: missing" for m in missing], type(self).__name__)
         b = td.batch_size[0]
-        is_init = td.get(K.IS_INIT).reshape(b).bool()
+        is_init = td.get(k.is_init).reshape(b).bool()
         if self.bev is not None and self.bev.shape[0] != b:
             log.info(
                 "BEVMemory: batch size changed %d -> %d, clearing the memory", self.bev.shape[0], b
@@ -273,37 +299,38 @@ class BEVMemory(nn.Module):
             self.reset()
         h, w = self.grid.height, self.grid.width
         if self.bev is None:
-            device = td.get(K.IS_INIT).device
+            device = td.get(k.is_init).device
             prev = torch.zeros(b, self.channels, h, w, device=device)
             valid = torch.zeros(b, dtype=torch.bool, device=device)
         else:
             valid = self.valid & ~is_init
             if self.cfg.ego_motion == "pose":
                 motion = relative_motion(
-                    "pose", prev_ego2world=self.ego2world, ego2world=_bev2world(td)
+                    "pose", prev_ego2world=self.ego2world, ego2world=_bev2world(td, k)
                 )
             else:
                 motion = relative_motion(
                     "dynamics",
                     prev_speed_yaw=self.speed_yaw,
-                    speed_yaw=_speed_yaw(td),
+                    speed_yaw=_speed_yaw(td, k),
                     dt=self.cfg.dt,
                 )
-                motion = _in_bev_frames(motion, self.bev_from_ego, _bev_from_ego(td))
+                motion = _in_bev_frames(motion, self.bev_from_ego, _bev_from_ego(td, k))
             prev = warp_bev(self.bev, motion, self.grid)
             prev = prev * valid.view(b, 1, 1, 1).to(prev.dtype)
-        td.set(K.BEV_PREV_FEATURES, prev)
-        td.set(K.BEV_PREV_VALID, valid.view(b, 1))
+        td.set(k.prev_features, prev)
+        td.set(k.prev_valid, valid.view(b, 1))
         return td
 
     def write(self, td: TensorDictBase) -> None:
         """Store this step's ``bev.features`` (detached) and pose for the next step."""
-        self.bev = td.get(K.BEV_FEATURES).detach()
+        k = self.tensor_keys
+        self.bev = td.get(k.bev).detach()
         if self.cfg.ego_motion == "pose":
-            self.ego2world = _bev2world(td).detach()
+            self.ego2world = _bev2world(td, k).detach()
         else:
-            self.speed_yaw = _speed_yaw(td).detach()
-            self.bev_from_ego = _bev_from_ego(td)
+            self.speed_yaw = _speed_yaw(td, k).detach()
+            self.bev_from_ego = _bev_from_ego(td, k)
         self.valid = torch.ones(self.bev.shape[0], dtype=torch.bool, device=self.bev.device)
 
 
@@ -364,7 +391,32 @@ class PerceptionConfig:
         return cls(bev=BEVEncoderConfig.low_res())
 
 
-class StreamingBEV(TensorDictModuleBase):
+@dataclass
+class PerceptionKeys:
+    """Keys :class:`StreamingBEV` reads and writes: the union of its three parts' keys.
+
+    ``set_keys`` on the stage renames a key in every part that uses it.
+    """
+
+    images: str | tuple = K.OBS_IMAGES
+    image_features: str | tuple = K.IMAGE_FEATURES
+    intrinsics: str | tuple = K.OBS_INTRINSICS
+    cam2ego: str | tuple = K.OBS_CAM2EGO
+    ego_speed: str | tuple = K.OBS_EGO_SPEED
+    ego_velocity: str | tuple = K.OBS_EGO_VELOCITY
+    ego_acceleration: str | tuple = K.OBS_EGO_ACCELERATION
+    ego_yaw_rate: str | tuple = K.OBS_EGO_YAW_RATE
+    command: str | tuple = K.OBS_COMMAND
+    ego2world: str | tuple = K.OBS_EGO2WORLD
+    is_init: str | tuple = K.IS_INIT
+    aug_bev_from_ego: str | tuple = K.AUG_BEV_FROM_EGO
+    prev_features: str | tuple = K.BEV_PREV_FEATURES
+    prev_valid: str | tuple = K.BEV_PREV_VALID
+    bev: str | tuple = K.BEV_FEATURES
+    visible: str | tuple = K.BEV_VISIBLE
+
+
+class StreamingBEV(AcceptedKeysMixin, TensorDictModuleBase):
     """Images -> image features -> BEV, with the streaming (or recurrent) memory.
 
     Reads ``obs.images``, ``obs.intrinsics``, ``obs.cam2ego``, ``obs.ego.*``, ``obs.command``,
@@ -392,14 +444,30 @@ class StreamingBEV(TensorDictModuleBase):
         super().__init__()
         self.image_encoder, self.bev_encoder, self.memory = image_encoder, bev_encoder, memory
         self.keep_image_features = keep_image_features
+        self._init_keys()
+
+    _AcceptedKeys = PerceptionKeys
+
+    def set_keys(self, **renames):
+        """Rename keys of the stage, in every part that reads or writes them; returns self."""
+        super().set_keys(**renames)  # checks the names, updates tensor_keys
+        current = dataclasses.asdict(self.tensor_keys)
+        for part in (self.image_encoder, self.bev_encoder, self.memory):
+            names = {f.name for f in dataclasses.fields(part._AcceptedKeys)}
+            part.set_keys(**{name: current[name] for name in renames if name in names})
+        self._refresh_keys()
+        return self
+
+    def _refresh_keys(self) -> None:
+        k = self.tensor_keys
         self.in_keys = list(
             dict.fromkeys(
-                [*image_encoder.in_keys, *bev_encoder.in_keys, K.OBS_EGO2WORLD, K.IS_INIT]
+                [*self.image_encoder.in_keys, *self.bev_encoder.in_keys, k.ego2world, k.is_init]
             )
         )
-        self.out_keys = [K.BEV_PREV_FEATURES, K.BEV_PREV_VALID, K.BEV_FEATURES, K.BEV_VISIBLE]
-        if keep_image_features:
-            self.out_keys.insert(0, K.IMAGE_FEATURES)
+        self.out_keys = [k.prev_features, k.prev_valid, k.bev, k.visible]
+        if self.keep_image_features:
+            self.out_keys.insert(0, k.image_features)
 
     @classmethod
     def from_config(cls, cfg: PerceptionConfig) -> StreamingBEV:
@@ -441,7 +509,7 @@ class StreamingBEV(TensorDictModuleBase):
         self.bev_encoder(td)
         memory.write(td)
         if not self.keep_image_features:
-            td.exclude(K.IMAGE_FEATURES, inplace=True)
+            td.exclude(self.tensor_keys.image_features, inplace=True)
         return td
 
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
@@ -510,6 +578,7 @@ class StreamingBEV(TensorDictModuleBase):
         a UniAD sample; an ``is_init`` inside the chain resets it as usual.
         """
         memory = BEVMemory(self.memory.cfg, self.memory.grid, self.memory.channels)
+        memory.set_keys(**dataclasses.asdict(self.memory.tensor_keys))
         with torch.no_grad():
             for s in range(max(0, t - self.memory.cfg.history), t):
                 self._encode(td[:, s], memory)
