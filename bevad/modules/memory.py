@@ -391,29 +391,23 @@ class PerceptionConfig:
         return cls(bev=BEVEncoderConfig.low_res())
 
 
-@dataclass
-class PerceptionKeys:
-    """Keys :class:`StreamingBEV` reads and writes: the union of its three parts' keys.
+def _union_of_keys(name: str, *parts: type) -> type:
+    """A keys dataclass with every field of ``parts`` (the first default of a shared name wins)."""
+    fields: dict[str, tuple] = {}
+    for part in parts:
+        for f in dataclasses.fields(part):
+            fields.setdefault(f.name, (f.name, f.type, dataclasses.field(default=f.default)))
+    return dataclasses.make_dataclass(name, list(fields.values()))
 
-    ``set_keys`` on the stage renames a key in every part that uses it.
-    """
 
-    images: str | tuple = K.OBS_IMAGES
-    image_features: str | tuple = K.IMAGE_FEATURES
-    intrinsics: str | tuple = K.OBS_INTRINSICS
-    cam2ego: str | tuple = K.OBS_CAM2EGO
-    ego_speed: str | tuple = K.OBS_EGO_SPEED
-    ego_velocity: str | tuple = K.OBS_EGO_VELOCITY
-    ego_acceleration: str | tuple = K.OBS_EGO_ACCELERATION
-    ego_yaw_rate: str | tuple = K.OBS_EGO_YAW_RATE
-    command: str | tuple = K.OBS_COMMAND
-    ego2world: str | tuple = K.OBS_EGO2WORLD
-    is_init: str | tuple = K.IS_INIT
-    aug_bev_from_ego: str | tuple = K.AUG_BEV_FROM_EGO
-    prev_features: str | tuple = K.BEV_PREV_FEATURES
-    prev_valid: str | tuple = K.BEV_PREV_VALID
-    bev: str | tuple = K.BEV_FEATURES
-    visible: str | tuple = K.BEV_VISIBLE
+#: Keys :class:`StreamingBEV` reads and writes: the union of its three parts' keys (``set_keys`` on
+#: the stage renames a key in every part that uses it).
+PerceptionKeys = _union_of_keys(
+    "PerceptionKeys",
+    ImageEncoderModule._AcceptedKeys,
+    BEVEncoderModule._AcceptedKeys,
+    MemoryKeys,
+)
 
 
 class StreamingBEV(AcceptedKeysMixin, TensorDictModuleBase):
