@@ -117,12 +117,24 @@ def test_every_shipped_config_loads_and_builds():
 
     names = [name for name, _ in list_configs()]
     assert len(names) >= 25
+    sizes = {}
     for name in names:
         paper = load_train_config(name)
         assert paper.policy.name == "paper", name
+        # The paper-size policy itself, on the meta device: every shape is checked, no weight is
+        # allocated (all configs in ~10 s instead of minutes).
+        with torch.device("meta"):
+            big = make_policy(paper.policy)
+        assert "planner" in big.module.keys(), name
+        sizes[name] = sum(p.numel() for p in big.parameters())
         tiny = load_train_config(name, ["tiny=true"])
         policy = make_policy(tiny.policy)
         assert "planner" in policy.module.keys(), name
+    # BevAD-M at paper size with the built-in ResNet (docs/model.md): 66.2M parameters; the point
+    # estimator has no diffusion-step conditioning, the low-resolution BEV shrinks the encoder
+    assert sizes["bevad_m"] == pytest.approx(66.2e6, rel=0.01)
+    assert sizes["point_path_speed"] < sizes["diffusion_path_speed"]
+    assert sizes["lowres_bev"] < sizes["bevad_m"]
 
 
 @pytest.mark.slow
