@@ -1,12 +1,13 @@
 """The BevAD policy config: grouped dataclasses, presets, and checks that quote the bad field.
 
-It sits beside the modeling code (LeRobot's ``configuration_*.py`` habit). ``PolicyConfig`` groups:
+It sits beside the modeling code (LeRobot's ``configuration_*.py`` habit) and holds every part of
+the policy's config; only the reusable network configs (``BackboneConfig``, ``LoRAConfig``,
+``BEVEncoderConfig``) live with their modules. ``PolicyConfig`` groups:
 
-* ``perception``: backbone, BEV encoder and memory (:class:`bevad.modules.memory.PerceptionConfig`,
-  owned by the perception modules); ``None`` builds a planner-only policy that reads the BEV and
-  scene tokens from the tensordict;
-* ``tokenizer``: the scene tokenizer (:class:`bevad.modules.tokenizer.SceneTokenizerConfig`) or
-  ``None``;
+* ``perception``: backbone, BEV encoder and memory (:class:`PerceptionConfig`,
+  :class:`MemoryConfig`); ``None`` builds a planner-only policy that reads the BEV and scene tokens
+  from the tensordict;
+* ``tokenizer``: the scene tokenizer (:class:`SceneTokenizerConfig`) or ``None``;
 * ``scene``: what the planning half reads (BEV size and range, token width); checked against
   ``perception`` and ``tokenizer`` when they are set;
 * ``head``: the DiT-style planning head;
@@ -35,10 +36,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bevad.config import config_to_dict, load_config
-from bevad.modules.memory import PerceptionConfig
+from bevad.modules.backbone import BackboneConfig
+from bevad.modules.bev_encoder import BEVEncoderConfig
 from bevad.modules.representations import REPRESENTATIONS
-from bevad.modules.tokenizer import SceneTokenizerConfig
-from tensordict_specs.specs import HORIZONS
+from tensordict_specs.specs import HORIZONS, NUM_CAMERAS
 
 __all__ = [
     "PLANNERS",
@@ -109,6 +110,233 @@ def register_planner(kind: str) -> Callable[[type], type]:
         return cls
 
     return wrap
+
+
+_MODES = ("streaming", "recurrent")
+_EGO_MOTION = ("pose", "dynamics")
+
+
+@dataclass
+class MemoryConfig:
+    """How the previous BEV reaches the current step.
+
+    Args:
+        mode: ``"streaming"`` (cached, the paper) or ``"recurrent"`` (recompute ``history``
+            past BEVs without gradient, UniAD).
+        history: past frames recomputed in recurrent mode (UniAD: 4).
+        ego_motion: ``"pose"`` (from ``obs.ego2world``) or ``"dynamics"`` (speed / yaw rate).
+        dt: seconds between model steps, for ``"dynamics"`` (paper: 5 Hz, 0.2 s).
+    """
+
+    mode: str = "streaming"
+    history: int = 4
+    ego_motion: str = "pose"
+    dt: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise ValueError(f"MemoryConfig.mode must be one of {_MODES}, got {self.mode!r}")
+        if self.ego_motion not in _EGO_MOTION:
+            raise ValueError(
+                f"MemoryConfig.ego_motion must be one of {_EGO_MOTION}, got {self.ego_motion!r}"
+            )
+        if self.history < 1:
+            raise ValueError(f"MemoryConfig.history must be >= 1, got {self.history!r}")
+        if self.dt <= 0:
+            raise ValueError(f"MemoryConfig.dt must be > 0, got {self.dt!r}")
+
+    @classmethod
+    def paper(cls) -> MemoryConfig:
+        """Streaming, previous BEV one 5 Hz step back (the reference pairs frames 0.2 s apart)."""
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> MemoryConfig:
+        """Same as :meth:`paper`: the memory has no size of its own."""
+        return cls()
+
+    @classmethod
+    def uniad(cls, history: int = 4) -> MemoryConfig:
+        """The recurrent baseline: ``history`` past BEVs recomputed without gradient."""
+        return cls(mode="recurrent", history=history)
+
+
+@dataclass
+class PerceptionConfig:
+    """Camera rig size plus backbone, BEV encoder and memory settings.
+
+    Args:
+        num_cameras: N_cam the modules expect (contract check).
+        image_height: H of ``obs.images``.
+        image_width: W of ``obs.images``.
+        backbone: image backbone.
+        bev: BEV encoder.
+        memory: temporal memory.
+        keep_image_features: also write ``image.features`` (off saves memory in training).
+        validate_inputs: check the input keys against the contract on every call.
+    """
+
+    num_cameras: int = NUM_CAMERAS
+    image_height: int = 448
+    image_width: int = 800
+    backbone: BackboneConfig = field(default_factory=BackboneConfig.paper)
+    bev: BEVEncoderConfig = field(default_factory=BEVEncoderConfig.paper)
+    memory: MemoryConfig = field(default_factory=MemoryConfig.paper)
+    keep_image_features: bool = True
+    validate_inputs: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("num_cameras", "image_height", "image_width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"PerceptionConfig.{name} must be a positive int, got {value!r}")
+
+    @classmethod
+    def tiny(
+        cls, image_height: int = 128, image_width: int = 256, num_cameras: int = NUM_CAMERAS
+    ) -> PerceptionConfig:
+        """Small enough to train on a CPU: tiny ResNet, 64-wide 32 x 32 BEV over +-32 m."""
+        return cls(
+            num_cameras=num_cameras,
+            image_height=image_height,
+            image_width=image_width,
+            backbone=BackboneConfig.tiny(),
+            bev=BEVEncoderConfig.tiny(),
+        )
+
+    @classmethod
+    def paper(cls) -> PerceptionConfig:
+        """Paper sizes: 6 cameras at 448 x 800, 256-wide 100 x 100 BEV over +-40 m, 3 layers."""
+        return cls()
+
+    @classmethod
+    def low_res(cls) -> PerceptionConfig:
+        """The paper's "low-res BEV" ablation: ``paper`` with a native 25 x 25 BEV.
+
+        Pair it with :meth:`bevad.modules.tokenizer.SceneTokenizerConfig.low_res`.
+        """
+        return cls(bev=BEVEncoderConfig.low_res())
+
+
+PATCH_PRESETS = {1: (1, 1), 2: (1, 2), 4: (2, 2), 5: (1, 5)}
+_MASK_MODES = ("none", "sides", "crop")
+_MASKING = ("always", "test_only", "never")
+
+
+@dataclass
+class SceneTokenizerConfig:
+    """Mask, patchify and project the BEV.
+
+    Args:
+        in_dim: C of the BEV.
+        d_model: D of the scene tokens (planner width).
+        bev_height: rows H of the BEV.
+        bev_width: columns W of the BEV.
+        x_range: metres covered along ego x (for ``unit="m"``).
+        y_range: metres covered along ego y.
+        pool: average-pooling kernel before unshuffling.
+        unshuffle: pixel-unshuffle factor.
+        mask_mode: ``"none"``, ``"sides"`` or ``"crop"``.
+        side_fraction: fraction of columns dropped on each side (``"sides"``).
+        ahead: kept extent ahead of the ego (``"crop"``).
+        behind: kept extent behind the ego.
+        side: kept extent to each side.
+        unit: ``"cells"`` or ``"m"`` for ``ahead`` / ``behind`` / ``side``.
+        mask_threshold: a token is masked when more than this fraction of its cells is.
+        masking: ``"always"``, ``"test_only"`` or ``"never"``.
+        add_positions: add the sinusoidal positions to the tokens.
+    """
+
+    in_dim: int = 256
+    d_model: int = 512
+    bev_height: int = 100
+    bev_width: int = 100
+    x_range: tuple[float, float] = (-40.0, 40.0)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    pool: int = 2
+    unshuffle: int = 2
+    mask_mode: str = "crop"
+    side_fraction: float = 0.2
+    ahead: float = 50.0
+    behind: float = 40.0
+    side: float = 30.0
+    unit: str = "cells"
+    mask_threshold: float = 0.5
+    masking: str = "always"
+    add_positions: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mask_mode not in _MASK_MODES:
+            raise ValueError(
+                f"SceneTokenizerConfig.mask_mode must be one of {_MASK_MODES}, got {self.mask_mode!r}"
+            )
+        if self.masking not in _MASKING:
+            raise ValueError(
+                f"SceneTokenizerConfig.masking must be one of {_MASKING}, got {self.masking!r}"
+            )
+        if self.unit not in ("cells", "m"):
+            raise ValueError(f"SceneTokenizerConfig.unit must be 'cells' or 'm', got {self.unit!r}")
+        p = self.patch
+        if self.pool < 1 or self.unshuffle < 1 or self.bev_height % p or self.bev_width % p:
+            raise ValueError(
+                f"SceneTokenizerConfig: pool ({self.pool}) x unshuffle ({self.unshuffle}) = {p} must be >= 1 "
+                f"and divide the BEV size {self.bev_height} x {self.bev_width}"
+            )
+        if not 0.0 <= self.side_fraction < 0.5:
+            raise ValueError(
+                f"SceneTokenizerConfig.side_fraction must be in [0, 0.5), got {self.side_fraction!r}"
+            )
+
+    @property
+    def patch(self) -> int:
+        """p = pool * unshuffle, BEV cells per token side."""
+        return self.pool * self.unshuffle
+
+    @property
+    def token_grid(self) -> tuple[int, int]:
+        """``(H / p, W / p)``."""
+        return self.bev_height // self.patch, self.bev_width // self.patch
+
+    @property
+    def num_tokens(self) -> int:
+        """N_tok."""
+        h, w = self.token_grid
+        return h * w
+
+    @classmethod
+    def with_patch(cls, patch_size: int, **kwargs) -> SceneTokenizerConfig:
+        """A config for the paper's p in {1, 2, 4, 5} (see :data:`PATCH_PRESETS`)."""
+        if patch_size not in PATCH_PRESETS:
+            raise ValueError(
+                f"patch_size must be one of {sorted(PATCH_PRESETS)}, got {patch_size!r}"
+            )
+        pool, unshuffle = PATCH_PRESETS[patch_size]
+        return cls(pool=pool, unshuffle=unshuffle, **kwargs)
+
+    @classmethod
+    def paper(cls, **overrides) -> SceneTokenizerConfig:
+        """BevAD-M: 100 x 100 x 256 BEV, pool 2 x unshuffle 2 -> 25 x 25 tokens of 512, crop 50/40/30."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> SceneTokenizerConfig:
+        """For the tiny 32 x 32 x 64 BEV over +-32 m: p = 4 -> 8 x 8 tokens of 128, crop 16/12/8 cells.
+
+        The crop keeps 32 m ahead, 24 m behind and +-16 m: 7 x 4 = 28 of 64 tokens.
+        """
+        base = dict(
+            in_dim=64, d_model=128, bev_height=32, bev_width=32, x_range=(-32.0, 32.0), y_range=(-32.0, 32.0),
+            ahead=16.0, behind=12.0, side=8.0,
+        )  # fmt: skip
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def low_res(cls, **overrides) -> SceneTokenizerConfig:
+        """The "low-res BEV" ablation: native 25 x 25 BEV, no patchify, crop 12 / 12 / 8 cells."""
+        base = dict(
+            bev_height=25, bev_width=25, pool=1, unshuffle=1, ahead=12.0, behind=12.0, side=8.0
+        )
+        return cls(**{**base, **overrides})
 
 
 @dataclass

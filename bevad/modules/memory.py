@@ -46,7 +46,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -55,12 +55,12 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from bevad.geometry import invert_se3, se2_matrix
-from bevad.modules.backbone import BackboneConfig, ImageEncoder, ImageEncoderModule
-from bevad.modules.bev_encoder import BEVEncoder, BEVEncoderConfig, BEVEncoderModule, BEVGrid
+from bevad.modules.backbone import ImageEncoder, ImageEncoderModule
+from bevad.modules.bev_encoder import BEVEncoder, BEVEncoderModule, BEVGrid
+from bevad.modules.configuration_bevad import MemoryConfig, PerceptionConfig
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
-from tensordict_specs.specs import NUM_CAMERAS
 
 __all__ = [
     "BEVMemory",
@@ -72,54 +72,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-_MODES = ("streaming", "recurrent")
-_EGO_MOTION = ("pose", "dynamics")
-
-
-@dataclass
-class MemoryConfig:
-    """How the previous BEV reaches the current step.
-
-    Args:
-        mode: ``"streaming"`` (cached, the paper) or ``"recurrent"`` (recompute ``history``
-            past BEVs without gradient, UniAD).
-        history: past frames recomputed in recurrent mode (UniAD: 4).
-        ego_motion: ``"pose"`` (from ``obs.ego2world``) or ``"dynamics"`` (speed / yaw rate).
-        dt: seconds between model steps, for ``"dynamics"`` (paper: 5 Hz, 0.2 s).
-    """
-
-    mode: str = "streaming"
-    history: int = 4
-    ego_motion: str = "pose"
-    dt: float = 0.2
-
-    def __post_init__(self) -> None:
-        if self.mode not in _MODES:
-            raise ValueError(f"MemoryConfig.mode must be one of {_MODES}, got {self.mode!r}")
-        if self.ego_motion not in _EGO_MOTION:
-            raise ValueError(
-                f"MemoryConfig.ego_motion must be one of {_EGO_MOTION}, got {self.ego_motion!r}"
-            )
-        if self.history < 1:
-            raise ValueError(f"MemoryConfig.history must be >= 1, got {self.history!r}")
-        if self.dt <= 0:
-            raise ValueError(f"MemoryConfig.dt must be > 0, got {self.dt!r}")
-
-    @classmethod
-    def paper(cls) -> MemoryConfig:
-        """Streaming, previous BEV one 5 Hz step back (the reference pairs frames 0.2 s apart)."""
-        return cls()
-
-    @classmethod
-    def tiny(cls) -> MemoryConfig:
-        """Same as :meth:`paper`: the memory has no size of its own."""
-        return cls()
-
-    @classmethod
-    def uniad(cls, history: int = 4) -> MemoryConfig:
-        """The recurrent baseline: ``history`` past BEVs recomputed without gradient."""
-        return cls(mode="recurrent", history=history)
 
 
 def relative_motion(
@@ -332,63 +284,6 @@ class BEVMemory(AcceptedKeysMixin, nn.Module):
             self.speed_yaw = _speed_yaw(td, k).detach()
             self.bev_from_ego = _bev_from_ego(td, k)
         self.valid = torch.ones(self.bev.shape[0], dtype=torch.bool, device=self.bev.device)
-
-
-@dataclass
-class PerceptionConfig:
-    """Camera rig size plus backbone, BEV encoder and memory settings.
-
-    Args:
-        num_cameras: N_cam the modules expect (contract check).
-        image_height: H of ``obs.images``.
-        image_width: W of ``obs.images``.
-        backbone: image backbone.
-        bev: BEV encoder.
-        memory: temporal memory.
-        keep_image_features: also write ``image.features`` (off saves memory in training).
-        validate_inputs: check the input keys against the contract on every call.
-    """
-
-    num_cameras: int = NUM_CAMERAS
-    image_height: int = 448
-    image_width: int = 800
-    backbone: BackboneConfig = field(default_factory=BackboneConfig.paper)
-    bev: BEVEncoderConfig = field(default_factory=BEVEncoderConfig.paper)
-    memory: MemoryConfig = field(default_factory=MemoryConfig.paper)
-    keep_image_features: bool = True
-    validate_inputs: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("num_cameras", "image_height", "image_width"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"PerceptionConfig.{name} must be a positive int, got {value!r}")
-
-    @classmethod
-    def tiny(
-        cls, image_height: int = 128, image_width: int = 256, num_cameras: int = NUM_CAMERAS
-    ) -> PerceptionConfig:
-        """Small enough to train on a CPU: tiny ResNet, 64-wide 32 x 32 BEV over +-32 m."""
-        return cls(
-            num_cameras=num_cameras,
-            image_height=image_height,
-            image_width=image_width,
-            backbone=BackboneConfig.tiny(),
-            bev=BEVEncoderConfig.tiny(),
-        )
-
-    @classmethod
-    def paper(cls) -> PerceptionConfig:
-        """Paper sizes: 6 cameras at 448 x 800, 256-wide 100 x 100 BEV over +-40 m, 3 layers."""
-        return cls()
-
-    @classmethod
-    def low_res(cls) -> PerceptionConfig:
-        """The paper's "low-res BEV" ablation: ``paper`` with a native 25 x 25 BEV.
-
-        Pair it with :meth:`bevad.modules.tokenizer.SceneTokenizerConfig.low_res`.
-        """
-        return cls(bev=BEVEncoderConfig.low_res())
 
 
 def _union_of_keys(name: str, *parts: type) -> type:

@@ -49,6 +49,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from bevad.modules.configuration_bevad import PATCH_PRESETS, SceneTokenizerConfig
 from tensordict_specs import ContractError
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
@@ -64,125 +65,6 @@ __all__ = [
 ]
 
 #: patch size p -> (pool, unshuffle), the paper's p in {1, 2, 4, 5}.
-PATCH_PRESETS = {1: (1, 1), 2: (1, 2), 4: (2, 2), 5: (1, 5)}
-_MASK_MODES = ("none", "sides", "crop")
-_MASKING = ("always", "test_only", "never")
-
-
-@dataclass
-class SceneTokenizerConfig:
-    """Mask, patchify and project the BEV.
-
-    Args:
-        in_dim: C of the BEV.
-        d_model: D of the scene tokens (planner width).
-        bev_height: rows H of the BEV.
-        bev_width: columns W of the BEV.
-        x_range: metres covered along ego x (for ``unit="m"``).
-        y_range: metres covered along ego y.
-        pool: average-pooling kernel before unshuffling.
-        unshuffle: pixel-unshuffle factor.
-        mask_mode: ``"none"``, ``"sides"`` or ``"crop"``.
-        side_fraction: fraction of columns dropped on each side (``"sides"``).
-        ahead: kept extent ahead of the ego (``"crop"``).
-        behind: kept extent behind the ego.
-        side: kept extent to each side.
-        unit: ``"cells"`` or ``"m"`` for ``ahead`` / ``behind`` / ``side``.
-        mask_threshold: a token is masked when more than this fraction of its cells is.
-        masking: ``"always"``, ``"test_only"`` or ``"never"``.
-        add_positions: add the sinusoidal positions to the tokens.
-    """
-
-    in_dim: int = 256
-    d_model: int = 512
-    bev_height: int = 100
-    bev_width: int = 100
-    x_range: tuple[float, float] = (-40.0, 40.0)
-    y_range: tuple[float, float] = (-40.0, 40.0)
-    pool: int = 2
-    unshuffle: int = 2
-    mask_mode: str = "crop"
-    side_fraction: float = 0.2
-    ahead: float = 50.0
-    behind: float = 40.0
-    side: float = 30.0
-    unit: str = "cells"
-    mask_threshold: float = 0.5
-    masking: str = "always"
-    add_positions: bool = True
-
-    def __post_init__(self) -> None:
-        if self.mask_mode not in _MASK_MODES:
-            raise ValueError(
-                f"SceneTokenizerConfig.mask_mode must be one of {_MASK_MODES}, got {self.mask_mode!r}"
-            )
-        if self.masking not in _MASKING:
-            raise ValueError(
-                f"SceneTokenizerConfig.masking must be one of {_MASKING}, got {self.masking!r}"
-            )
-        if self.unit not in ("cells", "m"):
-            raise ValueError(f"SceneTokenizerConfig.unit must be 'cells' or 'm', got {self.unit!r}")
-        p = self.patch
-        if self.pool < 1 or self.unshuffle < 1 or self.bev_height % p or self.bev_width % p:
-            raise ValueError(
-                f"SceneTokenizerConfig: pool ({self.pool}) x unshuffle ({self.unshuffle}) = {p} must be >= 1 "
-                f"and divide the BEV size {self.bev_height} x {self.bev_width}"
-            )
-        if not 0.0 <= self.side_fraction < 0.5:
-            raise ValueError(
-                f"SceneTokenizerConfig.side_fraction must be in [0, 0.5), got {self.side_fraction!r}"
-            )
-
-    @property
-    def patch(self) -> int:
-        """p = pool * unshuffle, BEV cells per token side."""
-        return self.pool * self.unshuffle
-
-    @property
-    def token_grid(self) -> tuple[int, int]:
-        """``(H / p, W / p)``."""
-        return self.bev_height // self.patch, self.bev_width // self.patch
-
-    @property
-    def num_tokens(self) -> int:
-        """N_tok."""
-        h, w = self.token_grid
-        return h * w
-
-    @classmethod
-    def with_patch(cls, patch_size: int, **kwargs) -> SceneTokenizerConfig:
-        """A config for the paper's p in {1, 2, 4, 5} (see :data:`PATCH_PRESETS`)."""
-        if patch_size not in PATCH_PRESETS:
-            raise ValueError(
-                f"patch_size must be one of {sorted(PATCH_PRESETS)}, got {patch_size!r}"
-            )
-        pool, unshuffle = PATCH_PRESETS[patch_size]
-        return cls(pool=pool, unshuffle=unshuffle, **kwargs)
-
-    @classmethod
-    def paper(cls, **overrides) -> SceneTokenizerConfig:
-        """BevAD-M: 100 x 100 x 256 BEV, pool 2 x unshuffle 2 -> 25 x 25 tokens of 512, crop 50/40/30."""
-        return cls(**overrides)
-
-    @classmethod
-    def tiny(cls, **overrides) -> SceneTokenizerConfig:
-        """For the tiny 32 x 32 x 64 BEV over +-32 m: p = 4 -> 8 x 8 tokens of 128, crop 16/12/8 cells.
-
-        The crop keeps 32 m ahead, 24 m behind and +-16 m: 7 x 4 = 28 of 64 tokens.
-        """
-        base = dict(
-            in_dim=64, d_model=128, bev_height=32, bev_width=32, x_range=(-32.0, 32.0), y_range=(-32.0, 32.0),
-            ahead=16.0, behind=12.0, side=8.0,
-        )  # fmt: skip
-        return cls(**{**base, **overrides})
-
-    @classmethod
-    def low_res(cls, **overrides) -> SceneTokenizerConfig:
-        """The "low-res BEV" ablation: native 25 x 25 BEV, no patchify, crop 12 / 12 / 8 cells."""
-        base = dict(
-            bev_height=25, bev_width=25, pool=1, unshuffle=1, ahead=12.0, behind=12.0, side=8.0
-        )
-        return cls(**{**base, **overrides})
 
 
 def bev_mask(cfg: SceneTokenizerConfig) -> torch.Tensor:
