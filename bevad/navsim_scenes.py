@@ -28,7 +28,7 @@ import numpy as np
 
 from bevad.geometry import world_to_local_poses
 from bevad.logs.reader import LogError, LogReader, skip_message
-from bevad.world.lane_graph import RoadMap
+from bevad.world.lane_graph import MAP_LAYERS, RoadMap
 from bevad.world.maps import make_map
 from navsim_adapter.map_api import MapAPI
 from navsim_adapter.scene import AgentInput, EgoInit, Observation, Scene
@@ -60,15 +60,7 @@ def nuplan_type(category: str, kind: str) -> str | None:
 def map_api_from_roadmap(road_map) -> MapAPI:
     """A :class:`MapAPI` over a world ``bevad.world.lane_graph.RoadMap``."""
     layers = {}
-    for layer in (
-        "ROADBLOCK",
-        "ROADBLOCK_CONNECTOR",
-        "LANE",
-        "LANE_CONNECTOR",
-        "INTERSECTION",
-        "CARPARK_AREA",
-        "CROSSWALK",
-    ):
+    for layer in MAP_LAYERS:
         ids, polys, _ = road_map.layer(layer)
         layers[layer] = {str(i): p for i, p in zip(ids, polys, strict=True)}
     lanes = road_map.lanes
