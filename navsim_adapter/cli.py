@@ -317,7 +317,7 @@ def run_score(args: argparse.Namespace) -> int:
         plans=plans,
         cfg=cfg,
         references=references,
-        workers=args.workers,
+        workers=workers,
         backend=args.backend,
         ray_address=args.ray_address,
         chunk_size=args.chunk_size,
