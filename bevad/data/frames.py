@@ -253,6 +253,7 @@ def episode_to_tensordict(
         [fr.objects for fr in frames],
         cfg.targets,
         traffic_lights=[fr.traffic_lights for fr in frames],
+        perturbed=[fr.control.get("steer_noise", 0.0) != 0.0 for fr in frames],
     )
 
     contract = cfg.contract(n_cam)

@@ -226,7 +226,12 @@ def densify_track(poses: np.ndarray, subdivisions: int = 16) -> DenseTrack:
 
 
 def driven_path(
-    track: DenseTrack, pose: np.ndarray, index: int, num_points: int, spacing: float
+    track: DenseTrack,
+    pose: np.ndarray,
+    index: int,
+    num_points: int,
+    spacing: float,
+    end: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points ``spacing, 2 * spacing, ...`` metres along the path driven after frame ``index``.
 
@@ -236,20 +241,24 @@ def driven_path(
         index: the current frame.
         num_points: N_p.
         spacing: metres between points.
+        end: treat the log as ending at this frame (``>= index``; None: its last frame).
 
     Returns:
         ``(path [N_p, 2], valid [N_p])`` in the ego frame; points past the end of the driven path
         continue straight along the last driving direction and are invalid.
     """
-    start = index * track.subdivisions
-    pts, arc = track.points[start:], track.arc[start:] - track.arc[start]
+    last = len(track.direction) - 1 if end is None else int(end)
+    if not index <= last < len(track.direction):
+        raise ValueError(f"driven_path: end={end} must be in [{index}, {len(track.direction) - 1}]")
+    start, stop = index * track.subdivisions, last * track.subdivisions + 1
+    pts, arc = track.points[start:stop], track.arc[start:stop] - track.arc[start]
     wanted = spacing * np.arange(1, num_points + 1, dtype=np.float64)
     total = arc[-1]
     valid = wanted <= total + _TIME_EPS
     x = np.interp(np.minimum(wanted, total), arc, pts[:, 0])
     y = np.interp(np.minimum(wanted, total), arc, pts[:, 1])
     extra = np.maximum(wanted - total, 0.0)
-    end_dir = track.direction[-1]
+    end_dir = track.direction[last]
     world = np.stack([x + extra * end_dir[0], y + extra * end_dir[1], np.zeros_like(x)], -1)
     local = world_to_local_poses(world, np.asarray(pose, dtype=np.float64))
     return local[:, :2], valid
@@ -332,6 +341,27 @@ def box_targets(
     return {"boxes": boxes, "velocity": velocity, "labels": label_arr, "mask": mask}
 
 
+def _clean_ends(perturbed: Sequence[bool] | np.ndarray | None, n: int) -> np.ndarray:
+    """``[T]`` per frame, the last frame of its noise-free future (see :func:`episode_targets`).
+
+    Examples:
+        >>> _clean_ends([False, False, True, False, True, False], 6).tolist()
+        [2, 2, 2, 4, 4, 5]
+    """
+    if perturbed is None:
+        return np.full(n, n - 1)
+    flags = np.asarray(perturbed, dtype=bool)
+    if flags.shape != (n,):
+        raise ValueError(f"perturbed must be [T] = [{n}] booleans, got shape {flags.shape}")
+    ends = np.full(n, n - 1)
+    nxt = n - 1
+    for i in range(n - 1, -1, -1):  # the next flagged frame at or after i
+        if flags[i]:
+            nxt = i
+        ends[i] = nxt
+    return ends
+
+
 def episode_targets(
     times: np.ndarray,
     poses: np.ndarray,
@@ -339,8 +369,14 @@ def episode_targets(
     objects: Sequence[Sequence],
     cfg: TargetConfig,
     traffic_lights: Sequence[Sequence] | None = None,
+    perturbed: Sequence[bool] | np.ndarray | None = None,
 ) -> dict[tuple[str, str], np.ndarray]:
     """All targets of every frame of one episode.
+
+    A perturbed collection (:mod:`bevad.world.perturbation`) flags the frames whose control
+    carries a steering pulse. Their futures contain the noise, so for every frame the log counts
+    as ending at the next flagged frame (the frame itself when it is flagged): what lies beyond
+    is marked invalid exactly like the end of a log. Detection targets are not affected.
 
     Args:
         times: ``[T]`` seconds, strictly increasing.
@@ -349,6 +385,7 @@ def episode_targets(
         objects: per frame, the list of :class:`~bevad.logs.records.ObjectState`.
         cfg: horizons and box settings.
         traffic_lights: per frame, the :class:`~bevad.logs.records.TrafficLightState` heads.
+        perturbed: ``[T]`` bool, frames whose control carries a steering pulse (None: none).
 
     Returns:
         ``{target key: array [T, ...]}`` for every ``target.*`` key of the contract.
@@ -370,6 +407,7 @@ def episode_targets(
         raise ValueError(
             f"expected {n} speeds and {n} object lists, got {speeds.shape} / {len(objects)}"
         )
+    ends = _clean_ends(perturbed, n)
     track = densify_track(poses, cfg.path_subdivisions)
     arc_frames = track.arc_at_frames()
     traj_off = cfg.trajectory_dt * np.arange(1, cfg.num_trajectory_steps + 1)
@@ -395,16 +433,20 @@ def episode_targets(
         K.TARGET_BOX_MASK: np.zeros((n, m), bool),
     }
     for i in range(n):
-        traj, valid = future_poses(times, poses, i, traj_off)
+        e = ends[i] + 1  # the log as this frame may learn from it
+        tm, ps = times[:e], poses[:e]
+        traj, valid = future_poses(tm, ps, i, traj_off)
         out[K.TARGET_TRAJECTORY][i], out[K.TARGET_TRAJECTORY_VALID][i] = traj, valid
-        out[K.TARGET_SPEED][i] = future_values(times, speeds, i, traj_off)[0]
-        out[K.TARGET_DISTANCE][i] = future_values(times, arc_frames, i, traj_off)[0] - arc_frames[i]
-        nav, nav_valid = future_poses(times, poses, i, nav_off)
+        out[K.TARGET_SPEED][i] = future_values(tm, speeds[:e], i, traj_off)[0]
+        out[K.TARGET_DISTANCE][i] = (
+            future_values(tm, arc_frames[:e], i, traj_off)[0] - arc_frames[i]
+        )
+        nav, nav_valid = future_poses(tm, ps, i, nav_off)
         out[K.TARGET_NAVSIM_TRAJECTORY][i], out[K.TARGET_NAVSIM_TRAJECTORY_VALID][i] = (
             nav,
             nav_valid,
         )
-        path, path_valid = driven_path(track, poses[i], i, npth, cfg.path_spacing)
+        path, path_valid = driven_path(track, poses[i], i, npth, cfg.path_spacing, end=ends[i])
         out[K.TARGET_PATH][i], out[K.TARGET_PATH_VALID][i] = path, path_valid
         boxes = box_targets(
             objects[i],

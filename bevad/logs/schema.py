@@ -23,7 +23,7 @@ topic                          schema                        content
 /route                         bevad.Route (JSON)            route polyline and lane ids, once
 /route/marker                  foxglove.SceneUpdate          the route as a line, once
 /expert/plan                   foxglove.PosesInFrame         expert poses in base_link, 0.2 s apart
-/expert/control                bevad.Control (JSON)          steer, throttle, brake
+/expert/control                bevad.Control (JSON)          steer, throttle, brake[, steer_noise]
 =============================  ============================  ====================================
 
 Metadata records: ``episode`` (scenario, abilities, parameters, map id, seed, software version,

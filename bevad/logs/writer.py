@@ -476,6 +476,8 @@ class LogWriter:
             plan.poses.append(_pose((x, y, 0.0), S.quat_from_yaw(float(h))))
         self._put(S.TOPIC_PLAN, ns, plan.SerializeToString(), seq)
         control = {k: float(frame.control.get(k, 0.0)) for k in ("steer", "throttle", "brake")}
+        if "steer_noise" in frame.control:  # a perturbed collection (bevad.world.perturbation)
+            control["steer_noise"] = float(frame.control["steer_noise"])
         self._put(S.TOPIC_CONTROL, ns, S.dumps(control), seq)
 
     # --- finish --------------------------------------------------------------------------------

@@ -39,7 +39,7 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -50,6 +50,9 @@ from bevad.logs.writer import LogWriter
 from bevad.ray_cluster import RayUnavailableError, connect_ray
 from bevad.world.render import RenderConfig, Renderer
 from bevad.world.rig import RigConfig, build_rig
+
+if TYPE_CHECKING:
+    from bevad.world.sim import WorldConfig
 
 __all__ = [
     "CollectConfig",
@@ -138,6 +141,10 @@ class CollectConfig:
         compression: MCAP chunk compression (``zstd``, ``lz4``, ``none``).
         randomize_lighting: draw lighting and colours per episode (seeded by the episode).
         max_frames: cut each episode after this many frames (None: run to its end).
+        steer_noise: perturb the expert's steering with short pulses so the logs show it
+            recovering (:mod:`bevad.world.perturbation`); for training data only.
+        noise_draw: which independent pulse schedule (1, 2, ...): the same episodes logged under
+            several draws give several recoveries of each route.
         progress: show a tqdm bar.
     """
 
@@ -156,6 +163,8 @@ class CollectConfig:
     compression: str = "zstd"
     randomize_lighting: bool = False
     max_frames: int | None = None
+    steer_noise: bool = False
+    noise_draw: int = 1
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -174,6 +183,10 @@ class CollectConfig:
             raise CollectError(f"--max-frames must be >= 1, got {self.max_frames}")
         if self.seed < 0:
             raise CollectError(f"--seed must be >= 0, got {self.seed}")
+        if not isinstance(self.noise_draw, int) or self.noise_draw < 1:
+            raise CollectError(f"--noise-draw must be an int >= 1, got {self.noise_draw!r}")
+        if self.split is not None and self.split.startswith("worldtest") and self.steer_noise:
+            raise CollectError("--steer-noise is for training data; worldtest is logged clean")
         RigConfig(width=self.width, height=self.height)  # validates the resolution
 
 
@@ -440,7 +453,14 @@ def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectR
     Returns:
         Every episode of the run (collected now or found complete), in index order.
     """
-    source = source if source is not None else WorldSource()
+    if source is None:
+        world = None
+        if cfg.steer_noise:
+            from bevad.world.perturbation import SteeringNoiseConfig
+            from bevad.world.sim import WorldConfig
+
+            world = WorldConfig(steer_noise=SteeringNoiseConfig(), noise_draw=cfg.noise_draw)
+        source = WorldSource(world)
     cfg.out.mkdir(parents=True, exist_ok=True)
     for partial in sorted(cfg.out.glob("*.mcap.partial")):
         log.info("removing partial log %s (interrupted run)", partial)
@@ -543,6 +563,7 @@ _SPLIT = re.compile(r"^(train|heldout)_(\d+)$")
 _MAP_CACHE: dict[str, tuple[dict, StaticScene]] = {}
 
 
+@dataclass
 class WorldSource:
     """Episodes from the built-in world: the route generator plans, :class:`World` runs the expert.
 
@@ -550,7 +571,10 @@ class WorldSource:
     seed; ``--split train_<n>`` is the data-scaling split of size ``n`` (a prefix of every larger
     one) and ``--split heldout_<n>`` draws from the maps held out for closed-loop evaluation. The
     episode seed is the instance's own seed, so an episode does not depend on how it was asked for.
+    ``world`` holds the episode settings (e.g. steering pulses for a perturbed collection).
     """
+
+    world: WorldConfig | None = None  # None: the defaults
 
     def plan(self, episodes, split, seed, scenarios):
         from bevad.world import routes
@@ -590,7 +614,7 @@ class WorldSource:
     def run(self, task, cameras):
         from bevad.world.sim import World
 
-        world = World(task.spec, seed=task.seed)
+        world = World(task.spec, seed=task.seed, config=self.world)
         first = world.reset()
         if world.map.map_id not in _MAP_CACHE:
             _MAP_CACHE[world.map.map_id] = (world.map.to_dict(), world.static_scene)
@@ -647,6 +671,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--randomize-lighting", action="store_true", help="per-episode lighting/colours")
     p.add_argument("--max-frames", type=int, default=None, help="cut each episode after N frames")
+    p.add_argument(
+        "--steer-noise",
+        action="store_true",
+        help="perturb the expert's steering with short pulses so the logs show it recovering "
+        "(training data; the pulse frames are left out of the targets)",
+    )
+    p.add_argument(
+        "--noise-draw", type=int, default=1, help="which independent pulse schedule (1, 2, ...)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -684,6 +717,8 @@ def run(args: argparse.Namespace) -> int:
         compression=args.compression,
         randomize_lighting=args.randomize_lighting,
         max_frames=args.max_frames,
+        steer_noise=args.steer_noise,
+        noise_draw=args.noise_draw,
         progress=not args.no_progress,
     )
     result = collect(cfg)

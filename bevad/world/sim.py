@@ -11,7 +11,9 @@
 
 Each :meth:`World.step` advances 0.1 s (two 0.05 s simulation steps; an external control is held
 for both). ``Frame.control`` is the control applied from that frame on (the expert's decision
-at that instant, or the last external control); ``Frame.expert_plan`` is the expert's plan from
+at that instant, or the last external control; with ``WorldConfig.steer_noise`` it includes the
+steering pulse of :mod:`bevad.world.perturbation`, also given as ``control["steer_noise"]``);
+``Frame.expert_plan`` is the expert's plan from
 that frame (empty ``[0, 3]`` when an external controller drives and ``expert_when_external`` is
 off). The episode ends on reaching the route end, on a collision (if ``stop_on_collision``), or
 on timeout. :func:`simulate_episode` runs a whole episode with the expert.
@@ -43,6 +45,7 @@ from bevad.world.expert import Expert, ExpertConfig
 from bevad.world.lane_graph import RoadMap, offset_polyline
 from bevad.world.maps import make_map
 from bevad.world.path import RoutePath
+from bevad.world.perturbation import SteeringNoise, SteeringNoiseConfig
 from bevad.world.rules import RightOfWay
 from bevad.world.scenarios import ScenarioInstance, get_scenario
 
@@ -65,6 +68,9 @@ class WorldConfig:
     respawn_radius: float = 140.0
     visible_radius: float = 120.0  # objects, lights and signs farther away are left out of frames
     expert_when_external: bool = False
+    # Steering pulses on the expert's control, so the log shows it recovering (None: clean).
+    steer_noise: SteeringNoiseConfig | None = None
+    noise_draw: int = 1  # independent pulse schedules of one episode: 1, 2, ...
 
 
 class World:
@@ -139,7 +145,12 @@ class World:
         self.objects = self.traffic.objects()
         self.traffic.last_occ = self.traffic.occupancy(self._ego_box(self.ego.footprint()))
         self._frame_index = 0
-        self._control, self._plan = self.expert.act()
+        self._noise = None
+        if self.config.steer_noise is not None:
+            self._noise = SteeringNoise(
+                self.config.steer_noise, [self.seed, 0x5EED, self.config.noise_draw]
+            )
+        self._control, self._plan = self._expert_act()
         self.external = False
         return self._frame()
 
@@ -163,7 +174,7 @@ class World:
                 break
         self._frame_index += 1
         if control is None:
-            self._control, self._plan = self.expert.act()
+            self._control, self._plan = self._expert_act()
         else:
             self._control = dict(control)
             if self.config.expert_when_external:
@@ -207,6 +218,17 @@ class World:
         }
 
     # --- internals -----------------------------------------------------------------------------
+    def _expert_act(self) -> tuple[dict[str, float], np.ndarray]:
+        """The expert's decision, with this episode's steering pulse added (``steer_noise``)."""
+        control, plan = self.expert.act()
+        if self._noise is None:
+            return control, plan
+        angle = self._noise.step(self.t, self.ego.speed, self.params.wheelbase)
+        noise = angle / self.params.max_steer
+        control = dict(control, steer=float(np.clip(control["steer"] + noise, -1.0, 1.0)))
+        control["steer_noise"] = float(noise)
+        return control, plan
+
     def _trigger_route_s(self) -> float:
         lane = self.map.lanes[self.instance.trigger_lane]
         xy = lane.interpolate(self.instance.trigger_s)[:2]

@@ -164,3 +164,34 @@ def test_traffic_lights_become_red_or_green_boxes():
     )
     assert out["labels"][:2].tolist() == [green, red]  # nearest first
     np.testing.assert_allclose(out["boxes"][1], [20.0, 3.0, 4.5, 0.35, 0.35, 1.0, 0.0])
+
+
+def test_perturbed_frames_end_the_log_for_the_frames_before_them():
+    """A frame learns only the future before the next steering pulse (bevad.world.perturbation)."""
+    v, n = 5.0, 60
+    poses = factory.straight(n, v)
+    times = np.arange(n) * 0.1
+    flags = np.zeros(n, bool)
+    flags[20:26] = True  # a pulse from frame 20 to 25
+    cfg = TargetConfig()
+    out = episode_targets(times, poses, np.full(n, v), [[]] * n, cfg, perturbed=flags)
+    clean = episode_targets(times, poses, np.full(n, v), [[]] * n, cfg)
+    traj_t = cfg.trajectory_dt * np.arange(1, cfg.num_trajectory_steps + 1)
+    # frame 14: the log "ends" at frame 20, 0.6 s later: 3 trajectory poses, 3 m of path
+    tv = out[K.TARGET_TRAJECTORY_VALID][14]
+    np.testing.assert_array_equal(tv, traj_t <= 0.6 + 1e-9)
+    np.testing.assert_array_equal(out[K.TARGET_PATH_VALID][14], np.arange(1, 31) <= 3)
+    np.testing.assert_allclose(out[K.TARGET_TRAJECTORY][14][tv], clean[K.TARGET_TRAJECTORY][14][tv])
+    # a frame inside the pulse has nothing valid; after it, the full horizon again
+    for i in (20, 25):
+        assert not out[K.TARGET_TRAJECTORY_VALID][i].any()
+        assert (
+            not out[K.TARGET_PATH_VALID][i].any()
+            and not out[K.TARGET_NAVSIM_TRAJECTORY_VALID][i].any()
+        )
+    for key in clean:
+        np.testing.assert_array_equal(out[key][26:], clean[key][26:])
+    # detection targets never depend on the pulses
+    np.testing.assert_array_equal(out[K.TARGET_BOX_MASK], clean[K.TARGET_BOX_MASK])
+    with pytest.raises(ValueError, match="perturbed must be"):
+        episode_targets(times, poses, np.full(n, v), [[]] * n, cfg, perturbed=flags[:-1])

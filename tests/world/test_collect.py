@@ -131,7 +131,7 @@ def test_ray_backend_without_ray_says_how_to_install(tmp_path, monkeypatch):
 
 
 def test_cli_parser_and_run(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(C, "WorldSource", lambda: SyntheticSource(num_frames=2))
+    monkeypatch.setattr(C, "WorldSource", lambda world=None: SyntheticSource(num_frames=2))
     parser = argparse.ArgumentParser()
     C.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(
@@ -271,7 +271,9 @@ def test_a_rerun_retries_only_the_failed_episodes(reference, tmp_path):
 
 
 def test_cli_exits_non_zero_naming_the_failed_episodes(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(C, "WorldSource", lambda: SyntheticSource(num_frames=2, raise_in=(0, 2)))
+    monkeypatch.setattr(
+        C, "WorldSource", lambda world=None: SyntheticSource(num_frames=2, raise_in=(0, 2))
+    )
     from bevad.cli import main
 
     argv = ["collect", "--out", str(tmp_path), "--episodes", "3", "--width", "64"]
