@@ -438,9 +438,37 @@ class _Builder:
             hull = [self.lanes[c].polygon for c in conns]
             pts = np.concatenate([shapely.get_coordinates(p) for p in hull])
             poly = MultiPoint(pts).convex_hull.buffer(ROAD_EDGE, quad_segs=4)
+            mouths = self._strip_mouths(info)
+            if len(mouths):
+                poly = MultiPoint(
+                    np.concatenate([shapely.get_coordinates(poly), mouths])
+                ).convex_hull
             self.intersections[xid] = Intersection(xid, center, control, conns, poly, n_arms)
             if control != "none":
                 self._controls(xid, info, control, center)
+
+    def _strip_mouths(self, info: list) -> np.ndarray:
+        """Corners of the parking and shoulder strips where the junction's arms meet it.
+
+        The strips (2.6-2.8 m) have no connectors, so the hull of the connectors grown by the
+        1.0 m paved edge stopped short of them: at the mouth of an arm with a strip, the road
+        stepped in by 1.6-1.8 m into the junction, a notch whose corner NAVSIM's tracker cut in
+        a bend (the expert's log left the road by 5 cm there). The kerb return now starts at
+        the strip's outer corner, as on a real street.
+        """
+        out = []
+        for _, inc, outg, _ in info:
+            for ids, end in ((inc, -1), (outg, 0)):
+                if not ids:
+                    continue
+                extra = self.lanes[ids[-1]].right_id
+                if extra is None or self.lanes[extra].kind == "driving":
+                    continue
+                ln = self.lanes[extra]
+                p, h = ln.centerline[end], ln.headings[end]
+                n = np.array([-math.sin(h), math.cos(h)]) * ln.width / 2
+                out += [p + n, p - n]
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
     def _connector(self, a: int, b: int, turn: str, xid: int, rb: Roadblock) -> int:
         la, lb = self.lanes[a], self.lanes[b]

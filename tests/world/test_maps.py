@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from shapely.geometry import Point
 
 from bevad.world.lane_graph import MapError
 from bevad.world.maps import BUILTIN_MAPS, EVAL_MAPS, TRAIN_MAPS, MapConfig, generate_map, make_map
@@ -61,3 +62,26 @@ def test_signal_phases_never_green_together_across_phases():
         for t in np.arange(0.0, 120.0, 0.5):
             green = {h.phase for h in heads if h.state(t) == "green"}
             assert len(green) <= 1
+
+
+def test_junctions_reach_the_corners_of_parking_and_shoulder_strips():
+    # A strip (2.6-2.8 m, no connectors) ends at the mouth of a junction arm; the junction
+    # polygon must cover its end corners, or the road steps in there by 1.6 m (a notch the
+    # scorer's tracker cut; tests/world/test_expert_log_agreement.py).
+    checked = 0
+    for mid in BUILTIN_MAPS:
+        m = make_map(mid)
+        inters = list(m.intersections.values())
+        for ln in m.lanes.values():
+            if ln.kind == "driving":
+                continue
+            for end in (0, -1):
+                p, h = ln.centerline[end], ln.headings[end]
+                if min(x.polygon.distance(Point(p)) for x in inters) > 0.5:
+                    continue  # this end is not at a junction
+                n = np.array([-np.sin(h), np.cos(h)]) * ln.width / 2
+                for corner in (p + n, p - n):
+                    near = min(inters, key=lambda x: x.polygon.distance(Point(p)))
+                    assert near.polygon.buffer(1e-6).covers(Point(corner)), (mid, ln.id, end)
+                    checked += 1
+    assert checked > 50
