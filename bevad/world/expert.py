@@ -39,7 +39,11 @@ class ExpertConfig:
     a_max: float = 2.0
     b_comf: float = 3.0
     headway: float = 1.0
-    min_gap: float = 3.0
+    #: standstill gap to a vehicle ahead. The PDMS scorer re-simulates a logged stop with
+    #: NAVSIM's tracker, whose 0.2 s acceleration lag carries the ego about 0.21 s x the speed
+    #: it braked from beyond the logged stop (2.9 m from 13.7 m/s): at 3 m the expert's log of
+    #: a hard stop behind a braking lead collided in the scorer (docs/world.md).
+    min_gap: float = 4.0
     static_gap: float = 9.0  # stop further back from a blocker, to leave room to swerve round it
     lat_accel: float = 2.2  # curve speed: v = sqrt(lat_accel / curvature)
     corridor_margin: float = 0.35
@@ -253,17 +257,18 @@ class Expert:
         if shift > lane.width * 1.25:
             return
         if shift > 0.8:
-            if not self._lane_clear(
+            clear = self._lane_clear(
                 rows,
                 s - 25.0,
                 s_end + 25.0,
                 w.params.width / 2 + 0.2,
                 shift + lane.width / 2 + 0.5,
                 onc,
-            ):
+            ) and (not onc or self._oncoming_lane_clear(lane, s, s_end + 25.0, onc))
+            if not clear and need > 0.8:
                 return
-            if onc and not self._oncoming_lane_clear(lane, s, s_end + 25.0, onc):
-                return
+            if not clear:  # the next lane is busy, but an in-lane nudge passes (an open door)
+                shift = need
         ramp = float(np.clip(v * 2.0, 8.0, 16.0))
         b = first["s0"] - w.params.front_overhang - 1.0
         a = min(b - 4.0, max(s, b - ramp))

@@ -92,12 +92,11 @@ def test_expert_success_rate_on_heldout_routes():
 
     routes = heldout_split(16, seed=10_000)  # one route of each scenario type
     # Leaderboard rules, wrong-lane included: passing a blocked lane through the oncoming lane
-    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA. Since the plain bends
-    # changed town07 (commit 23c7126) one more route fails: in VehicleOpensDoor the door opens
-    # 10 m ahead of the bumper at 12 m/s (more than the expert's stopping distance) while the
-    # left lane is busy, and the expert brakes instead of nudging within its lane (measured:
-    # 14 / 16; docs/world.md, "Known expert limits"). Any other failure is a regression.
-    known = {"ConstructionObstacle", "VehicleOpensDoor"}
+    # (ConstructionObstacle) is an outside-lanes infraction, as in CARLA. VehicleOpensDoor
+    # (the door opens 10 m ahead of the bumper at 12 m/s while the left lane is busy) failed
+    # from the plain bends (23c7126) until the expert nudged within its lane when the next lane
+    # is busy (docs/world.md, "Known expert limits"). Any other failure is a regression.
+    known = {"ConstructionObstacle"}
     cfg = EnvConfig(render=False)
     records = drive(routes, ExpertAgent(), cfg, num_envs=8, progress=False)
     summary = summarize(records)
@@ -115,4 +114,19 @@ def test_expert_success_rate_on_heldout_routes():
     assert summary.num_records == 16
     failed = {r.scenario_name for r in records if not r.success}
     assert failed <= known, f"new expert failures: {sorted(failed - known)}"
-    assert summary.success_rate >= 14 / 16
+    assert summary.success_rate >= 15 / 16
+
+
+@pytest.mark.slow
+def test_door_opening_inside_the_stopping_distance_is_passed_within_the_lane():
+    # heldout_split(16, seed=10000)'s VehicleOpensDoor in the closed-loop stack: the door opens
+    # ~10 m ahead at 12 m/s while the left lane is busy. The expert only considered a full
+    # change into the driving left lane, refused it, braked and hit the door at 1.8 m/s; a door
+    # needs less than 0.8 m, so it now nudges within its lane when the next lane is busy.
+    from bevad.closed_loop.driver import ExpertAgent, drive
+    from bevad.closed_loop.env import EnvConfig
+    from bevad.world.routes import heldout_split
+
+    (inst,) = [i for i in heldout_split(16, seed=10_000) if i.scenario == "VehicleOpensDoor"]
+    (record,) = drive([inst], ExpertAgent(), EnvConfig(render=False), num_envs=1, progress=False)
+    assert record.success, (record.status, {k: v for k, v in record.infractions.items() if v})
