@@ -10,6 +10,8 @@ failing scene with its scenario and map; ``--csv`` writes every scene's row. The
 from collecting the logs and scoring them, only slower. ``--only 4,30`` scores only those
 episode indices (of the same plan, so their seeds and tokens are unchanged); ``--road-edge 0``
 scores the same episodes on roads that end at the edge line (the maps before the paved edge).
+``--suite worldtest-v2`` scores the full-length episodes of a shipped worldtest version instead
+(every scene, before curation; its tokens are the suite's).
 """
 
 from __future__ import annotations
@@ -36,12 +38,26 @@ def _means(rows) -> str:
     )
 
 
+def _episodes(args):
+    """(index, instance, seed, log name) of the episodes to simulate."""
+    if args.suite:
+        from bevad.suites import load_suite
+
+        suite = load_suite(args.suite)
+        for k, (e, inst) in enumerate(zip(suite.entries, suite.instances, strict=True)):
+            yield k, inst, inst.seed, e["log"]
+        return
+    for task in WorldSource().plan(args.episodes, None, args.seed, None):
+        yield task.index, task.spec, task.seed, f"episode_{task.index:06d}"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=48)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--max-frames", type=int, default=150)
     p.add_argument("--only", default="", help="comma-separated episode indices to score")
+    p.add_argument("--suite", default="", help="a worldtest version's episodes (full length)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--csv", default="", help="write every scene's row here")
     p.add_argument(
@@ -53,12 +69,12 @@ def main() -> None:
     args = p.parse_args()
     only = {int(i) for i in args.only.split(",") if i.strip()}
     scenes, owner, apis = [], {}, {}
-    for task in WorldSource().plan(args.episodes, None, args.seed, None):
-        if only and task.index not in only:
+    for index, spec, seed, name in _episodes(args):
+        if only and index not in only:
             continue
-        world = World(task.spec, seed=task.seed)
+        world = World(spec, seed=seed)
         frames = [world.reset()]
-        while not world.done and len(frames) < args.max_frames:
+        while not world.done and (args.suite or len(frames) < args.max_frames):
             frames.append(world.step())
         mid = world.map.map_id
         if mid not in apis:  # through the map dict, as a log's map attachment
@@ -66,8 +82,8 @@ def main() -> None:
             if args.road_edge is not None:
                 d["meta"]["road_edge"] = args.road_edge
             apis[mid] = map_api_from_roadmap(RoadMap.from_dict(d))
-        for s in scenes_from_frames(frames, world.info, apis[mid], f"episode_{task.index:06d}"):
-            owner[s.token] = (task.scenario, mid, task.index)
+        for s in scenes_from_frames(frames, world.info, apis[mid], name):
+            owner[s.token] = (spec.scenario, mid, index)
             scenes.append(s)
     rows = score_scenes(scenes, planner=load_planner("human"), workers=args.workers, progress=False)
     print(f"{len(rows)} scenes: {_means(rows)}")
