@@ -35,14 +35,24 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
+@dataclass
 class Horizons:
-    """The plan horizons: the one source of their defaults.
+    """The plan horizons, declared once.
 
     The contract (:class:`ContractConfig`), the targets (``bevad.data.targets.TargetConfig``)
-    and the planner (``bevad.modules.configuration_bevad.PlannerConfig``) each carry these six
-    fields (flat, so configs and overrides name them directly) with these defaults;
+    and the planner (``bevad.modules.configuration_bevad.PlannerConfig``) inherit these six
+    fields, so each carries them flat (configs and overrides name them directly, e.g.
+    ``policy.planner.num_path_points``) with the defaults and meaning given here;
     :meth:`of` reads them back from any of the three and :meth:`mismatches` compares two.
+
+    Args:
+        num_trajectory_steps: N_t, poses of the entangled trajectory and the speed profile.
+        trajectory_dt: seconds between trajectory poses (paper: 0.2 s, 5 Hz).
+        num_path_points: N_p, points of the disentangled path.
+        path_spacing: metres between path points; the first point is ``path_spacing`` ahead
+            (paper: 1 m).
+        num_navsim_poses: poses of the NAVSIM trajectory (NAVSIM: 8 at 0.5 s).
+        navsim_dt: seconds between NAVSIM poses.
 
     Examples:
         >>> Horizons.of(ContractConfig()) == HORIZONS
@@ -64,15 +74,15 @@ class Horizons:
         return cls(**{f.name: getattr(config, f.name) for f in fields(cls)})
 
     def mismatches(self, other: Horizons) -> list[str]:
-        """``"name: mine vs theirs"`` for every field that differs."""
+        """``"name: mine vs theirs"`` for every horizon field that differs."""
         return [
             f"{f.name}: {getattr(self, f.name)} vs {getattr(other, f.name)}"
-            for f in fields(self)
+            for f in fields(Horizons)
             if getattr(self, f.name) != getattr(other, f.name)
         ]
 
 
-#: the default horizons (paper / NAVSIM)
+#: the default horizons (paper / NAVSIM), equal to ``Horizons()``
 HORIZONS = Horizons()
 #: cameras of the default rig (``bevad.world.rig.default_mounts``, nuScenes layout); the default of
 #: the contract and of the perception config (a test checks the rig has this many)
@@ -80,19 +90,16 @@ NUM_CAMERAS = 6
 
 
 @dataclass
-class ContractConfig:
+class ContractConfig(Horizons):
     """The few numbers that fix every shape of the contract.
+
+    The horizon fields (``num_trajectory_steps``, ``trajectory_dt``, ``num_path_points``,
+    ``path_spacing``, ``num_navsim_poses``, ``navsim_dt``) are inherited from :class:`Horizons`.
 
     Args:
         num_cameras: cameras in the rig (N_cam).
         image_height: image height H in pixels after conversion.
         image_width: image width W in pixels after conversion.
-        num_trajectory_steps: N_t, poses of the entangled trajectory and the speed profile.
-        trajectory_dt: seconds between trajectory poses (paper: 0.2 s, 5 Hz).
-        num_path_points: N_p, points of the disentangled path.
-        path_spacing: metres between path points (paper: 1 m).
-        num_navsim_poses: poses of the NAVSIM trajectory (NAVSIM: 8 at 0.5 s).
-        navsim_dt: seconds between NAVSIM poses.
         max_boxes: M, detection targets per frame (padded with a mask).
         bev_channels: C of the BEV features.
         bev_height: BEV grid rows.
@@ -105,12 +112,6 @@ class ContractConfig:
     num_cameras: int = NUM_CAMERAS
     image_height: int = 128
     image_width: int = 256
-    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
-    trajectory_dt: float = HORIZONS.trajectory_dt
-    num_path_points: int = HORIZONS.num_path_points
-    path_spacing: float = HORIZONS.path_spacing
-    num_navsim_poses: int = HORIZONS.num_navsim_poses
-    navsim_dt: float = HORIZONS.navsim_dt
     max_boxes: int = 64
     bev_channels: int = 256
     bev_height: int = 100

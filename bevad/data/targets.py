@@ -39,7 +39,7 @@ import numpy as np
 
 from bevad.geometry import world_to_local_poses, wrap_angle
 from tensordict_specs import keys as K
-from tensordict_specs.specs import HORIZONS
+from tensordict_specs.specs import Horizons
 
 __all__ = [
     "DenseTrack",
@@ -59,16 +59,14 @@ _TIME_EPS = 1e-6
 
 
 @dataclass
-class TargetConfig:
+class TargetConfig(Horizons):
     """Horizons and box settings of the targets (the contract fixes the shapes).
 
+    The horizon fields (``num_trajectory_steps``, ``trajectory_dt``, ``num_path_points``,
+    ``path_spacing``, ``num_navsim_poses``, ``navsim_dt``) are inherited from
+    :class:`tensordict_specs.specs.Horizons`.
+
     Args:
-        num_trajectory_steps: N_t poses of the entangled trajectory and the speed profile.
-        trajectory_dt: seconds between trajectory poses.
-        num_path_points: N_p points of the disentangled path.
-        path_spacing: metres between path points (the first point is ``path_spacing`` ahead).
-        num_navsim_poses: poses of the NAVSIM trajectory.
-        navsim_dt: seconds between NAVSIM poses.
         max_boxes: M, detection targets per frame (the nearest M in range are kept).
         bev_range: half size of the square BEV range in metres; boxes whose centre lies outside
             ``|x| <= bev_range and |y| <= bev_range`` are dropped (reference: 40 m).
@@ -77,12 +75,6 @@ class TargetConfig:
             gives only the head's position; this is the size the renderer draws).
     """
 
-    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
-    trajectory_dt: float = HORIZONS.trajectory_dt
-    num_path_points: int = HORIZONS.num_path_points
-    path_spacing: float = HORIZONS.path_spacing
-    num_navsim_poses: int = HORIZONS.num_navsim_poses
-    navsim_dt: float = HORIZONS.navsim_dt
     max_boxes: int = 64
     bev_range: float = 40.0
     path_subdivisions: int = 16

@@ -39,7 +39,7 @@ from bevad.config import config_to_dict, load_config
 from bevad.modules.backbone import BackboneConfig
 from bevad.modules.bev_encoder import BEVEncoderConfig
 from bevad.modules.representations import REPRESENTATIONS
-from tensordict_specs.specs import HORIZONS, NUM_CAMERAS
+from tensordict_specs.specs import NUM_CAMERAS, Horizons
 
 __all__ = [
     "PLANNERS",
@@ -403,19 +403,17 @@ class PlanningHeadConfig:
 
 
 @dataclass
-class PlannerConfig:
+class PlannerConfig(Horizons):
     """Planner kind, plan representation and the DDIM settings.
+
+    The horizon fields (``num_trajectory_steps``, ``trajectory_dt``, ``num_path_points``,
+    ``path_spacing``, ``num_navsim_poses``, ``navsim_dt``) are inherited from
+    :class:`tensordict_specs.specs.Horizons`.
 
     Args:
         kind: ``diffusion`` or ``point`` (point estimator); any kind of :data:`PLANNERS`.
         representation: ``disentangled`` (path + speed), ``entangled`` or ``navsim``; any name
             of ``bevad.modules.representations.REPRESENTATIONS``.
-        num_path_points: N_p.
-        path_spacing: metres between path points.
-        num_trajectory_steps: N_t.
-        trajectory_dt: seconds between trajectory steps.
-        num_navsim_poses: NAVSIM poses.
-        navsim_dt: seconds between NAVSIM poses.
         num_commands: size of the one-hot command (CARLA: 6).
         num_train_timesteps: T.
         beta_start: first beta of the scaled-linear schedule.
@@ -431,12 +429,6 @@ class PlannerConfig:
 
     kind: str = "diffusion"
     representation: str = "disentangled"
-    num_path_points: int = HORIZONS.num_path_points
-    path_spacing: float = HORIZONS.path_spacing
-    num_trajectory_steps: int = HORIZONS.num_trajectory_steps
-    trajectory_dt: float = HORIZONS.trajectory_dt
-    num_navsim_poses: int = HORIZONS.num_navsim_poses
-    navsim_dt: float = HORIZONS.navsim_dt
     num_commands: int = 6
     num_train_timesteps: int = 1000
     beta_start: float = 1e-4
