@@ -54,6 +54,7 @@ def test_notebooks_are_stored_executed(path):
     assert len(images) >= EXPECTED[path.stem]["images"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # jupyter_client / zmq internals
 def test_notebook_executes(path, venv_kernel):

@@ -133,6 +133,7 @@ def test_cached_and_uncached_planner_give_the_same_loss(cached, tmp_path, draws)
     assert torch.isfinite(torch.tensor(scalars["train/loss"]))
 
 
+@pytest.mark.slow
 def test_stale_or_mismatched_cache_is_refused_by_name(cached, tmp_path):
     data, ckpt = cached
     name = str(data / "bev_cache" / "default")

@@ -76,6 +76,7 @@ def _printed_values(printed: str, key: str) -> list[float]:
     return [float(line.split()[1]) for line in printed.splitlines() if line.split()[:1] == [key]]
 
 
+@pytest.mark.slow
 def test_train_killed_then_resumed_matches_stored_losses(tiny_dataset, tmp_path, capsys):
     args = [*MICRO, f"data.dataset={tiny_dataset}", f"output_dir={tmp_path}", "log_every=1",
             "val_every=0", "seed=0", "save_every=2"]  # fmt: skip

@@ -1,5 +1,6 @@
 """Per-term gradient norms: each term reaches exactly the stages its graph touches."""
 
+import pytest
 import torch
 
 from bevad.policy import make_policy
@@ -7,6 +8,7 @@ from recipes.loss_balance import grad_norms_by_term
 from tests.test_policy import SMALL, _frames
 
 
+@pytest.mark.slow
 def test_each_term_reaches_the_stages_of_its_graph():
     torch.manual_seed(0)
     policy = make_policy("tiny", SMALL).train()

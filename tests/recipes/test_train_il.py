@@ -41,6 +41,7 @@ def test_trains_and_loss_is_finite(tiny_dataset, tmp_path):
     assert (tmp_path / "checkpoints" / "last").read_text().strip() == "000002"
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tiny_dataset, tmp_path):
     full = ILRecipe(_cfg(tiny_dataset, tmp_path / "full", "steps=4", "log_every=1"))
     full.setup()
@@ -57,6 +58,7 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert _losses(second) == _losses(full)  # the resumed run carries the history it resumed
 
 
+@pytest.mark.slow
 def test_resume_refuses_incompatible_checkpoint(tiny_dataset, tmp_path):
     recipe_main(_cfg(tiny_dataset, tmp_path, "steps=1"))
     other = ILRecipe(_cfg(tiny_dataset, tmp_path, "steps=2", "policy.head.ffn_dim=64"), resume=True)
@@ -112,6 +114,7 @@ def test_bad_override_is_a_clear_error(override, message):
         load_train_config("bevad_m", [override])
 
 
+@pytest.mark.slow
 def test_every_shipped_config_loads_and_builds():
     from bevad.policy import make_policy
 

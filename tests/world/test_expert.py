@@ -41,6 +41,7 @@ def _report(table) -> float:
     return ok / total
 
 
+@pytest.mark.slow
 def test_expert_succeeds_on_one_instance_per_scenario():
     table = _batch(1, seed=123)
     assert _report(table) >= 0.95
