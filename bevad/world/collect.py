@@ -89,6 +89,9 @@ class EpisodeTask:
     seed: int
     scenario: str = ""
     spec: Any = None  # the source's own description (route + scenario parameters), picklable
+    expert: dict[str, Any] | None = (
+        None  # ExpertConfig fields a versioned suite pins (None: today's)
+    )
 
 
 @dataclass
@@ -583,11 +586,13 @@ class WorldSource:
             from bevad.suites import load_suite
 
             suite = load_suite(split)  # the shipped, versioned episode list
+            pinned = suite.data.get("expert")  # the expert settings the version was built with
             instances_i = [
                 (int(e["log"].rsplit("_", 1)[1]), x)  # the index its log name and tokens carry
                 for e, x in zip(suite.entries, suite.instances, strict=True)
                 if not scenarios or x.scenario in scenarios
             ]
+            return [EpisodeTask(i, int(x.seed), x.scenario, x, pinned) for i, x in instances_i]
         elif split is not None:
             m = _SPLIT.match(split)
             if m is None:
@@ -614,7 +619,12 @@ class WorldSource:
     def run(self, task, cameras):
         from bevad.world.sim import World
 
-        world = World(task.spec, seed=task.seed, config=self.world)
+        expert = None
+        if task.expert:
+            from bevad.world.expert import ExpertConfig
+
+            expert = ExpertConfig(**task.expert)
+        world = World(task.spec, seed=task.seed, config=self.world, expert_config=expert)
         first = world.reset()
         if world.map.map_id not in _MAP_CACHE:
             _MAP_CACHE[world.map.map_id] = (world.map.to_dict(), world.static_scene)

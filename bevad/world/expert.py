@@ -45,6 +45,9 @@ class ExpertConfig:
     #: a hard stop behind a braking lead collided in the scorer (docs/world.md).
     min_gap: float = 4.0
     static_gap: float = 9.0  # stop further back from a blocker, to leave room to swerve round it
+    #: pass a small blocker (<= 0.8 m into the lane, an opened door) with an in-lane nudge when
+    #: the next lane is busy, instead of stopping behind it
+    busy_lane_nudge: bool = True
     lat_accel: float = 2.2  # curve speed: v = sqrt(lat_accel / curvature)
     corridor_margin: float = 0.35
     plan_steps: int = 20
@@ -265,7 +268,7 @@ class Expert:
                 shift + lane.width / 2 + 0.5,
                 onc,
             ) and (not onc or self._oncoming_lane_clear(lane, s, s_end + 25.0, onc))
-            if not clear and need > 0.8:
+            if not clear and (need > 0.8 or not self.config.busy_lane_nudge):
                 return
             if not clear:  # the next lane is busy, but an in-lane nudge passes (an open door)
                 shift = need

@@ -231,3 +231,17 @@ def test_build_keeps_only_rounds_complete_in_the_cache(tmp_path, monkeypatch):
     tasks = WorldSource().plan(None, "worldtest-v98", 0, None)
     assert [t.index for t in tasks] == done[:-1]
     assert [t.seed for t in tasks] == [i.seed for i in suite.instances]
+
+
+def test_a_version_pins_the_expert_it_was_built_with():
+    """worldtest-v2 was curated with the expert of its day (3 m standstill gap, no in-lane nudge
+    past a busy lane): collecting it must drive that expert, or episodes end sooner and lose
+    listed tokens. Later defaults do not leak into a shipped version."""
+    from bevad.world.collect import WorldSource
+    from bevad.world.expert import ExpertConfig
+
+    tasks = WorldSource().plan(None, "worldtest-v2", 0, None)
+    assert {t.expert["min_gap"] for t in tasks} == {3.0}
+    assert ExpertConfig(**tasks[0].expert).busy_lane_nudge is False
+    assert ExpertConfig().busy_lane_nudge is True  # today's default differs
+    assert all(t.expert is None for t in WorldSource().plan(2, None, 0, None))
