@@ -76,6 +76,7 @@ def _drive(inst, config, n=10_000):
     return world, frames
 
 
+@pytest.mark.slow
 def test_the_world_applies_and_records_the_pulse_and_the_expert_recovers(inst):
     cfg = WorldConfig(steer_noise=SteeringNoiseConfig(rate=1.0), noise_draw=2)
     world, frames = _drive(inst, cfg)
