@@ -6,6 +6,9 @@
     bevad score --scenes data/val.scenes.pkl --planner runs/bevad_s/checkpoint  # via a loader hook
     bevad score --metric-cache $NAVSIM_EXP_ROOT/metric_cache --submission submission.pkl
     bevad score --metric-cache cache/ --scenes navsim_logs/test --maps-root maps/ --planner human
+    bevad score --scenes runs/wt --split worldtest --planner human --version v2 --two-stage
+    bevad score --metric-cache cache/ --two-stage --two-stage-split navhard_two_stage.yaml \
+        --synthetic-scenes navhard_two_stage/synthetic_scene_pickles --submission sub.pkl --version v2
     bevad leaderboard add --db lb.sqlite --name cv --results runs/cv.csv --split world-val
     bevad leaderboard show --db lb.sqlite --format md
     bevad leaderboard show --db lb.sqlite --format html --out leaderboard.html
@@ -162,6 +165,20 @@ def _add_score(subparsers) -> None:
         help="leaderboard split label; worldtest[-vN] also scores exactly that shipped split's "
         "curated tokens of the logs in --scenes (collected with bevad collect --split worldtest)",
     )
+    p.add_argument(
+        "--two-stage",
+        action="store_true",
+        help="v2: EPDMS two-stage pseudo-simulation (world logs: synthetic starts rendered from "
+        "the world; NAVSIM: --metric-cache + --two-stage-split), reactive traffic",
+    )
+    p.add_argument(
+        "--two-stage-split",
+        help="NAVSIM data: a *_two_stage.yaml train_test_split with reactive_all_mapping",
+    )
+    p.add_argument(
+        "--synthetic-scenes",
+        help="NAVSIM data: the synthetic_scene_pickles directory (agent input of stage 2)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_score)
 
@@ -241,6 +258,8 @@ def run_score(args: argparse.Namespace) -> int:
         provider = nuplan_map_provider(args.maps_root)
     if not args.scenes and not args.metric_cache:
         raise ValueError("give --scenes (logs, scene files) and/or --metric-cache DIR")
+    if args.two_stage or args.two_stage_split or args.synthetic_scenes:
+        return _run_two_stage(args, cfg, workers, provider)
     split, sources, select = _split(args)
     planner = plans = None
     if args.planner:
@@ -395,3 +414,151 @@ def run_leaderboard(args: argparse.Namespace) -> int:
     else:
         print(text, end="")
     return 0
+
+
+def _run_two_stage(args: argparse.Namespace, cfg: ScorerConfig, workers: int, provider) -> int:
+    """``bevad score --two-stage``: world logs (groups built per log) or NAVSIM's mapping."""
+    from dataclasses import replace
+
+    from navsim_adapter.baselines import load_planner
+    from navsim_adapter.plugins import TWO_STAGE_READERS
+    from navsim_adapter.submission import read_submission
+    from navsim_adapter.two_stage import (
+        format_two_stage_summary,
+        score_two_stage_logs,
+        write_two_stage_csv,
+    )
+
+    if not args.two_stage:
+        raise ValueError("--two-stage-split / --synthetic-scenes need --two-stage")
+    if cfg.version != "v2":
+        raise ValueError("--two-stage is EPDMS: add --version v2")
+    cfg = replace(cfg, traffic="reactive")
+    planner = load_planner(args.planner) if args.planner else None
+    plans = read_submission(args.submission) if args.submission else None
+    cameras = bool(getattr(planner, "requires_cameras", False))
+    errors: list[str] = []
+    if args.metric_cache:
+        result = _two_stage_navsim(args, cfg, planner, plans, workers, provider, cameras)
+    else:
+        if args.two_stage_split:
+            raise ValueError("--two-stage-split reads NAVSIM data: give --metric-cache DIR too")
+        split, sources, select = _split(args)
+        readers = load_entry_points(TWO_STAGE_READERS)
+        from navsim_adapter.scene_io import _expand
+
+        files = list(_expand(sources))
+        logs = [p for p in files if p.suffix.lstrip(".") in readers]
+        other = [p for p in files if p.suffix.lstrip(".") not in readers]
+        if other:
+            raise ValueError(
+                f"--two-stage builds its synthetic scenes from world logs: {len(other)} inputs are "
+                f"not one ({[str(p) for p in other[:3]]}); readers installed for "
+                f"{sorted(readers) or 'nothing (pip install -e . again?)'}"
+            )
+        if not logs:
+            raise ValueError(f"no world logs in {args.scenes}")
+        tokens = getattr(select, "tokens", None)
+        kw = {"stride": args.stride, "cameras": cameras}
+        if tokens is not None:
+            kw["tokens"] = tokens
+        by_suffix: dict[str, list] = {}
+        for p in logs:
+            by_suffix.setdefault(p.suffix.lstrip("."), []).append(p)
+        parts = []
+        for suffix, paths in by_suffix.items():
+            res, errs = score_two_stage_logs(
+                paths,
+                readers[suffix],
+                planner=planner,
+                plans=plans,
+                cfg=cfg,
+                workers=workers,
+                reader_kw=kw,
+                progress=not args.no_progress,
+            )
+            parts.append(res)
+            errors += errs
+        result = parts[0]
+        for res in parts[1:]:
+            result.rows += res.rows
+            result.groups += res.groups
+        if tokens is not None:
+            have = {g["token"] for g in result.groups}
+            missing = [t for t in tokens if t not in have]
+            if missing:
+                print(
+                    f"two-stage: {len(missing)} of the {len(tokens)} tokens of {split} have no "
+                    f"group (their log ends before stage 2 starts), e.g. {missing[:3]}",
+                    file=sys.stderr,
+                )
+        from navsim_adapter.two_stage import summarize
+
+        result.summary = summarize(result.groups, cfg.keys)
+    for err in errors[:10]:
+        print(f"two-stage: {err}", file=sys.stderr)
+    out = write_two_stage_csv(result, args.out, cfg)
+    print(format_two_stage_summary(result, cfg))
+    print(f"per-scene results: {out} (groups: {out}.groups.csv)")
+    return 0
+
+
+def _two_stage_navsim(args, cfg, planner, plans, workers, provider, cameras):
+    """NAVSIM data: the mapping's tokens from the metric cache, stage-2 input from the pickles."""
+    from navsim_adapter.compiled_cache import scenes_for_scoring
+    from navsim_adapter.scene_io import load_scenes
+    from navsim_adapter.two_stage import (
+        TwoStageError,
+        groups_from_mapping,
+        read_synthetic_scene,
+        read_two_stage_mapping,
+        score_two_stage,
+    )
+
+    if not args.two_stage_split:
+        raise ValueError(
+            "--two-stage on a metric cache needs --two-stage-split (NAVSIM's "
+            "navhard_two_stage.yaml, whose reactive_all_mapping names the groups)"
+        )
+    mapping = read_two_stage_mapping(args.two_stage_split)
+    log_scenes = (
+        load_scenes(args.scenes, map_provider=provider, cameras=cameras, workers=workers)
+        if args.scenes
+        else None
+    )
+    scenes, notes = scenes_for_scoring(
+        args.metric_cache,
+        log_scenes,
+        args.cache_module,
+        progress=not args.no_progress,
+        workers=workers,
+    )
+    for note in notes:
+        print(f"metric cache: {note}", file=sys.stderr)
+    by_token = {s.token: s for s in scenes}
+    files = {}
+    if args.synthetic_scenes:
+        root = Path(args.synthetic_scenes)
+        if not root.is_dir():
+            raise TwoStageError(f"--synthetic-scenes {root} is not a directory")
+        for _, _, pairs in mapping:
+            for tok in (t for p in pairs for t in p):
+                f = root / f"{tok}.pkl"
+                if f.exists():
+                    files[tok] = read_synthetic_scene(f)
+    groups, notes = groups_from_mapping(mapping, by_token, files)
+    for note in notes[:20]:
+        print(f"two-stage: {note}", file=sys.stderr)
+    if not groups:
+        raise TwoStageError(
+            f"none of the {len(mapping)} groups of {args.two_stage_split} has its scenes in "
+            f"--metric-cache {args.metric_cache}"
+        )
+    return score_two_stage(
+        groups,
+        planner=planner,
+        plans=plans,
+        cfg=cfg,
+        workers=workers,
+        progress=not args.no_progress,
+    )

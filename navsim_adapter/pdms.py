@@ -106,6 +106,9 @@ class ScorerConfig:
         human_penalty_filter: v2 false-positive filter (agent column set to 1 where human is 0).
         human_filter_recompute: recompute the score after filtering (devkit ``359c7f7``, 2025-09);
             False reproduces the earlier behaviour where only the displayed columns changed.
+        traffic: v2 traffic policy: ``"log_replay"`` (v2's default, one-stage) or ``"reactive"``
+            (IDM vehicles around each simulated proposal, :mod:`navsim_adapter.traffic`; what
+            NAVSIM's two-stage script uses in both stages).
     """
 
     version: str = "v1.1"
@@ -116,11 +119,18 @@ class ScorerConfig:
     map_radius: float = 100.0
     human_penalty_filter: bool = True
     human_filter_recompute: bool = True
+    traffic: str = "log_replay"
     lqr: LQRConfig = field(default_factory=LQRConfig)
 
     def __post_init__(self) -> None:
         if self.version not in ("v1.1", "v2"):
             raise ValueError(f"ScorerConfig.version={self.version!r}; use 'v1.1' or 'v2'")
+        if self.traffic not in ("log_replay", "reactive"):
+            raise ValueError(
+                f"ScorerConfig.traffic={self.traffic!r}; use 'log_replay' or 'reactive'"
+            )
+        if self.traffic == "reactive" and self.version != "v2":
+            raise ValueError("ScorerConfig.traffic='reactive' is an EPDMS (version='v2') policy")
         if self.lqr.navsim_exact != self.navsim_exact:
             object.__setattr__(self, "lqr", replace(self.lqr, navsim_exact=self.navsim_exact))
 
@@ -244,6 +254,8 @@ def score_batch(
     plans: Mapping[str, object] | Sequence[object],
     cfg: ScorerConfig | None = None,
     references: Mapping[str, object] | None = None,
+    *,
+    keep_states: bool = False,
 ) -> list[dict]:
     """Score plans on scenes; one row per scene (NAVSIM's per-token result).
 
@@ -253,6 +265,9 @@ def score_batch(
         cfg: scorer configuration.
         references: optional explicit EP references ``{token: [M, 3] ego-frame poses at 0.1 s}``
             (a metric cache); PDM-Closed is planned for the scenes without one.
+        keep_states: valid rows also carry ``"plan"`` (the ``[8, 3]`` plan) and ``"states"``
+            (the agent's ``[41, 11]`` simulated states), which two-stage scoring needs for its
+            weights and its extended comfort (``navsim_adapter.two_stage``).
 
     Returns:
         Rows ``{"token", "valid", "error", <metric keys of cfg.keys>}``; invalid rows carry NaN
@@ -337,6 +352,8 @@ def score_batch(
                     log.warning("scene %r: %s", good[k].token, err)
                     scored.append(_nan_row(cfg, good[k].token, f"scene {good[k].token!r}: {err}"))
         for k, row in zip(part, scored, strict=True):
+            if keep_states and row["valid"]:
+                row["plan"], row["states"] = agent_poses[k], agent_states[k]
             rows[ok[k]] = row
     return [rows[i] for i in range(len(scenes))]
 
@@ -392,28 +409,47 @@ def _previous_row(scene: Scene, good: Sequence[Scene], token_row: Mapping[str, i
     return prev
 
 
-def _scoring_observation(scene: Scene, cfg: ScorerConfig) -> Observation:
+def _scoring_observation(
+    scene: Scene, cfg: ScorerConfig, ego_states: np.ndarray | None = None
+) -> Observation:
     """v1.1: the 51-step GT observation. v2: 41 steps, without the tracks touching the ego at t = 0.
 
     v2's default traffic policy (log replay) drops every track whose box intersects the
     initial ego box from all frames, for the agent and for the human filter (``pdms.md`` 2.3).
+    With ``cfg.traffic == "reactive"`` the vehicles then react to ``ego_states`` (the simulated
+    proposal the observation is for).
     """
     if cfg.version == "v1.1":
         return scene.observation
-    return scene.observation.truncated(41).without_initial_overlap(scene.ego.pose)
+    obs = scene.observation.truncated(41).without_initial_overlap(scene.ego.pose)
+    if cfg.traffic == "reactive" and ego_states is not None:
+        from navsim_adapter.traffic import reactive_observation
+
+        obs = reactive_observation(obs, ego_states)
+    return obs
 
 
 def _chunk_metrics(
-    scenes: Sequence[Scene], proposals: Sequence[np.ndarray], cfg: ScorerConfig
+    scenes: Sequence[Scene],
+    proposals: Sequence[np.ndarray],
+    cfg: ScorerConfig,
+    ego: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Metrics of ``proposals`` (each ``[S, T, 11]``, row s of scene s), each ``[S, len]``."""
+    """Metrics of ``proposals`` (each ``[S, T, 11]``, row s of scene s), each ``[S, len]``.
+
+    ``ego``: ``[S, T, 11]`` the states reactive traffic reacts to (all proposals of a scene are
+    scored in the traffic of that one trajectory, as NAVSIM simulates it once per scene).
+    """
     per_scene = np.stack(proposals, axis=1)  # [S, K, T, 11]
     s, k = per_scene.shape[:2]
     m = batch_metrics(
         scenes,
         per_scene.reshape(s * k, *per_scene.shape[2:]),
         np.repeat(np.arange(s), k),
-        [_scoring_observation(scene, cfg) for scene in scenes],
+        [
+            _scoring_observation(scene, cfg, None if ego is None else ego[j])
+            for j, scene in enumerate(scenes)
+        ],
         version=cfg.version,
         map_radius=cfg.map_radius,
     )
@@ -470,15 +506,15 @@ def _score_v2(scenes, ref, agent, human, hc, ec, cfg: ScorerConfig) -> list[dict
     # The sub-metrics of the simulated proposals (the comfort terms come per scene, below).
     keys = tuple(x.key for x in V2_METRICS if x.compute is not None or x.key == "ep")
 
-    def scored(proposals: list[np.ndarray]) -> dict[str, np.ndarray]:
-        m = _chunk_metrics(scenes, proposals, cfg)
+    def scored(proposals: list[np.ndarray], ego: np.ndarray) -> dict[str, np.ndarray]:
+        m = _chunk_metrics(scenes, proposals, cfg, ego)
         mult = multiplier(m, V2_METRICS)
         m["ep"] = normalize_progress_v2(m["raw_progress"], mult, cfg.progress_distance_threshold)
         return m
 
-    m = scored([ref, agent])  # the agent's EP is normalised against the reference
+    m = scored([ref, agent], agent)  # the agent's EP is normalised against the reference
     # The human is scored alone (its EP against its own progress) and without a past (HC 1).
-    h = scored([human]) if cfg.human_penalty_filter else None
+    h = scored([human], human) if cfg.human_penalty_filter else None
     out = []
     for j, scene in enumerate(scenes):
         agent_vals = {k: float(m[k][j, 1]) for k in keys}

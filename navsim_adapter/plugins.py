@@ -9,7 +9,10 @@ reaches it through entry points that the other package declares in its ``pyproje
   ``reader(path, *, stride, cameras) -> list[Scene]`` (:func:`navsim_adapter.scene_io.load_scenes`);
 - ``bevad.scene_splits``: ``resolve(split, sources, *, stride, metric_cache)`` -> None (not this
   plugin's split) or ``(sources, select)`` with ``select(scenes) -> scenes``
-  (``bevad score --split``).
+  (``bevad score --split``);
+- ``bevad.two_stage_readers``: name = a file suffix (``mcap``), value =
+  ``reader(path, *, stride, cameras, tokens) -> list[TwoStageGroup]`` (``bevad score --two-stage``,
+  :mod:`navsim_adapter.two_stage`).
 
 Examples:
     >>> sorted(load_entry_points("bevad.no_such_group"))
@@ -21,13 +24,20 @@ from __future__ import annotations
 import importlib.metadata
 import logging
 
-__all__ = ["PLANNER_LOADERS", "SCENE_READERS", "SCENE_SPLITS", "load_entry_points"]
+__all__ = [
+    "PLANNER_LOADERS",
+    "SCENE_READERS",
+    "SCENE_SPLITS",
+    "TWO_STAGE_READERS",
+    "load_entry_points",
+]
 
 log = logging.getLogger(__name__)
 
 PLANNER_LOADERS = "bevad.planner_loaders"
 SCENE_READERS = "bevad.scene_readers"
 SCENE_SPLITS = "bevad.scene_splits"
+TWO_STAGE_READERS = "bevad.two_stage_readers"
 
 
 def load_entry_points(group: str) -> dict[str, object]:

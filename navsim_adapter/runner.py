@@ -67,7 +67,7 @@ def _score_chunk(idx: list[int]) -> list[dict]:
         plans = {t: p for t, p in plans.items() if not isinstance(p, _PlannerFailure)}
     else:
         errors = {}
-    rows = score_batch(scenes, plans, cfg, refs)
+    rows = score_batch(scenes, plans, cfg, refs, keep_states=_STATE.get("keep_states", False))
     for r in rows:
         if r["token"] in errors:
             r["error"] = errors[r["token"]]
@@ -104,6 +104,7 @@ def score_scenes(
     ray_address: str | None = None,
     chunk_size: int = 64,
     progress: bool = True,
+    keep_states: bool = False,
 ) -> list[dict]:
     """Score ``scenes`` with a planner (``plan_batch``) or a ``{token: poses}`` mapping.
 
@@ -120,6 +121,8 @@ def score_scenes(
             in the object store once; each task ships a list of scene indices.
         chunk_size: scenes per task.
         progress: show a tqdm bar.
+        keep_states: valid rows also carry the plan and the agent's simulated states
+            (:func:`~navsim_adapter.pdms.score_batch`).
 
     Returns:
         Rows in scene order.
@@ -131,7 +134,14 @@ def score_scenes(
     cfg = cfg or ScorerConfig()
     workers = workers or os.cpu_count() or 1
     chunks = _chunks(scenes, chunk_size)
-    _STATE.update(scenes=scenes, planner=planner, plans=plans, cfg=cfg, refs=references)
+    _STATE.update(
+        scenes=scenes,
+        planner=planner,
+        plans=plans,
+        cfg=cfg,
+        refs=references,
+        keep_states=keep_states,
+    )
     bar = tqdm(total=len(scenes), desc="score", unit="scene", disable=not progress)
     results: dict[int, dict] = {}
     try:

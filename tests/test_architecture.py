@@ -198,3 +198,7 @@ def test_world_logs_reach_navsim_adapter_through_entry_points():
     assert load_entry_points(SCENE_READERS)["mcap"] is scenes_from_log
     assert load_entry_points(SCENE_SPLITS)["worldtest"] is resolve_split
     assert scene_reader(".mcap") is scenes_from_log
+    from bevad.two_stage_scenes import groups_from_log
+    from navsim_adapter.plugins import TWO_STAGE_READERS
+
+    assert load_entry_points(TWO_STAGE_READERS)["mcap"] is groups_from_log

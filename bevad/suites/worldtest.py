@@ -238,6 +238,8 @@ def resolve_split(split: str | None, sources, *, stride: int, metric_cache=None)
     def select(scenes):
         return select_scenes(scenes, suite)
 
+    select.tokens = split_tokens(suite)  # the curated tokens (two-stage builds only their groups)
+
     if all(str(src).endswith(".scenes.pkl") for src in sources):
         return suite.full_name, sources, select  # saved scenes (no logs); tokens still checked
     return suite.full_name, log_paths(sources, suite), select
