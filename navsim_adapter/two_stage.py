@@ -34,8 +34,8 @@ cache entry for every synthetic token).
 Examples:
     >>> import numpy as np
     >>> w = gaussian_weights(np.array([0.0, 0.0]), np.array([[0.0, 0.0], [1.0, 0.0]]))
-    >>> np.round(w, 5).tolist()  # exp(-1 / 0.2) = 0.00674 against 1
-    [0.9933, 0.0067]
+    >>> np.round(w, 5).tolist()  # exp(-1 / 0.2) = 0.00674 against 1, normalised
+    [0.99331, 0.00669]
 """
 
 from __future__ import annotations
