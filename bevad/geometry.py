@@ -23,10 +23,10 @@ Examples:
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import numpy as np
-import torch
 
 __all__ = [
     "PACIFICA_COG_FROM_REAR_AXLE",
@@ -71,17 +71,27 @@ PACIFICA_REAR_AXLE_TO_CENTER = PACIFICA_LENGTH / 2.0 - PACIFICA_REAR_LENGTH
 _OPENCV_TO_EGO_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def _torch(x: Any):
+    """The torch module if ``x`` is a tensor, else None.
+
+    torch is not imported here: a tensor can only exist once something else imported it, and
+    the collection workers (simulate, render, log) use these functions on numpy arrays only.
+    """
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(x, torch.Tensor) else None
+
+
 def _xp(x: Any):
-    return torch if isinstance(x, torch.Tensor) else np
+    return _torch(x) or np
 
 
 def _stack(xp, items, axis):
-    return xp.stack(items, axis) if xp is np else torch.stack(items, axis)
+    return xp.stack(items, axis)
 
 
 def _like(value, ref):
     """A constant array of ``ref``'s kind, dtype and device."""
-    if isinstance(ref, torch.Tensor):
+    if (torch := _torch(ref)) is not None:
         return torch.as_tensor(value, dtype=ref.dtype, device=ref.device)
     return np.asarray(value, dtype=np.result_type(ref, np.float32))
 
@@ -142,7 +152,7 @@ def se3_matrix(translation, rotation):
     xp = _xp(rotation)
     batch = rotation.shape[:-2]
     out = xp.zeros((*batch, 4, 4), dtype=rotation.dtype)
-    if xp is torch:
+    if xp is not np:
         out = out.to(rotation.device)
     out[..., :3, :3] = rotation
     out[..., :3, 3] = translation

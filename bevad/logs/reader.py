@@ -33,11 +33,10 @@ import json
 import logging
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import torch
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
@@ -45,7 +44,6 @@ from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata
-from tensordict import TensorDict
 
 from bevad.geometry import se2_to_se3, se3_matrix
 from bevad.logs import schema as S
@@ -59,6 +57,9 @@ from bevad.logs.records import (
 )
 from bevad.logs.scan import MAGIC, Damage, attachment_crc_ok, summary_crc_ok, walk_records
 from tensordict_specs import keys as K
+
+if TYPE_CHECKING:
+    from tensordict import TensorDict
 
 __all__ = [
     "LogCorruptError",
@@ -534,6 +535,9 @@ def frame_to_tensordict(frame: Frame, cameras: list[CameraSpec]) -> TensorDict:
         raise LogError(
             f"frame {frame.index}: {len(frame.images)} images but {len(cameras)} cameras"
         )
+    import torch  # here, not at module level: collection workers read logs without torch
+    from tensordict import TensorDict
+
     ego = frame.ego
     command = torch.zeros(len(K.CARLA_COMMANDS), dtype=torch.bool)
     command[int(frame.command)] = True

@@ -118,3 +118,25 @@ def test_key_names_roundtrip():
     assert K.key_name(K.PLAN_TRAJECTORY) == "plan.trajectory"
     assert K.parse_key("plan.trajectory") == K.PLAN_TRAJECTORY
     assert K.parse_key("is_init") == K.IS_INIT
+
+
+def test_key_names_load_without_torch_and_validate_stays_the_function():
+    """``from tensordict_specs import keys`` (the log writer in a collection worker) imports no
+    torch; the specs load on first use, and ``validate`` is the function even after its
+    submodule was imported."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from tensordict_specs import keys\n"
+        "assert 'torch' not in sys.modules and keys.NAVSIM_COMMANDS\n"
+        "import tensordict_specs.validate\n"
+        "from tensordict_specs import ContractConfig, frame_spec, random_tensordict, validate\n"
+        "assert callable(validate) and validate.__module__ == 'tensordict_specs.validate'\n"
+        "spec = frame_spec(ContractConfig(image_height=8, image_width=16))\n"
+        "validate(random_tensordict(spec, batch_size=(2,)), spec)\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
