@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import multiprocessing as mp
 import os
 import re
 import time
@@ -47,6 +46,7 @@ from tqdm.auto import tqdm
 from bevad.logs.reader import LogError, LogReader
 from bevad.logs.records import CameraSpec, EpisodeInfo, Frame, StaticScene
 from bevad.logs.writer import LogWriter
+from bevad.pools import worker_context
 from bevad.ray_cluster import RayUnavailableError, connect_ray
 from bevad.world.render import RenderConfig, Renderer
 from bevad.world.rig import RigConfig, build_rig
@@ -68,6 +68,7 @@ __all__ = [
     "episode_path",
     "episode_seed",
     "format_summary",
+    "longest_first",
     "run",
 ]
 
@@ -437,13 +438,12 @@ def _worker_init() -> None:
 
 
 def _mp_context():
-    """A clean start method: fork would copy the parent's OpenCV/torch thread pools and locks
-    (workers can hang), so workers come from a forkserver that imported the collector once."""
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["bevad.world.collect", "bevad.logs.writer"])
-        return ctx
-    return mp.get_context("spawn")
+    """How workers start (:func:`bevad.pools.worker_context`). ``bevad collect`` imports no
+    torch and starts no thread pool before the workers, so they are forked: they start at once
+    and inherit the maps the plan built (a forkserver would import the collector first and every
+    worker would build each map again: serial time on top of the episodes). Where fork is unsafe
+    they come from a forkserver that imported the collector once."""
+    return worker_context(["bevad.world.collect", "bevad.logs.writer"])
 
 
 def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectResult:
@@ -509,9 +509,26 @@ def collect(cfg: CollectConfig, source: EpisodeSource | None = None) -> CollectR
     )
 
 
+def longest_first(tasks: list[EpisodeTask], source: EpisodeSource) -> list[EpisodeTask]:
+    """``tasks`` ordered by the source's ``cost(task)`` (expected work), largest first.
+
+    A pool hands out tasks in submission order, so the long episodes start first and the short
+    ones fill the gaps: no worker is left running one long episode alone at the end. A source
+    without ``cost`` keeps its order. Each episode writes its own log from its own seed, so the
+    order changes no output.
+    """
+    cost = getattr(source, "cost", None)
+    if cost is None or len(tasks) < 2:
+        return list(tasks)
+    costs = {t.index: float(cost(t)) for t in tasks}
+    return sorted(tasks, key=lambda t: -costs[t.index])  # stable: ties keep the plan's order
+
+
 def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):
     if not tasks:
         return
+    if cfg.backend == "ray" or cfg.workers > 1:
+        tasks = longest_first(tasks, source)
     if cfg.backend == "ray":
         yield from _execute_ray(tasks, source, cfg)
         return
@@ -615,6 +632,15 @@ class WorldSource:
             )
             instances_i = list(enumerate(instances))
         return [EpisodeTask(i, int(x.seed), x.scenario, x) for i, x in instances_i]
+
+    def cost(self, task: EpisodeTask) -> float:
+        """The planned route's length in metres: what the episode's frame count follows (the
+        expert drives it at roughly the scenario's speed), known before it runs."""
+        from bevad.world.maps import make_map
+        from bevad.world.path import RoutePath
+
+        x = task.spec
+        return RoutePath(make_map(x.map_id), x.route_lanes, x.start_s, x.end_s, x.change_at).length
 
     def run(self, task, cameras):
         from bevad.world.sim import World
