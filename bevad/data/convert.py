@@ -19,9 +19,12 @@ every source log with its sha256, the conversion config and the software version
   cannot be bridged), and the report names the frames kept and lost. It still exits with 1.
 * ``--images mcap`` stores every column but the images and decodes the JPEGs from the source
   logs at sampling time (for data too large to decode up front); the logs must stay in place.
-* ``--workers N`` decodes N logs at a time in a process pool (forkserver: torch is imported
-  once); each worker stages its rows as a small memmap and the parent appends them (one writer,
-  no pickled images).
+* ``--workers N`` decodes N logs at a time in a process pool. Each worker writes its log's rows
+  straight into the dataset, into a range reserved from the frame count in the log's summary;
+  the parent only commits the manifest, in input order, so the dataset is byte for byte the one
+  a single worker makes. Rows are the dataset's only once the manifest names them: a worker or
+  a parent that dies leaves no half-committed episode. (A custom ``read`` or ``--recover``, where
+  the count is not known up front, stages each log's rows and the parent appends them.)
 """
 
 from __future__ import annotations
@@ -37,16 +40,23 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from functools import partial
-from multiprocessing import get_context
 from pathlib import Path
 
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from bevad.data.dataset import AlreadyConvertedError, BevADDataset, EpisodeRecord
+from bevad.data.dataset import (
+    AlreadyConvertedError,
+    BevADDataset,
+    DatasetError,
+    EpisodeRecord,
+    RowRange,
+    write_rows,
+)
 from bevad.data.frames import ConvertConfig, episode_to_tensordict
 from bevad.data.targets import TargetConfig
 from bevad.logs.reader import skip_message
+from bevad.pools import worker_context
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +167,38 @@ def _convert_one(path: str, cfg: ConvertConfig, read: ReadFn) -> tuple:
     return info, episode_to_tensordict(info, frames, cfg), (note[0] if note else None)
 
 
+def planned_frames(path: str | Path) -> int | None:
+    """Frames a complete log announces in its summary, None when it cannot tell (cheap: the
+    footer, the summary and the one metadata record they index, no chunk is decompressed)."""
+    from mcap.reader import make_reader
+
+    from bevad.logs import schema as S
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            if reader.get_summary() is None:
+                return None
+            for m in reader.iter_metadata():
+                if m.name == S.METADATA_OUTCOME:
+                    return int(m.metadata["num_frames"])
+    except Exception:  # damaged or not MCAP: the conversion itself reports why
+        return None
+    return None
+
+
+def _write_worker(path: str, cfg: ConvertConfig, read: ReadFn, where: RowRange) -> tuple:
+    """Pool worker: one log into its reserved rows of the dataset (the parent only commits).
+    Returns ``(path, info, rows, cameras, note, error)``."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        info, rows, note = _convert_one(path, cfg, read)
+        n_cam = write_rows(rows, where, source=path)
+        return path, info, int(rows.batch_size[0]), n_cam, note, None
+    except Exception as err:  # any reader/decoder failure is reported per log
+        return path, None, 0, 0, None, f"{type(err).__name__}: {err}"
+
+
 def _stage_worker(path: str, cfg: ConvertConfig, read: ReadFn, stage: str) -> tuple:
     """Pool worker: one log into a staged memmap. Returns ``(path, info, dir, note, error)``."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -176,7 +218,7 @@ def convert_logs(
     workers: int = 1,
     read: ReadFn | None = None,
     progress: bool = True,
-    start_method: str = "forkserver",
+    start_method: str | None = None,
     recover: bool = False,
 ) -> ConvertReport:
     """Convert logs into the dataset at ``out`` (created, or appended to).
@@ -192,8 +234,9 @@ def convert_logs(
         read: ``read(path) -> (EpisodeInfo, list[Frame])``; must be importable for workers > 1.
             Default: :func:`read_mcap_episode` (without image decoding for ``images="mcap"``).
         progress: show a tqdm bar.
-        start_method: multiprocessing start method of the pool. The default forkserver imports
-            torch once and forks the workers from it; ``"spawn"`` imports it in every worker.
+        start_method: multiprocessing start method of the pool. By default workers are forked
+            when no native thread runs here (:func:`bevad.pools.worker_context`), else they
+            come from a forkserver that imported torch once; ``"spawn"`` imports it in each.
         recover: convert the intact part of damaged or cut logs (the default reader only; see
             :func:`read_mcap_episode`); each is listed in ``report.recovered``.
 
@@ -207,6 +250,7 @@ def convert_logs(
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     cfg = cfg or ConvertConfig()
+    default_read = read is None
     if read is None:
         read = partial(read_mcap_episode, decode_images=cfg.images == "decoded", recover=recover)
     # Absolute sources: an images="mcap" dataset reopens them at sampling time.
@@ -247,7 +291,10 @@ def convert_logs(
         report.frames += rec.length
 
     bar = tqdm(total=len(todo), desc="convert", unit="log", disable=not progress)
-    if workers == 1 or len(todo) <= 1:
+    in_place = default_read and not recover and workers > 1 and len(todo) > 1
+    if in_place:
+        _convert_in_place(ds, todo, cfg, read, workers, start_method, report, bar)
+    elif workers == 1 or len(todo) <= 1:
         for path, digest in todo:
             try:
                 info, rows, note = _convert_one(path, cfg, read)
@@ -262,9 +309,7 @@ def convert_logs(
         staging.mkdir(exist_ok=True)
         digests = dict(todo)
         try:
-            ctx = get_context(start_method)
-            if start_method == "forkserver":
-                ctx.set_forkserver_preload(["bevad.data.convert"])
+            ctx = worker_context(["bevad.data.convert"], start_method)
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
                 futures = {
                     pool.submit(_stage_worker, path, cfg, read, str(staging / digest)): path
@@ -292,6 +337,73 @@ def convert_logs(
     report.converted.sort(key=lambda r: order.get(r.source, 0))
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _convert_in_place(ds, todo, cfg, read, workers, start_method, report, bar) -> None:
+    """The pool path for MCAP logs: each log's rows go straight into a range of the dataset
+    reserved from its summary's frame count (:meth:`BevADDataset.reserve`); the parent commits
+    them in input order, so the dataset equals a one-worker conversion byte for byte. The
+    dataset is locked for the whole run."""
+    staging = ds.root / ".staging"
+    with ds.lock():
+        ds._reload_manifest()
+        kept = []
+        for path, digest in todo:  # another process may have converted some meanwhile
+            try:
+                ds._refuse_known(path, digest)
+            except AlreadyConvertedError as err:
+                report.refused.append((path, str(err)))
+                bar.update(1)
+            else:
+                kept.append((path, digest))
+        # a log without a readable summary gets no rows: reading it fails as with one worker
+        lengths = [planned_frames(path) or 0 for path, _ in kept]
+        staging.mkdir(exist_ok=True)
+        try:
+            ranges = ds.reserve(lengths, staging)
+            ctx = worker_context(["bevad.data.convert"], start_method)
+            done: dict[int, tuple] = {}
+            nxt = 0
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futures = {
+                    pool.submit(_write_worker, path, cfg, read, where): i
+                    for i, ((path, _), where) in enumerate(zip(kept, ranges, strict=True))
+                }
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    try:
+                        done[i] = fut.result()
+                    except Exception as err:  # a worker died (e.g. out of memory)
+                        error = f"worker failed: {type(err).__name__}: {err}"
+                        done[i] = (kept[i][0], None, 0, 0, None, error)
+                    bar.update(1)
+                    while nxt in done:  # commit in input order as far as the logs are done
+                        _commit(ds, ranges[nxt], kept[nxt][1], done.pop(nxt), report)
+                        nxt += 1
+        finally:
+            ds.finish()
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _commit(ds, where, digest: str, result: tuple, report: ConvertReport) -> None:
+    path, info, length, n_cam, note, error = result
+    if error is not None:
+        report.failed.append((path, error))
+        log.warning("skipping %s: %s", path, error)
+        return
+    try:
+        rec = ds.commit(where, length, n_cam, info, source=path, sha256=digest)
+    except AlreadyConvertedError as err:
+        report.refused.append((path, str(err)))
+        return
+    except DatasetError as err:
+        report.failed.append((path, str(err)))
+        return
+    if note is not None:
+        report.recovered.append((path, note))
+        log.warning("%s: %s", path, note)
+    report.converted.append(rec)
+    report.frames += rec.length
 
 
 def _check_out_dir(out: Path) -> None:

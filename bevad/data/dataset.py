@@ -29,11 +29,14 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import json
 import logging
 import math
 import os
+import shutil
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,6 +60,8 @@ __all__ = [
     "DatasetError",
     "EpisodeRecord",
     "FORMAT_VERSION",
+    "RowRange",
+    "write_rows",
 ]
 
 FORMAT_VERSION = 1
@@ -146,9 +151,8 @@ def _set_length(root: Path, length: int) -> None:
         _write_json(meta_path, meta)
 
 
-def _grow_memmap(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> None:
-    """Append ``rows`` to the memmap at ``root`` in place (``existing`` is its loaded view)."""
-    old = existing.batch_size[0]
+def _check_layout(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> dict:
+    """``rows``' leaf files under ``root``; refuses other keys, dtypes or trailing shapes."""
     ex_keys = set(_leaf_files(root, existing))
     new_files = _leaf_files(root, rows)
     if set(new_files) != ex_keys:
@@ -166,7 +170,20 @@ def _grow_memmap(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> 
             )
         if not path.is_file():
             raise DatasetError(f"dataset file {path} is missing; the dataset is damaged")
-        expected = old * math.prod(a.shape[1:]) * a.element_size()
+    return new_files
+
+
+def _row_bytes(t: torch.Tensor) -> int:
+    return math.prod(t.shape[1:]) * t.element_size()
+
+
+def _grow_memmap(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> None:
+    """Append ``rows`` to the memmap at ``root`` in place (``existing`` is its loaded view)."""
+    old = existing.batch_size[0]
+    new_files = _check_layout(root, existing, rows)
+    for key, path in new_files.items():
+        a, b = existing.get(key), rows.get(key)
+        expected = old * _row_bytes(a)
         with open(path, "r+b") as f:
             f.truncate(expected)  # drop bytes of an interrupted append
             f.seek(expected)
@@ -346,19 +363,8 @@ class BevADDataset:
         """
         with self.lock():
             self._reload_manifest()
-            prior = self.find_source(sha256)
-            if prior is not None:
-                raise AlreadyConvertedError(
-                    f"{source}: already converted into {self.root} as episode {prior.episode} "
-                    f"(from {prior.source}, sha256 {sha256[:12]}...); skipped. Remove it from the "
-                    "input list, or convert into a new --out"
-                )
-            n_cam = int(rows.get(K.OBS_INTRINSICS).shape[1])
-            contract = self.manifest.get("contract")
-            if contract is not None and int(contract["num_cameras"]) != n_cam:
-                raise DatasetError(
-                    f"{source}: {n_cam} cameras, but {self.root} holds {contract['num_cameras']}"
-                )
+            self._refuse_known(source, sha256)
+            n_cam = self._check_cameras(rows, source)
             validate_rows(
                 rows,
                 self.config.contract(n_cam),
@@ -372,36 +378,236 @@ class BevADDataset:
             frames_dir = self.root / FRAMES
             if start == 0:
                 if frames_dir.exists():
-                    import shutil
-
                     shutil.rmtree(frames_dir)  # leftovers of an interrupted first append
                 rows.memmap(frames_dir, num_threads=0, copy_existing=True)
+                # every meta.json in the one format (the pool path's first commit writes it so)
+                _set_length(frames_dir, int(rows.batch_size[0]))
             else:
                 existing = TensorDict.load_memmap(frames_dir)
                 if existing.batch_size[0] > start:
                     _set_length(frames_dir, start)
                     existing = TensorDict.load_memmap(frames_dir)
                 _grow_memmap(frames_dir, existing, rows)
-            record = EpisodeRecord(
-                episode=episode,
-                start=start,
-                length=int(rows.batch_size[0]),
-                source=str(source),
-                sha256=sha256,
-                scenario=str(info.scenario),
-                abilities=list(info.abilities),
-                parameters=_jsonable(dict(info.parameters)),
-                map_id=str(info.map_id),
-                seed=int(info.seed),
-                software_version=str(info.software_version),
-                converted_by=bevad.__version__,
-                outcome=_jsonable(dict(getattr(info, "outcome", {}) or {})),
-            )
-            self.manifest["episodes"].append(asdict(record))
-            self.manifest["num_frames"] = start + record.length
-            self.manifest["contract"] = {"num_cameras": n_cam}
-            self.manifest["software_version"] = bevad.__version__
-            _write_json(self.root / MANIFEST, self.manifest)
-            self._frames = None
+            record = self._add_record(episode, start, int(rows.batch_size[0]), info, source, sha256)
+            self._write_manifest(record, n_cam)
         log.debug("appended %s as episode %d (%d frames)", source, episode, record.length)
         return record
+
+    def _refuse_known(self, source: str, sha256: str) -> None:
+        prior = self.find_source(sha256)
+        if prior is not None:
+            raise AlreadyConvertedError(
+                f"{source}: already converted into {self.root} as episode {prior.episode} "
+                f"(from {prior.source}, sha256 {sha256[:12]}...); skipped. Remove it from the "
+                "input list, or convert into a new --out"
+            )
+
+    def _check_cameras(self, rows_or_count, source: str) -> int:
+        n_cam = (
+            rows_or_count
+            if isinstance(rows_or_count, int)
+            else int(rows_or_count.get(K.OBS_INTRINSICS).shape[1])
+        )
+        contract = self.manifest.get("contract")
+        if contract is not None and int(contract["num_cameras"]) != n_cam:
+            raise DatasetError(
+                f"{source}: {n_cam} cameras, but {self.root} holds {contract['num_cameras']}"
+            )
+        return n_cam
+
+    def _add_record(self, episode, start, length, info, source, sha256) -> EpisodeRecord:
+        return EpisodeRecord(
+            episode=episode,
+            start=start,
+            length=length,
+            source=str(source),
+            sha256=sha256,
+            scenario=str(info.scenario),
+            abilities=list(info.abilities),
+            parameters=_jsonable(dict(info.parameters)),
+            map_id=str(info.map_id),
+            seed=int(info.seed),
+            software_version=str(info.software_version),
+            converted_by=bevad.__version__,
+            outcome=_jsonable(dict(getattr(info, "outcome", {}) or {})),
+        )
+
+    def _write_manifest(self, record: EpisodeRecord, n_cam: int) -> None:
+        """The manifest gains ``record`` (the commit point: rows past it are not the dataset's)."""
+        self.manifest["episodes"].append(asdict(record))
+        self.manifest["num_frames"] = record.start + record.length
+        self.manifest["contract"] = {"num_cameras": n_cam}
+        self.manifest["software_version"] = bevad.__version__
+        _write_json(self.root / MANIFEST, self.manifest)
+        self._frames = None
+
+    # --- parallel writers: rows written in place by workers, committed here -----------------
+    def reserve(self, lengths: Sequence[int], staging: str | Path) -> list[RowRange]:
+        """Row ranges after the dataset's rows for episodes of ``lengths`` rows, in order.
+
+        Workers write each range themselves (:func:`write_rows`); :meth:`commit` then makes it
+        an episode, in order. Nothing is committed here: rows a worker wrote belong to the
+        dataset only once the manifest names them, so a worker or a parent that dies leaves the
+        dataset as it was (the next append drops the extra bytes). The caller holds
+        :meth:`lock` from here to the last commit and :meth:`finish`.
+
+        Args:
+            lengths: rows per episode (from each log's summary).
+            staging: a directory for one-row layout templates (when the dataset has no rows
+                yet, each worker writes one there and the first commit takes its layout).
+        """
+        self._reload_manifest()
+        start = int(self.manifest["num_frames"])
+        episode = len(self.manifest["episodes"])
+        frames_dir = self.root / FRAMES
+        if start == 0:
+            shutil.rmtree(frames_dir, ignore_errors=True)  # leftovers of an interrupted append
+            frames_dir.mkdir()
+        else:
+            self._truncate(start)
+        out = []
+        for i, n in enumerate(lengths):
+            template = str(Path(staging) / f"template_{i}") if start == 0 else None
+            out.append(RowRange(str(self.root), int(n), episode + i, template, offset=0))
+        offset = start
+        for i, r in enumerate(out):
+            out[i] = dataclasses.replace(r, offset=offset)
+            offset += r.length
+        return out
+
+    def commit(self, where: RowRange, length: int, n_cam: int, info, *, source: str, sha256: str):
+        """Make the ``length`` rows a worker wrote into ``where`` the next episode.
+
+        Ranges are committed in the order they were reserved. After one that never came (its
+        log failed), the rows move down to the end of the dataset and take the next episode
+        number, so the rows stay contiguous and the episodes numbered in order.
+
+        Raises:
+            AlreadyConvertedError, DatasetError: as :meth:`append` (the rows are then dropped).
+        """
+        self._refuse_known(source, sha256)
+        self._check_cameras(n_cam, source)
+        start = int(self.manifest["num_frames"])
+        episode = len(self.manifest["episodes"])
+        frames_dir = self.root / FRAMES
+        if start == 0:
+            if where.template is None:
+                raise DatasetError(f"{source}: no layout template for the first rows")
+            template = Path(where.template)
+            for meta in template.rglob("meta.json"):
+                target = frames_dir / meta.relative_to(template)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(meta, target)
+        if where.offset != start or where.episode != episode:
+            _move_rows(frames_dir, where.offset, start, length, episode)
+        _set_length(frames_dir, start + length)
+        record = self._add_record(episode, start, length, info, source, sha256)
+        self._write_manifest(record, n_cam)
+        log.debug("committed %s as episode %d (%d frames)", source, episode, length)
+        return record
+
+    def finish(self) -> None:
+        """After the last commit: drop rows past the manifest (ranges never committed)."""
+        self._reload_manifest()
+        if int(self.manifest["num_frames"]) > 0:
+            self._truncate(int(self.manifest["num_frames"]))
+        else:  # nothing committed: no rows, no layout
+            shutil.rmtree(self.root / FRAMES, ignore_errors=True)
+
+    def _truncate(self, length: int) -> None:
+        """Leaf files and shapes back to ``length`` rows (what an interrupted write added goes)."""
+        frames_dir = self.root / FRAMES
+        existing = TensorDict.load_memmap(frames_dir)
+        if existing.batch_size[0] != length:
+            _set_length(frames_dir, length)
+            existing = TensorDict.load_memmap(frames_dir)
+        for key, path in _leaf_files(frames_dir, existing).items():
+            with open(path, "r+b") as f:
+                f.truncate(length * _row_bytes(existing.get(key)))
+
+
+@dataclass(frozen=True)
+class RowRange:
+    """Rows ``[offset, offset + length)`` of a dataset's frames that one worker writes, as
+    episode ``episode``; ``template``: where it also writes a one-row copy of its rows (the
+    layout, for a dataset with no rows yet), else None."""
+
+    root: str
+    length: int
+    episode: int
+    template: str | None
+    offset: int = 0
+
+
+def _episode_key() -> tuple[str, ...]:
+    return (K.EPISODE,) if isinstance(K.EPISODE, str) else tuple(K.EPISODE)
+
+
+def _pwrite(path: Path, data: np.ndarray, offset: int) -> None:
+    view = memoryview(np.ascontiguousarray(data)).cast("B")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        while view:
+            n = os.pwrite(fd, view, offset)
+            view, offset = view[n:], offset + n
+    finally:
+        os.close(fd)
+
+
+def write_rows(rows: TensorDictBase, where: RowRange, *, source: str) -> int:
+    """In a worker: check one episode's rows and write them into their reserved range.
+
+    The rows are validated against the dataset's contract, their ``episode`` column set to the
+    planned episode, and each leaf written at its offset in the dataset's file (no staging
+    copy, nothing pickled back). Nothing is committed: :meth:`BevADDataset.commit` does that.
+
+    Returns:
+        The number of cameras of the rows.
+
+    Raises:
+        DatasetError: more rows than reserved, or keys/dtypes/shapes unlike the dataset's.
+        ContractError: rows that break the contract.
+    """
+    n = int(rows.batch_size[0])
+    if n > where.length:
+        raise DatasetError(
+            f"{source}: {n} rows, but its summary announced {where.length}; the log is "
+            "inconsistent (convert it with --workers 1)"
+        )
+    ds = BevADDataset(where.root)
+    n_cam = int(rows.get(K.OBS_INTRINSICS).shape[1])
+    contract = ds.manifest.get("contract")
+    if contract is not None and int(contract["num_cameras"]) != n_cam:
+        raise DatasetError(
+            f"{source}: {n_cam} cameras, but {ds.root} holds {contract['num_cameras']}"
+        )
+    validate_rows(
+        rows, ds.config.contract(n_cam), where=source, images=ds.config.images == "decoded"
+    )
+    rows = rows.clone(False)
+    rows.set(K.EPISODE, torch.full((n,), where.episode, dtype=torch.int64))
+    frames_dir = ds.root / FRAMES
+    if where.template is None:
+        files = _check_layout(frames_dir, TensorDict.load_memmap(frames_dir), rows)
+    else:
+        rows[:1].memmap(where.template, num_threads=0)
+        files = _leaf_files(frames_dir, rows)
+    for key, path in files.items():
+        leaf = rows.get(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _pwrite(path, leaf.contiguous().numpy(), where.offset * _row_bytes(leaf))
+    return n_cam
+
+
+def _move_rows(frames_dir: Path, src: int, dst: int, length: int, episode: int) -> None:
+    """Rows ``[src, src + length)`` to ``[dst, ...)`` (dst <= src) and their episode number."""
+    layout = TensorDict.load_memmap(frames_dir)
+    for key, path in _leaf_files(frames_dir, layout).items():
+        if src != dst:
+            rb = _row_bytes(layout.get(key))
+            mm = np.memmap(path, dtype=np.uint8, mode="r+")
+            mm[dst * rb : (dst + length) * rb] = mm[src * rb : (src + length) * rb]
+            mm.flush()
+            del mm
+    path = _leaf_files(frames_dir, layout)[_episode_key()]
+    _pwrite(path, np.full(length, episode, dtype=np.int64), dst * 8)
