@@ -154,8 +154,11 @@ def score_scenes(
                 bar.update(len(idx))
         else:
             ctx = mp.get_context("fork")
+            # the largest chunks first (a log's chunk is as large as its scenes): the small ones
+            # fill the gaps instead of one worker scoring a large log alone at the end
+            big_first = sorted(chunks, key=len, reverse=True)
             with ctx.Pool(min(workers, len(chunks)), initializer=_init_worker) as pool:
-                for idx, rows in zip(chunks, pool.imap(_score_chunk, chunks), strict=True):
+                for idx, rows in zip(big_first, pool.imap(_score_chunk, big_first), strict=True):
                     for i, row in zip(idx, rows, strict=True):
                         results[i] = row
                     bar.update(len(idx))

@@ -167,8 +167,10 @@ def load_scenes(
     logs = [p for p in files if p.suffix == ".mcap"]
     read = functools.partial(_read_world_log, stride=stride, cameras=cameras)
     if workers > 1 and len(logs) > 1:
+        # the largest logs first, so that no worker is left decoding a long one alone at the end
+        big_first = sorted(logs, key=lambda p: -p.stat().st_size)
         with mp.get_context("fork").Pool(min(workers, len(logs))) as pool:
-            world = dict(zip(logs, pool.imap(read, logs), strict=True))
+            world = dict(zip(big_first, pool.imap(read, big_first), strict=True))
     else:
         world = {}
     scenes: list[Scene] = []
