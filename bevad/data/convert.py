@@ -284,11 +284,7 @@ def convert_logs(
         except AlreadyConvertedError as err:  # another process appended it meanwhile
             report.refused.append((path, str(err)))
             return
-        if note is not None:
-            report.recovered.append((path, note))
-            log.warning("%s: %s", path, note)
-        report.converted.append(rec)
-        report.frames += rec.length
+        _converted(report, path, rec, note)
 
     bar = tqdm(total=len(todo), desc="convert", unit="log", disable=not progress)
     in_place = default_read and not recover and workers > 1 and len(todo) > 1
@@ -385,6 +381,15 @@ def _convert_in_place(ds, todo, cfg, read, workers, start_method, report, bar) -
             shutil.rmtree(staging, ignore_errors=True)
 
 
+def _converted(report: ConvertReport, path: str, rec, note: str | None) -> None:
+    """Book one converted log (and what was recovered of it) in the report."""
+    if note is not None:
+        report.recovered.append((path, note))
+        log.warning("%s: %s", path, note)
+    report.converted.append(rec)
+    report.frames += rec.length
+
+
 def _commit(ds, where, digest: str, result: tuple, report: ConvertReport) -> None:
     path, info, length, n_cam, note, error = result
     if error is not None:
@@ -399,11 +404,7 @@ def _commit(ds, where, digest: str, result: tuple, report: ConvertReport) -> Non
     except DatasetError as err:
         report.failed.append((path, str(err)))
         return
-    if note is not None:
-        report.recovered.append((path, note))
-        log.warning("%s: %s", path, note)
-    report.converted.append(rec)
-    report.frames += rec.length
+    _converted(report, path, rec, note)
 
 
 def _check_out_dir(out: Path) -> None:
