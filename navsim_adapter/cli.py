@@ -267,8 +267,6 @@ def run_score(args: argparse.Namespace) -> int:
     # Camera planners (a BevAD checkpoint) need the images and calibration of world logs.
     cameras = bool(getattr(planner, "requires_cameras", False))
     if args.metric_cache:
-        from navsim_adapter.compiled_cache import scenes_for_scoring
-
         log_scenes = (
             load_scenes(
                 args.scenes,
@@ -280,15 +278,7 @@ def run_score(args: argparse.Namespace) -> int:
             if args.scenes
             else None
         )
-        scenes, notes = scenes_for_scoring(
-            args.metric_cache,
-            log_scenes,
-            args.cache_module,
-            progress=not args.no_progress,
-            workers=workers,
-        )
-        for note in notes:
-            print(f"metric cache: {note}", file=sys.stderr)
+        scenes = _cached_scenes(args, log_scenes, workers)
     else:
         scenes = load_scenes(
             sources, stride=args.stride, map_provider=provider, cameras=cameras, workers=workers
@@ -505,7 +495,6 @@ def _run_two_stage(args: argparse.Namespace, cfg: ScorerConfig, workers: int, pr
 
 def _two_stage_navsim(args, cfg, planner, plans, workers, provider, cameras):
     """NAVSIM data: the mapping's tokens from the metric cache, stage-2 input from the pickles."""
-    from navsim_adapter.compiled_cache import scenes_for_scoring
     from navsim_adapter.scene_io import load_scenes
     from navsim_adapter.two_stage import (
         TwoStageError,
@@ -526,15 +515,7 @@ def _two_stage_navsim(args, cfg, planner, plans, workers, provider, cameras):
         if args.scenes
         else None
     )
-    scenes, notes = scenes_for_scoring(
-        args.metric_cache,
-        log_scenes,
-        args.cache_module,
-        progress=not args.no_progress,
-        workers=workers,
-    )
-    for note in notes:
-        print(f"metric cache: {note}", file=sys.stderr)
+    scenes = _cached_scenes(args, log_scenes, workers)
     by_token = {s.token: s for s in scenes}
     files = {}
     if args.synthetic_scenes:
@@ -562,3 +543,19 @@ def _two_stage_navsim(args, cfg, planner, plans, workers, provider, cameras):
         workers=workers,
         progress=not args.no_progress,
     )
+
+
+def _cached_scenes(args: argparse.Namespace, log_scenes, workers: int) -> list:
+    """The scenes of ``--metric-cache`` (with ``--scenes`` logs for their sensors), notes to stderr."""
+    from navsim_adapter.compiled_cache import scenes_for_scoring  # loaded only for a cache
+
+    scenes, notes = scenes_for_scoring(
+        args.metric_cache,
+        log_scenes,
+        args.cache_module,
+        progress=not args.no_progress,
+        workers=workers,
+    )
+    for note in notes:
+        print(f"metric cache: {note}", file=sys.stderr)
+    return scenes
