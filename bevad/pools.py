@@ -10,6 +10,11 @@ progress bar's monitor) are fine: the interpreter resets its locks after a fork.
 With ``OMP_NUM_THREADS=1`` importing numpy, OpenCV and torch starts no thread, so ``bevad
 collect`` and ``bevad convert`` fork; without it numpy's BLAS starts a thread pool at import and
 they use the forkserver.
+
+A worker that dies (killed, out of memory, ``os._exit``) breaks a ``ProcessPoolExecutor``: every
+job still in flight fails with ``BrokenProcessPool``, whichever one killed it. :func:`run_jobs`
+runs those jobs again one at a time, each in a fresh one-worker pool, so a death is charged to
+the job that causes it and the others complete.
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 
-__all__ = ["fork_is_safe", "worker_context"]
+__all__ = ["fork_is_safe", "run_jobs", "worker_context"]
 
 
 def fork_is_safe() -> bool:
@@ -45,3 +52,36 @@ def worker_context(preload: Sequence[str], start_method: str | None = None):
     if start_method == "forkserver":
         ctx.set_forkserver_preload(list(preload))
     return ctx
+
+
+def run_jobs(
+    fn: Callable,
+    jobs: Sequence[tuple],
+    *,
+    workers: int,
+    context,
+    initializer: Callable | None = None,
+) -> Iterator[tuple[int, object]]:
+    """``fn(*jobs[i])`` in a pool of ``workers`` processes: yields ``(i, result)`` as jobs finish,
+    ``(i, exception)`` for a job that raised or whose worker died. Jobs lost to another job's
+    dying worker are rerun alone afterwards (see the module docstring); an interrupted caller
+    leaves no queued job running."""
+    casualties: list[int] = []
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=initializer)
+    try:
+        futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
+        for fut in as_completed(futures):
+            try:
+                yield futures[fut], fut.result()
+            except BrokenProcessPool:
+                casualties.append(futures[fut])
+            except Exception as err:
+                yield futures[fut], err
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    for i in sorted(casualties):
+        with ProcessPoolExecutor(1, mp_context=context, initializer=initializer) as solo:
+            try:
+                yield i, solo.submit(fn, *jobs[i]).result()
+            except Exception as err:  # it died alone: this job killed its worker
+                yield i, err

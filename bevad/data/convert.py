@@ -23,8 +23,10 @@ every source log with its sha256, the conversion config and the software version
   straight into the dataset, into a range reserved from the frame count in the log's summary;
   the parent only commits the manifest, in input order, so the dataset is byte for byte the one
   a single worker makes. Rows are the dataset's only once the manifest names them: a worker or
-  a parent that dies leaves no half-committed episode. (A custom ``read`` or ``--recover``, where
-  the count is not known up front, stages each log's rows and the parent appends them.)
+  a parent that dies leaves no half-committed episode, and a dying worker costs only its own
+  log (the logs in flight beside it are converted again, :func:`bevad.pools.run_jobs`). (A
+  custom ``read`` or ``--recover``, where the count is not known up front, stages each log's rows
+  and the parent appends them.)
 """
 
 from __future__ import annotations
@@ -37,7 +39,6 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -56,7 +57,7 @@ from bevad.data.dataset import (
 from bevad.data.frames import ConvertConfig, episode_to_tensordict
 from bevad.data.targets import TargetConfig
 from bevad.logs.reader import skip_message
-from bevad.pools import worker_context
+from bevad.pools import run_jobs, worker_context
 
 log = logging.getLogger(__name__)
 
@@ -306,25 +307,19 @@ def convert_logs(
         digests = dict(todo)
         try:
             ctx = worker_context(["bevad.data.convert"], start_method)
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futures = {
-                    pool.submit(_stage_worker, path, cfg, read, str(staging / digest)): path
-                    for path, digest in todo
-                }
-                for fut in as_completed(futures):
-                    try:
-                        path, info, stage, note, error = fut.result()
-                    except Exception as err:  # a worker died (e.g. out of memory)
-                        path, info, stage, note = futures[fut], None, None, None
-                        error = f"worker failed: {type(err).__name__}: {err}"
-                    if error is not None:
-                        report.failed.append((path, error))
-                        log.warning("skipping %s: %s", path, error)
-                    else:
-                        rows = TensorDict.load_memmap(stage)
-                        _append(path, digests[path], info, rows, note)
-                        shutil.rmtree(stage, ignore_errors=True)
-                    bar.update(1)
+            jobs = [(path, cfg, read, str(staging / digest)) for path, digest in todo]
+            for i, result in run_jobs(_stage_worker, jobs, workers=workers, context=ctx):
+                if isinstance(result, BaseException):  # its worker died (e.g. out of memory)
+                    result = (todo[i][0], None, None, None, _worker_failed(result))
+                path, info, stage, note, error = result
+                if error is not None:
+                    report.failed.append((path, error))
+                    log.warning("skipping %s: %s", path, error)
+                else:
+                    rows = TensorDict.load_memmap(stage)
+                    _append(path, digests[path], info, rows, note)
+                    shutil.rmtree(stage, ignore_errors=True)
+                bar.update(1)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     bar.close()
@@ -360,25 +355,22 @@ def _convert_in_place(ds, todo, cfg, read, workers, start_method, report, bar) -
             ctx = worker_context(["bevad.data.convert"], start_method)
             done: dict[int, tuple] = {}
             nxt = 0
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futures = {
-                    pool.submit(_write_worker, path, cfg, read, where): i
-                    for i, ((path, _), where) in enumerate(zip(kept, ranges, strict=True))
-                }
-                for fut in as_completed(futures):
-                    i = futures[fut]
-                    try:
-                        done[i] = fut.result()
-                    except Exception as err:  # a worker died (e.g. out of memory)
-                        error = f"worker failed: {type(err).__name__}: {err}"
-                        done[i] = (kept[i][0], None, 0, 0, None, error)
-                    bar.update(1)
-                    while nxt in done:  # commit in input order as far as the logs are done
-                        _commit(ds, ranges[nxt], kept[nxt][1], done.pop(nxt), report)
-                        nxt += 1
+            jobs = [(path, cfg, read, where) for (path, _), where in zip(kept, ranges, strict=True)]
+            for i, result in run_jobs(_write_worker, jobs, workers=workers, context=ctx):
+                if isinstance(result, BaseException):  # its worker died (e.g. out of memory)
+                    result = (kept[i][0], None, 0, 0, None, _worker_failed(result))
+                done[i] = result
+                bar.update(1)
+                while nxt in done:  # commit in input order as far as the logs are done
+                    _commit(ds, ranges[nxt], kept[nxt][1], done.pop(nxt), report)
+                    nxt += 1
         finally:
             ds.finish()
             shutil.rmtree(staging, ignore_errors=True)
+
+
+def _worker_failed(err: BaseException) -> str:
+    return f"worker failed: {type(err).__name__}: {err}"
 
 
 def _converted(report: ConvertReport, path: str, rec, note: str | None) -> None:

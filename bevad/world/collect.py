@@ -35,7 +35,6 @@ import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -46,7 +45,7 @@ from tqdm.auto import tqdm
 from bevad.logs.reader import LogError, LogReader
 from bevad.logs.records import CameraSpec, EpisodeInfo, Frame, StaticScene
 from bevad.logs.writer import LogWriter
-from bevad.pools import worker_context
+from bevad.pools import run_jobs, worker_context
 from bevad.ray_cluster import RayUnavailableError, connect_ray
 from bevad.world.render import RenderConfig, Renderer
 from bevad.world.rig import RigConfig, build_rig
@@ -536,21 +535,14 @@ def _execute(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig
         for task in tasks:
             yield run_isolated(task, source, cfg)
         return
-    ctx = _mp_context()
-    with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init) as pool:
-        futures = {pool.submit(run_isolated, task, source, cfg): task for task in tasks}
-        try:
-            for fut in as_completed(futures):
-                try:
-                    yield fut.result()
-                except (
-                    Exception
-                ) as err:  # the worker itself died (e.g. killed): not its episode's log
-                    yield _failure(futures[fut], err, traceback.format_exc())
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+    jobs = [(task, source, cfg) for task in tasks]
+    for i, result in run_jobs(
+        run_isolated, jobs, workers=cfg.workers, context=_mp_context(), initializer=_worker_init
+    ):
+        if isinstance(result, BaseException):  # the worker itself died (e.g. killed)
+            tb = "".join(traceback.format_exception(result))
+            result = _failure(tasks[i], result, tb)
+        yield result
 
 
 def _execute_ray(tasks: list[EpisodeTask], source: EpisodeSource, cfg: CollectConfig):

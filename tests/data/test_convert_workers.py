@@ -105,8 +105,9 @@ _DIE = textwrap.dedent(
 @pytest.mark.slow
 def test_a_dead_worker_leaves_no_half_committed_rows(logs, tmp_path):
     """A worker killed after writing its rows (os._exit): its log is reported failed, the
-    dataset holds only whole committed episodes, equal to one worker converting just those, and
-    a rerun converts the rest."""
+    others (also those in flight when it died) are committed, the dataset holds only whole
+    committed episodes, equal to one worker converting just those, and a rerun converts the
+    rest."""
     (a, b, c, d), _ = logs
     out = tmp_path / "ds"
     env = dict(os.environ, OMP_NUM_THREADS="1")  # no native thread: fork is safe
@@ -119,7 +120,8 @@ def test_a_dead_worker_leaves_no_half_committed_rows(logs, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     kept = proc.stdout.split()
-    assert kept and kept[0] == a.name and b.name not in kept
+    # the logs in flight beside the dying one were converted again: only its own is lost
+    assert kept == [a.name, c.name, d.name]
     by_name = {p.name: p for p in (a, b, c, d)}
     ref = tmp_path / "ref"
     convert_logs([by_name[k] for k in kept], ref, CFG, progress=False)
