@@ -241,9 +241,7 @@ def _split(args: argparse.Namespace):
 
 def run_score(args: argparse.Namespace) -> int:
     from navsim_adapter.baselines import load_planner
-    from navsim_adapter.runner import format_summary, score_scenes, write_results_csv
-    from navsim_adapter.scene_io import load_scenes
-    from navsim_adapter.submission import read_submission
+    from navsim_adapter.runner import format_summary, write_results_csv
 
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
@@ -261,11 +259,101 @@ def run_score(args: argparse.Namespace) -> int:
     if args.two_stage or args.two_stage_split or args.synthetic_scenes:
         return _run_two_stage(args, cfg, workers, provider)
     split, sources, select = _split(args)
-    planner = plans = None
+    planner = None
     if args.planner:
         planner = load_planner(args.planner)
     # Camera planners (a BevAD checkpoint) need the images and calibration of world logs.
     cameras = bool(getattr(planner, "requires_cameras", False))
+    logs = _logs_to_score_apart(args, planner, select, sources, workers)
+    if logs is not None:
+        rows = _score_logs_apart(args, cfg, planner, logs, cameras, workers)
+    else:
+        rows = _score_loaded(args, cfg, planner, select, sources, provider, cameras, workers)
+    out = write_results_csv(rows, args.out, cfg)
+    print(format_summary(rows, cfg))
+    print(f"per-scene results: {out}")
+    bad = [r for r in rows if not r["valid"]]
+    for r in bad[:10]:
+        print(f"  invalid {r['token']}: {r['error']}", file=sys.stderr)
+    if len(bad) > 10:
+        print(f"  ... and {len(bad) - 10} more in {out}.errors.csv", file=sys.stderr)
+    if args.leaderboard:
+        from navsim_adapter.leaderboard import Leaderboard, read_results
+
+        results = read_results(out)
+        name = args.name or args.planner or Path(args.submission).stem
+        config = {
+            "planner": args.planner,
+            "submission": args.submission,
+            "navsim_exact": cfg.navsim_exact,
+            "solver": args.solver,
+        }
+        Leaderboard(args.leaderboard).add(
+            name,
+            results.version,
+            split,
+            results.metrics,
+            num_scenes=results.num_scenes,
+            scene_set=results.scene_set,
+            config=config,
+        )
+        print(f"added {name!r} to {args.leaderboard}")
+    return 0
+
+
+def _logs_to_score_apart(args, planner, select, sources, workers: int) -> list | None:
+    """The world logs to read and score one per worker (:func:`navsim_adapter.runner.score_logs`),
+    or None where the scenes must first be loaded here: one worker, Ray, a metric cache, a split
+    that selects scenes, a submission (its tokens are checked against the scenes first), a
+    planner that plans in this process, or sources that are not all world logs."""
+    from navsim_adapter.scene_io import world_logs_only
+
+    if (
+        workers < 2
+        or args.backend != "process"
+        or args.metric_cache
+        or select is not None
+        or planner is None
+        or getattr(planner, "plan_in_process", False)
+    ):
+        return None
+    logs = world_logs_only(sources)
+    return logs if logs is not None and len(logs) > 1 else None
+
+
+def _score_logs_apart(args, cfg, planner, logs, cameras: bool, workers: int) -> list[dict]:
+    from navsim_adapter.runner import score_logs
+    from navsim_adapter.scene import SceneError
+    from navsim_adapter.scene_io import world_log_reader
+    from navsim_adapter.submission import read_submission
+
+    tokens, rows = score_logs(
+        logs,
+        world_log_reader(stride=args.stride, cameras=cameras),
+        planner=planner,
+        cfg=cfg,
+        references=read_submission(args.references) if args.references else None,
+        workers=workers,
+        chunk_size=args.chunk_size,
+        progress=not args.no_progress,
+    )
+    if len(set(tokens)) != len(tokens):
+        dup = sorted({t for t in tokens if tokens.count(t) > 1})[:5]
+        raise SceneError(f"duplicate scene tokens {dup}: a source was given twice?")
+    if not rows:
+        raise ValueError(
+            f"no scenes in {args.scenes}: logs too short (a scene needs 1.5 s history + 5 s future)?"
+        )
+    return rows
+
+
+def _score_loaded(args, cfg, planner, select, sources, provider, cameras: bool, workers: int):
+    """Rows of the scenes loaded here first (every source kind, submissions, metric caches)."""
+    from navsim_adapter.runner import score_scenes
+    from navsim_adapter.scene_io import load_scenes
+    from navsim_adapter.submission import read_submission
+
+    plans = None
     if args.metric_cache:
         log_scenes = (
             load_scenes(
@@ -320,7 +408,7 @@ def run_score(args: argparse.Namespace) -> int:
         # A torch planner plans here, once, in batches; worker processes only score.
         plans = dict(zip([s.token for s in scenes], planner.plan_batch(scenes), strict=True))
         planner = None
-    rows = score_scenes(
+    return score_scenes(
         scenes,
         planner=planner,
         plans=plans,
@@ -332,36 +420,6 @@ def run_score(args: argparse.Namespace) -> int:
         chunk_size=args.chunk_size,
         progress=not args.no_progress,
     )
-    out = write_results_csv(rows, args.out, cfg)
-    print(format_summary(rows, cfg))
-    print(f"per-scene results: {out}")
-    bad = [r for r in rows if not r["valid"]]
-    for r in bad[:10]:
-        print(f"  invalid {r['token']}: {r['error']}", file=sys.stderr)
-    if len(bad) > 10:
-        print(f"  ... and {len(bad) - 10} more in {out}.errors.csv", file=sys.stderr)
-    if args.leaderboard:
-        from navsim_adapter.leaderboard import Leaderboard, read_results
-
-        results = read_results(out)
-        name = args.name or args.planner or Path(args.submission).stem
-        config = {
-            "planner": args.planner,
-            "submission": args.submission,
-            "navsim_exact": cfg.navsim_exact,
-            "solver": args.solver,
-        }
-        Leaderboard(args.leaderboard).add(
-            name,
-            results.version,
-            split,
-            results.metrics,
-            num_scenes=results.num_scenes,
-            scene_set=results.scene_set,
-            config=config,
-        )
-        print(f"added {name!r} to {args.leaderboard}")
-    return 0
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ import math
 import multiprocessing as mp
 import os
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from bevad.ray_cluster import RayUnavailableError, connect_ray
 from navsim_adapter.pdms import ScorerConfig, average_row, score_batch
 from navsim_adapter.scene import Scene
 
-__all__ = ["format_summary", "score_scenes", "write_results_csv"]
+__all__ = ["format_summary", "score_logs", "score_scenes", "write_results_csv"]
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,86 @@ class _PlannerFailure:
 
 def _init_worker() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _read_and_score(path) -> tuple[list[str], list[dict]]:
+    """A worker of :func:`score_logs`: one log read and scored here, ``(tokens, rows)`` back."""
+    scenes = _STATE["read"](path)
+    _STATE["scenes"] = scenes  # this worker's own copy of the state (forked)
+    rows: list[dict | None] = [None] * len(scenes)
+    for idx in _chunks(scenes, _STATE["chunk_size"]):
+        for i, row in zip(idx, _score_chunk(idx), strict=True):
+            rows[i] = row
+    return [s.token for s in scenes], rows
+
+
+def score_logs(
+    paths: Sequence[str | Path],
+    read,
+    *,
+    planner=None,
+    plans: Mapping[str, np.ndarray] | None = None,
+    cfg: ScorerConfig | None = None,
+    references: Mapping[str, np.ndarray] | None = None,
+    workers: int = 2,
+    chunk_size: int = 64,
+    progress: bool = True,
+) -> tuple[list[str], list[dict]]:
+    """Read and score each log in one worker process; only the rows travel back.
+
+    The rows are those of ``score_scenes(scenes, ...)`` on every log's ``read(path)`` scenes in
+    ``paths`` order (chunks are formed per log either way), but no scene is pickled to the
+    parent and then to a second pool: a worker scores the scenes it has just read, with the
+    map indexes its read built. Logs go to the pool largest file first.
+
+    Args:
+        paths: log files, each of one log (distinct log names: chunks are formed per log).
+        read: ``read(path) -> list[Scene]``, run in the workers (forked: it, the planner, the
+            plans and the references are not pickled).
+        planner: a planner, run in the workers; or give ``plans``.
+        plans: precomputed plans by token.
+        cfg: scorer configuration.
+        references: explicit EP references by token.
+        workers: processes.
+        chunk_size: scenes per :func:`~navsim_adapter.pdms.score_batch` call, as in
+            :func:`score_scenes`.
+        progress: a tqdm bar over the logs.
+
+    Returns:
+        ``(tokens, rows)``: every scene's token and its row, in ``paths`` then scene order.
+    """
+    if (planner is None) == (plans is None):
+        raise ValueError("give exactly one of planner= or plans=")
+    paths = list(paths)
+    big_first = sorted(range(len(paths)), key=lambda i: -Path(paths[i]).stat().st_size)
+    _STATE.update(
+        read=read,
+        planner=planner,
+        plans=plans,
+        cfg=cfg or ScorerConfig(),
+        refs=references,
+        chunk_size=chunk_size,
+    )
+    results: dict[int, tuple[list[str], list[dict]]] = {}
+    bar = tqdm(total=len(paths), desc="score", unit="log", disable=not progress)
+    try:
+        # a worker that dies fails the run (BrokenProcessPool) instead of leaving a log unscored
+        pool = ProcessPoolExecutor(
+            min(workers, len(paths)), mp_context=mp.get_context("fork"), initializer=_init_worker
+        )
+        try:
+            futures = {pool.submit(_read_and_score, paths[i]): i for i in big_first}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                bar.update(1)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        bar.close()
+        _STATE.clear()
+    tokens = [t for i in range(len(paths)) for t in results[i][0]]
+    rows = [r for i in range(len(paths)) for r in results[i][1]]
+    return tokens, rows
 
 
 def score_scenes(

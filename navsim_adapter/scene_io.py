@@ -139,6 +139,22 @@ def _read_world_log(path: Path, *, stride: int, cameras: bool) -> list[Scene]:
     return scene_reader(".mcap")(path, stride=stride, cameras=cameras)
 
 
+def world_log_reader(*, stride: int = 5, cameras: bool = False) -> Callable[[Path], list[Scene]]:
+    """``read(path) -> scenes`` of one world log, as :func:`load_scenes` reads it (picklable)."""
+    return functools.partial(_read_world_log, stride=stride, cameras=cameras)
+
+
+def world_logs_only(paths: Iterable[str | Path]) -> list[Path] | None:
+    """The files of ``paths`` if every one is a world log (``.mcap``) with its own log name
+    (file stem), else None: then each log's scenes can be read and scored apart
+    (:func:`navsim_adapter.runner.score_logs`)."""
+    files = _expand(paths)
+    stems = [p.stem for p in files]
+    if any(p.suffix != ".mcap" for p in files) or len(set(stems)) != len(stems):
+        return None
+    return files
+
+
 def load_scenes(
     paths: Iterable[str | Path],
     *,
@@ -165,7 +181,7 @@ def load_scenes(
     """
     files = list(_expand(paths))
     logs = [p for p in files if p.suffix == ".mcap"]
-    read = functools.partial(_read_world_log, stride=stride, cameras=cameras)
+    read = world_log_reader(stride=stride, cameras=cameras)
     if workers > 1 and len(logs) > 1:
         # the largest logs first, so that no worker is left decoding a long one alone at the end
         big_first = sorted(logs, key=lambda p: -p.stat().st_size)

@@ -101,3 +101,29 @@ def test_world_logs_read_by_a_pool_equal_the_serial_read(tmp_path):
         np.testing.assert_array_equal(a.human_future, b.human_future)
         np.testing.assert_array_equal(a.observation.xy, b.observation.xy)
         assert a.route_lane_ids == b.route_lane_ids
+
+
+def test_score_workers_read_and_score_each_log_and_give_the_one_worker_csv(tmp_path, monkeypatch):
+    """``bevad score --workers 2`` on world logs scores each log in the worker that read it (no
+    scene is loaded in the parent) and writes the CSV of one worker byte for byte, with a
+    chunk size that splits a log into several chunks."""
+    import navsim_adapter.scene_io as scene_io
+    from bevad.cli import main
+    from bevad.logs.writer import write_episode
+
+    logs = tmp_path / "logs"
+    for i, (town, n) in enumerate((("town02", 60), ("town03", 110), ("town01", 80))):
+        info, frames, road_map = world_episode(town, num_frames=n)
+        write_episode(logs / f"ep{i}.mcap", info, frames, road_map.to_dict())
+    argv = ["score", "--scenes", str(logs), "--planner", "constant_velocity", "--no-progress"]
+    argv += ["--chunk-size", "4"]
+    assert main([*argv, "--out", str(tmp_path / "one.csv"), "--workers", "1"]) == 0
+
+    def no_parent_loading(*args, **kwargs):
+        raise AssertionError("the scenes were loaded in the parent")
+
+    monkeypatch.setattr(scene_io, "load_scenes", no_parent_loading)
+    assert main([*argv, "--out", str(tmp_path / "two.csv"), "--workers", "2"]) == 0
+    one, two = (tmp_path / "one.csv").read_bytes(), (tmp_path / "two.csv").read_bytes()
+    assert one.count(b"\n") > 10  # header, scenes of all three logs, the average
+    assert two == one
