@@ -151,11 +151,11 @@ def _score(cfg: DemoConfig) -> dict:
     from bevad.policy import BevADPolicy
     from navsim_adapter.baselines import (
         ConstantVelocityPlanner,
-        EgoStatusMLP,
         EgoStatusMLPPlanner,
         HumanPlanner,
         ego_status_features,
     )
+    from navsim_adapter.ego_mlp import EgoStatusMLP
     from navsim_adapter.runner import score_scenes
 
     train_logs, held_logs = _split_logs(cfg)

@@ -20,17 +20,18 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import nn
 
 from navsim_adapter.plugins import PLANNER_LOADERS, load_entry_points
 from navsim_adapter.scene import AgentInput, Scene
 
+if TYPE_CHECKING:
+    from navsim_adapter.ego_mlp import EgoStatusMLP
+
 __all__ = [
     "ConstantVelocityPlanner",
-    "EgoStatusMLP",
     "EgoStatusMLPPlanner",
     "HumanPlanner",
     "PDMClosedPlanner",
@@ -108,102 +109,14 @@ def ego_status_features(agent_input: AgentInput) -> np.ndarray:
     ).astype(np.float32)
 
 
-class EgoStatusMLP(nn.Module):
-    """NAVSIM ``EgoStatusMLPAgent``: 8 inputs -> 3 hidden layers of 512 -> 8 x 3 poses.
-
-    Examples:
-        >>> model = EgoStatusMLP()
-        >>> tuple(model(torch.zeros(2, 8)).shape)
-        (2, 8, 3)
-    """
-
-    def __init__(self, hidden: int = 512, num_poses: int = 8) -> None:
-        super().__init__()
-        self.num_poses = num_poses
-        self.net = nn.Sequential(
-            nn.Linear(8, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, num_poses * 3),
-        )
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """``[B, 8]`` -> ``[B, num_poses, 3]``."""
-        return self.net(features).view(-1, self.num_poses, 3)
-
-    def fit(
-        self,
-        features: np.ndarray,
-        targets: np.ndarray,
-        *,
-        epochs: int = 10,
-        batch_size: int = 64,
-        lr: float = 1e-4,
-        seed: int = 0,
-    ) -> list[float]:
-        """Train with L1 loss and Adam (NAVSIM's recipe) on arrays.
-
-        Args:
-            features: ``[N, 8]`` from :func:`ego_status_features`.
-            targets: ``[N, 8, 3]`` logged future poses.
-            epochs: passes over the data.
-            batch_size: minibatch size.
-            lr: Adam learning rate (NAVSIM: 1e-4).
-            seed: shuffling seed.
-
-        Returns:
-            Mean loss per epoch.
-        """
-        x = torch.as_tensor(np.asarray(features), dtype=torch.float32)
-        y = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
-        if x.ndim != 2 or x.shape[1] != 8 or y.shape[1:] != (self.num_poses, 3) or len(x) != len(y):
-            raise ValueError(
-                f"EgoStatusMLP.fit: features {tuple(x.shape)} / targets {tuple(y.shape)}; expected "
-                f"[N, 8] and [N, {self.num_poses}, 3]"
-            )
-        opt = torch.optim.Adam(self.parameters(), lr=lr)
-        gen = torch.Generator().manual_seed(seed)
-        losses = []
-        self.train()
-        for _ in range(epochs):
-            perm = torch.randperm(len(x), generator=gen)
-            total = 0.0
-            for i in range(0, len(x), batch_size):
-                idx = perm[i : i + batch_size]
-                loss = torch.nn.functional.l1_loss(self(x[idx]), y[idx])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-            losses.append(total / len(x))
-        self.eval()
-        return losses
-
-    def save(self, path: str | Path) -> Path:
-        from safetensors.torch import save_file
-
-        path = Path(path)
-        save_file(self.state_dict(), str(path))
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> EgoStatusMLP:
-        from safetensors.torch import load_file
-
-        model = cls()
-        model.load_state_dict(load_file(str(path)))
-        return model.eval()
-
-
 class EgoStatusMLPPlanner(Planner):
     """Runs an :class:`EgoStatusMLP` on the scenes' agent inputs."""
 
     name = "ego_mlp"
 
     def __init__(self, model: EgoStatusMLP | str | Path | None = None) -> None:
+        from navsim_adapter.ego_mlp import EgoStatusMLP  # torch, only for this planner
+
         if model is None:
             raise PlannerError(
                 "planner 'ego_mlp' needs weights: --planner ego_mlp:PATH.safetensors"
@@ -211,10 +124,22 @@ class EgoStatusMLPPlanner(Planner):
         self.model = model if isinstance(model, EgoStatusMLP) else EgoStatusMLP.load(model)
 
     def plan_batch(self, scenes: Sequence[Scene]) -> list[np.ndarray]:
+        import torch
+
         feats = np.stack([ego_status_features(s.get_agent_input()) for s in scenes])
         with torch.no_grad():
             out = self.model(torch.as_tensor(feats)).double().numpy()
         return list(out)
+
+
+def __getattr__(name: str):
+    # The ego-status MLP's network needs torch: it lives in navsim_adapter.ego_mlp, imported on
+    # first use, so that scoring the other planners (and their forked workers) never imports it.
+    if name == "EgoStatusMLP":
+        from navsim_adapter.ego_mlp import EgoStatusMLP
+
+        return EgoStatusMLP
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # -- registry ----------------------------------------------------------------------------------

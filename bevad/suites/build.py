@@ -299,7 +299,8 @@ def fit_ego_mlp(out: Path, episodes: int = 96, seed: int = MLP_SEED, epochs: int
     from bevad.world.maps import TRAIN_MAPS
     from bevad.world.routes import sample_instances
     from bevad.world.sim import simulate_episode
-    from navsim_adapter.baselines import EgoStatusMLP, ego_status_features
+    from navsim_adapter.baselines import ego_status_features
+    from navsim_adapter.ego_mlp import EgoStatusMLP
 
     torch.manual_seed(seed)
     feats, targets = [], []

@@ -67,3 +67,22 @@ def test_checkpoint_loader_hook(tmp_path):
     assert isinstance(load_planner(str(ckpt)), Fake)
     with pytest.raises(PlannerError, match="ego_mlp' needs weights"):
         load_planner("ego_mlp")
+
+
+def test_the_planners_without_a_model_import_no_torch():
+    """Scoring the built-in planners (and its forked workers) never imports torch: only the
+    ego-status MLP needs it (``navsim_adapter.ego_mlp``, still reachable from baselines)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from navsim_adapter.baselines import load_planner\n"
+        "import navsim_adapter.cli, navsim_adapter.runner, navsim_adapter.scene_io\n"
+        "for name in ('constant_velocity', 'human', 'pdm_closed'):\n"
+        "    load_planner(name)\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n"
+        "from navsim_adapter.baselines import EgoStatusMLP\n"
+        "assert EgoStatusMLP.__module__ == 'navsim_adapter.ego_mlp'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
