@@ -188,6 +188,9 @@ def main() -> None:
                     results["convert_digest"] = digest
                 row = {"wall_s": wall, "cpu_s": cpu, "parent_cpu_s": parent, "load_before": load}
                 results.setdefault(what, {}).setdefault(workers, []).append(row)
+                if args.json:  # so far, in case the run is stopped before the summary
+                    partial = {k: v for k, v in results.items() if k != "convert_digest"}
+                    args.json.write_text(json.dumps({"frames": frames, "results": partial}))
                 print(f"round {rnd} {what:8s} workers={workers}: {wall:7.1f} s wall, "
                       f"{cpu:7.1f} s CPU, parent {parent or 0:5.1f} s (load {load:.1f})",
                       flush=True)  # fmt: skip
