@@ -3,6 +3,8 @@
 Workers are forked, so they see the scenes without pickling them; each chunk plans (when a
 planner is given) and scores its scenes in one vectorised :func:`~navsim_adapter.pdms.score_batch`
 call. Chunks are formed per log so EPDMS's extended comfort finds the previous frame.
+:func:`score_logs` reads and scores each world log in the same worker instead (``bevad score
+--workers N`` on logs): only the rows come back, the same rows.
 
 Examples:
     >>> from navsim_adapter.testing import straight_scene
