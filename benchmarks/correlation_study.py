@@ -309,7 +309,7 @@ def run_open(args) -> None:
         for sc in (g.original, g.previous, *[x for pair in g.synthetic for x in pair]):
             if sc is not None:
                 every.setdefault(sc.token, sc)
-    refs_path = out / "open" / f"pdm_references{'_cam' if cameras else ''}.npz"
+    refs_path = out / "open" / "pdm_references.npz"  # the same scenes with or without images
     refs = dict(np.load(refs_path)) if refs_path.exists() else {}
     todo_refs = [sc for t, sc in every.items() if t not in refs]
     if todo_refs:
