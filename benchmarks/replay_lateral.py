@@ -33,12 +33,14 @@ def main(argv=None) -> int:
     p.add_argument("--policy", required=True, help="saved policy directory")
     p.add_argument("--dataset", required=True, help="converted dataset (e.g. the training data)")
     p.add_argument("--stride", type=int, default=2, help="frames between planning calls")
+    p.add_argument("--episodes", type=int, default=None, help="at most this many episodes")
+    p.add_argument("--every", type=int, default=1, help="every k-th episode of the dataset")
     args = p.parse_args(argv)
     torch.set_grad_enabled(False)
     policy = BevADPolicy.from_pretrained(args.policy).eval()
     ds = BevADDataset(args.dataset)
     planned, logged = [], []
-    for e in range(len(ds.episodes)):
+    for e in list(range(0, len(ds.episodes), args.every))[: args.episodes]:
         ep = ds.episode(e)
         for i in range(0, ep.shape[0], args.stride):
             td = ep[i : i + 1].clone()
