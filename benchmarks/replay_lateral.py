@@ -10,7 +10,8 @@ it has seen; ``benchmarks/plan_vs_expert.py`` says what it does on the states it
     python benchmarks/replay_lateral.py --policy CKPT --dataset runs/of/data --stride 2
 
 Prints JSON: frames, least-squares slope of planned on logged lateral, correlation, mean absolute
-error and the mean absolute logged lateral (metres).
+error and the mean absolute logged lateral (metres); the mean planned and logged speed 1 s ahead
+and their mean absolute difference (m/s).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from bevad.policy import BevADPolicy
 from tensordict_specs import keys as K
 
 AT = 9  # path point 10 m ahead (points 1 m apart)
+AT_T = 4  # trajectory step 1.0 s ahead (steps 0.2 s apart)
 
 
 def main(argv=None) -> int:
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
     torch.set_grad_enabled(False)
     policy = BevADPolicy.from_pretrained(args.policy).eval()
     ds = BevADDataset(args.dataset)
-    planned, logged = [], []
+    planned, logged, v_plan, v_log = [], [], [], []
     for e in list(range(0, len(ds.episodes), args.every))[: args.episodes]:
         ep = ds.episode(e)
         for i in range(0, ep.shape[0], args.stride):
@@ -49,7 +51,10 @@ def main(argv=None) -> int:
             if bool(ep[i].get(K.TARGET_PATH_VALID)[AT]):
                 planned.append(float(out.get(K.PLAN_PATH)[0, AT, 1]))
                 logged.append(float(ep[i].get(K.TARGET_PATH)[AT, 1]))
-    pl, lg = np.array(planned), np.array(logged)
+            if bool(ep[i].get(K.TARGET_TRAJECTORY_VALID)[AT_T]):
+                v_plan.append(float(out.get(K.PLAN_SPEED)[0, AT_T]))
+                v_log.append(float(ep[i].get(K.TARGET_SPEED)[AT_T]))
+    pl, lg, vp, vl = map(np.array, (planned, logged, v_plan, v_log))
     print(
         json.dumps(
             {
@@ -58,6 +63,9 @@ def main(argv=None) -> int:
                 "corr": round(float(np.corrcoef(pl, lg)[0, 1]), 3),
                 "mae_10m": round(float(np.abs(pl - lg).mean()), 3),
                 "mean_abs_logged_10m": round(float(np.abs(lg).mean()), 3),
+                "speed_1s_planned": round(float(vp.mean()), 3),
+                "speed_1s_logged": round(float(vl.mean()), 3),
+                "speed_1s_mae": round(float(np.abs(vp - vl).mean()), 3),
             }
         )
     )
