@@ -368,6 +368,15 @@ class CachedBEVDraws(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.cache = cache
         self.enabled = bool(augment)
+        if self.enabled and cache.num_draws == 2:
+            # measured (docs/study.md, section 9): the planner then sees one fixed transform per
+            # episode and never the plain frame, and fits steering half as well as without
+            log.warning(
+                "BEV cache %s has 2 draws: augmented training sees one fixed augmentation per "
+                "episode and never the un-augmented frame; build more draws (--draws 4) or "
+                "train with data.augment=false",
+                cache.path,
+            )
         self._starts = torch.tensor([e.start for e in dataset.episodes], dtype=torch.int64)
         self._generator = torch.Generator().manual_seed(int(seed))
         # Plain-tensor views of the memmaps: MemoryMappedTensor's Python-level __getitem__ cost

@@ -170,3 +170,22 @@ def test_stale_or_mismatched_cache_is_refused_by_name(cached, tmp_path):
         stale.setup()
     with pytest.raises(BEVCacheError, match=r"exists; pass --overwrite"):
         build_bev_cache(BevADPolicy.from_pretrained(ckpt), data, progress=False)
+
+
+def test_augmenting_from_a_two_draw_cache_warns(cached, caplog):
+    """At 2 draws augmented training sees one fixed transform per episode and never the plain
+    frame (docs/study.md, section 9): said once, when the sampler is built; 3 draws say nothing."""
+    from bevad.data.bev_cache import CachedBEVDraws
+    from bevad.data.dataset import BevADDataset
+
+    data, _ = cached
+    cache, dataset = BEVCache(data / "bev_cache" / "default"), BevADDataset(data)
+    with caplog.at_level("WARNING", logger="bevad.data.bev_cache"):
+        CachedBEVDraws(cache, dataset, augment=True)
+        assert not caplog.records
+        cache.info["draws"] = 2
+        CachedBEVDraws(cache, dataset, augment=False)
+        assert not caplog.records
+        CachedBEVDraws(cache, dataset, augment=True)
+    assert len(caplog.records) == 1 and "2 draws" in caplog.records[0].getMessage()
+    assert "--draws 4" in caplog.records[0].getMessage()
