@@ -35,7 +35,7 @@ exist in them. The worldbench routes are its first 16 (one per scenario), driven
   centre line from the ego's projection, speed from the current one towards the same target at
   +2 / -3 m/s^2.
 - ``bevad:<run>:<step>``: a BevAD checkpoint ``<runs>/<run>/train/checkpoints/<step>/pretrained_model``
-  (``--runs``, default the lead's ``/work/wt-learn/runs``, read only), open loop on the logged
+  (``--runs``, default ``runs/`` of the working directory, read only), open loop on the logged
   cameras, closed loop at its own image size; ``--seed`` seeds torch before sampling.
 
 Results are cached per planner and seed as JSON under ``--out`` (``open/<name>_s<seed>.json``,
@@ -59,7 +59,7 @@ import numpy as np
 
 log = logging.getLogger("correlation_study")
 
-RUNS = Path("/work/wt-learn/runs")
+RUNS = Path("runs")  # where docs/study.md trains its checkpoints
 OPEN_KEYS = ("PDMS", "EPDMS", "EPDMS_2stage", "L2_1s", "L2_2s", "L2_3s")
 CLOSED_KEYS = ("DS", "SR", "RC")
 CAMERA_PLANNERS = ("bevad:",)
