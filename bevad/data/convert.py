@@ -313,8 +313,7 @@ def convert_logs(
                     result = (todo[i][0], None, None, None, _worker_failed(result))
                 path, info, stage, note, error = result
                 if error is not None:
-                    report.failed.append((path, error))
-                    log.warning("skipping %s: %s", path, error)
+                    _skipped(report, path, error)
                 else:
                     rows = TensorDict.load_memmap(stage)
                     _append(path, digests[path], info, rows, note)
@@ -369,6 +368,12 @@ def _convert_in_place(ds, todo, cfg, read, workers, start_method, report, bar) -
             shutil.rmtree(staging, ignore_errors=True)
 
 
+def _skipped(report: ConvertReport, path: str, error: str) -> None:
+    """Book one log a worker could not convert (it is reported and the others go on)."""
+    report.failed.append((path, error))
+    log.warning("skipping %s: %s", path, error)
+
+
 def _worker_failed(err: BaseException) -> str:
     return f"worker failed: {type(err).__name__}: {err}"
 
@@ -385,8 +390,7 @@ def _converted(report: ConvertReport, path: str, rec, note: str | None) -> None:
 def _commit(ds, where, digest: str, result: tuple, report: ConvertReport) -> None:
     path, info, length, n_cam, note, error = result
     if error is not None:
-        report.failed.append((path, error))
-        log.warning("skipping %s: %s", path, error)
+        _skipped(report, path, error)
         return
     try:
         rec = ds.commit(where, length, n_cam, info, source=path, sha256=digest)
