@@ -50,6 +50,8 @@ TINY_DEFAULTS = ("data.batch_size=2", "data.snippet_length=4", "num_threads=1")
 PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+#: top-level parts of a policy's weights that ``init_parts`` can name
+POLICY_PARTS = ("perception", "detection", "tokenizer", "planner")
 
 
 def _require(where: str, value, ok: bool, rule: str) -> None:
@@ -151,6 +153,10 @@ class TrainConfig:
             detection kept as an auxiliary task).
         freeze_bev: freeze the perception stack (image backbone + BEV encoder) and detection.
         init_from: a checkpoint whose weights start this run (stage 2 after stage 1).
+        init_parts: which parts of ``init_from`` to load (``perception``, ``detection``,
+            ``tokenizer``, ``planner``); empty: every tensor whose name and shape fit. A stage-2
+            ablation that must start its tokenizer and planner fresh from an end-to-end run loads
+            ``[perception, detection]``.
         steps: optimizer steps.
         log_every: steps between logged scalars.
         val_every: steps between validations (0 disables).
@@ -181,6 +187,7 @@ class TrainConfig:
     stage: str = "joint"
     freeze_bev: bool = False
     init_from: str = ""
+    init_parts: list[str] = field(default_factory=list)
     steps: int = 100
     log_every: int = 10
     val_every: int = 50
@@ -201,6 +208,10 @@ class TrainConfig:
         _choice("precision", self.precision, PRECISIONS)
         _choice("device", self.device, DEVICES)
         _choice("logger", self.logger, LOGGERS)
+        for part in self.init_parts:
+            _choice("init_parts", part, POLICY_PARTS)
+        if self.init_parts and not self.init_from:
+            raise ConfigError(f"init_parts = {list(self.init_parts)} needs init_from")
         for name in ("steps", "log_every", "save_every", "val_batches"):
             _require(name, getattr(self, name), getattr(self, name) > 0, "> 0")
         _require("val_every", self.val_every, self.val_every >= 0, ">= 0 (0 disables)")

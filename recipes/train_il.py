@@ -241,10 +241,16 @@ class ILRecipe:
         """
         ck = load_checkpoint(self.cfg.init_from)
         own = policy.state_dict()
-        fits = {k: v for k, v in ck["model_state"].items() if k in own and own[k].shape == v.shape}
+        parts = set(self.cfg.init_parts)
+        fits = {
+            k: v
+            for k, v in ck["model_state"].items()
+            if k in own and own[k].shape == v.shape and (not parts or k.split(".")[1] in parts)
+        }
         if not fits:
             raise CheckpointError(
                 f"init_from={self.cfg.init_from}: none of its weights fit this policy"
+                + (f" (init_parts={sorted(parts)})" if parts else "")
             )
         policy.load_state_dict(fits, strict=False)
         skipped = sorted(set(own) - set(fits))

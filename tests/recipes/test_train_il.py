@@ -175,6 +175,36 @@ def test_init_from_keeps_mismatched_stages_fresh(tiny_dataset, tmp_path, caplog)
     assert perception and all(torch.equal(pre[k], got[k]) for k in perception)
 
 
+def test_init_parts_loads_only_the_named_parts(tiny_dataset, tmp_path):
+    recipe_main(_cfg(tiny_dataset, tmp_path / "e2e", "steps=1"))  # every part trained
+    pre = load_checkpoint_weights(tmp_path / "e2e")
+    cfg = _cfg(
+        tiny_dataset, tmp_path / "s2", "steps=1", "stage=planning", "freeze_bev=true",
+        f"init_from={tmp_path / 'e2e'}", "init_parts=[perception,detection]",
+    )  # fmt: skip
+    recipe = ILRecipe(cfg)
+    recipe.setup()
+    got = recipe.policy.state_dict()
+    for part, loaded in (("perception", True), ("detection", True), ("tokenizer", False),
+                         ("planner", False)):  # fmt: skip
+        keys = [k for k in pre if k.startswith(f"module.{part}.")]
+        assert keys, part
+        same = [torch.equal(pre[k], got[k]) for k in keys]
+        assert all(same) if loaded else not all(same), part
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["init_from=runs/x", "init_parts=[backbone]"], "init_parts = 'backbone' is not one of"),
+        (["init_parts=[perception]"], "needs init_from"),
+    ],
+)
+def test_init_parts_errors_name_the_problem(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_train_config("point_path_speed", overrides)
+
+
 def test_tiny_shrinks_the_batch_unless_overridden():
     cfg = load_train_config("bevad_m", ["tiny=true"])
     assert (cfg.data.batch_size, cfg.data.snippet_length, cfg.num_threads) == (2, 4, 1)
