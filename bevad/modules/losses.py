@@ -172,10 +172,14 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
             name = GROUP_LOSS_NAMES[g]
             out[name] = out.get(name, 0.0) + term
         aux = flat.get(k.aux_path, None)
-        if aux is not None and k.aux_path_target in flat.keys(True):
-            out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(
-                aux, flat.get(k.aux_path_target), flat.get(k.aux_path_valid, None)
-            )
+        target, target_valid = self._aux_target(flat)
+        if aux is not None and target is not None:
+            if aux.shape != target.shape:
+                raise ContractError(
+                    [f"{K.key_name(k.aux_path)}: {tuple(aux.shape)} against its target "
+                     f"{tuple(target.shape)}"], "BevADLoss",
+                )  # fmt: skip
+            out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(aux, target, target_valid)
         if self.detection_config is not None:
             det = detection_losses(
                 flat.get(k.det_layer_logits),
@@ -188,6 +192,21 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
             )
             out.update({name: w.det_weight * v for name, v in det.items()})
         return TensorDict(out, batch_size=[])
+
+    def _aux_target(self, flat: TensorDictBase):
+        """What the deformable layer's intermediate metric path is supervised with: the points
+        its queries stand for. Path + speed: the GT path. A trajectory representation (whose
+        first group, the one the layer decodes, is the trajectory): the GT trajectory's
+        positions, not the 1 m path (the two have different lengths and meanings)."""
+        rep, k = self.representation, self.tensor_keys
+        if rep.path_group == "path":
+            key, mask = k.aux_path_target, k.aux_path_valid
+        else:
+            key, mask = rep.target_keys[rep.path_group]
+        if key not in flat.keys(True):
+            return None, None
+        valid = flat.get(mask, None) if mask is not None else None
+        return flat.get(key)[..., :2], valid
 
 
 _OPTIONAL = {K.TARGET_PATH_VALID, K.TARGET_TRAJECTORY_VALID, K.TARGET_NAVSIM_TRAJECTORY_VALID}

@@ -59,6 +59,28 @@ def test_entangled_uses_loss_traj():
     assert out["loss_traj"].item() == pytest.approx(100.0)
 
 
+def test_entangled_aux_path_is_supervised_by_the_trajectory_positions():
+    # The deformable layer decodes the trajectory queries' points: their target is the GT
+    # trajectory's (x, y), not the 30-point 1 m path (which a disentangled batch also carries).
+    rep = EntangledRepresentation()
+    traj = torch.zeros(2, 15, 3)
+    traj[..., 0] = torch.arange(1.0, 16.0)
+    td = TensorDict(
+        {K.TARGET_TRAJECTORY: traj, K.TARGET_PATH: torch.zeros(2, 30, 2),
+         K.PLAN_NORMALIZED + ("trajectory",): torch.zeros(2, 15, 4),
+         K.PLAN_AUX_PATH: traj[..., :2] + torch.tensor([0.5, 2.0])}, [2],
+    )  # fmt: skip
+    valid = torch.ones(2, 15, dtype=torch.bool)
+    valid[:, 10:] = False
+    td[K.TARGET_TRAJECTORY_VALID] = valid
+    out = BevADLoss(rep, LossConfig(aux_path_weight=1.0))(td)
+    # per point 0.5 * 0.5^2 + (2 - 0.5) = 1.625; the masked steps do not count
+    assert out["loss_path_aux"].item() == pytest.approx(1.625)
+    td[K.PLAN_AUX_PATH] = torch.zeros(2, 30, 2)
+    with pytest.raises(ContractError, match=r"plan.aux_path: \(2, 30, 2\) against its target"):
+        BevADLoss(rep)(td)
+
+
 def test_detection_terms_and_missing_keys():
     rep, td = _plan_td((2,))
     with pytest.raises(
