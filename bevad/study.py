@@ -12,11 +12,20 @@ The paper's ablations train planners on a frozen, pre-trained BEV (stage 2); so 
    ``--perception RUN`` to reuse one;
 3. the frozen-BEV feature cache of that perception (:mod:`bevad.data.bev_cache`);
 4. planner runs from the cache (``point_path_speed`` / ``diffusion_path_speed``, ``tiny=true``),
-   one per (planner, data size): data sizes are the cumulative scaling splits ``scaling_k`` of the
-   training episodes; the runs on the largest size save checkpoints along the way (the steps axis);
-5. every checkpoint is scored open loop (PDMS on the evaluation scenes) and closed loop (DS on
-   the evaluation routes), with constant velocity and the expert as reference lines;
-6. ``report.md``, ``results.json`` and four plots: PDMS and DS against steps and data size.
+   one per (planner, data size, seed): data sizes are the cumulative scaling splits ``scaling_k``
+   of the training episodes or the world's ``train_n``; ``--variants`` add the paper's tokenizer
+   and representation ablations on the largest size; the runs on the largest size save
+   checkpoints along the way (the steps axis); tokenizer and planner start fresh, only stage 1's
+   perception and detection are loaded;
+5. every checkpoint is scored open loop (PDMS on the evaluation scenes) and closed loop (DS,
+   SR, RC, IR_s, IR_d on the evaluation routes), with constant velocity, an ego-status MLP, the
+   expert and the lane follower as references; each score is stored with its run;
+6. ``report.md`` (means over seeds), ``results.json`` and four plots: PDMS and DS against steps
+   and data size.
+
+    # the paper's tables, two seeds side by side (one core each) in one --out
+    bevad study tiny --out runs/s --data D --perception P --seeds 0 --variants point:p1_full &
+    bevad study tiny --out runs/s --data D --perception P --seeds 1 --variants point:p1_full
 
 Evaluation sets: ``--eval-scenes`` are the held-out (``val``) episodes' logs of the dataset by
 default (the scenes ``bevad demo`` scores) or a directory of logs (e.g. a ``worldtest``
@@ -31,11 +40,13 @@ and stage 1 take the rest; the report gives the time each stage took).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -44,6 +55,33 @@ __all__ = ["StudyConfig", "run_study"]
 
 #: planner kind -> the stage-2 config that trains it (path + speed, frozen BEV)
 PLANNER_CONFIGS = {"point": "point_path_speed", "diffusion": "diffusion_path_speed"}
+
+#: the paper's stage-2 ablations on top of a planner's config (``--variants point:p1_full``)
+VARIANTS = {
+    # tokenizer (paper Table 2): no masking, no patchifying: every BEV cell is a scene token
+    "p1_full": ["policy.tokenizer.pool=1", "policy.tokenizer.unshuffle=1",
+                "policy.tokenizer.mask_mode=none", "policy.tokenizer.masking=never"],
+    "p1_masked": ["policy.tokenizer.pool=1", "policy.tokenizer.unshuffle=1"],
+    # representation (paper Table 3): temporal waypoints instead of path + speed
+    "trajectory": ["policy.planner.representation=entangled"],
+}  # fmt: skip
+
+#: what the planners load from the stage-1 run: tokenizer and planner always start fresh
+INIT_PARTS = "[perception,detection]"
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """One planner run: a planner kind on a data split, optionally a variant, one seed."""
+
+    planner: str
+    split: str
+    variant: str = ""
+    seed: int = 0
+
+    @property
+    def name(self) -> str:
+        return "_".join(filter(None, (self.planner, self.split, self.variant, f"seed{self.seed}")))
 
 
 @dataclass
@@ -57,20 +95,33 @@ class StudyConfig:
         episodes: episodes to collect when ``data`` is empty.
         max_frames: frames per collected episode at most.
         height / width: camera image size.
-        perception: a stage-1 run to reuse (empty: train one for ``perception_steps``).
+        perception: a stage-1 run or checkpoint to reuse (empty: train one for
+            ``perception_steps``); only its perception and detection weights are used.
         perception_steps: detection-only pre-training steps.
         draws: augmentation draws of the BEV cache (1: no augmentation).
         planners: planner kinds (``point``, ``diffusion``).
-        data_sizes: scaling splits ``scaling_k`` to train on (of 5; 4 is every train episode).
+        data_sizes: training splits, smallest first: ``scaling_k`` (cumulative scaling split k of
+            5; ``scaling_4`` is every train episode) or ``train_n`` (the world's first ``n``
+            route instances, for logs collected with ``--split train_N``); ints mean ``scaling_k``.
+        variants: ``planner:variant`` runs on the largest data size (:data:`VARIANTS`).
+        seeds: seeds of the planner runs (empty: ``seed``); data, stage 1, cache and the
+            evaluation sets use ``seed``.
         steps: training steps per run (set from ``budget_hours`` when that is > 0).
         checkpoints: checkpoints along the steps axis (on the largest data size).
         batch_size / snippet_length: snippets per step, frames per snippet.
-        eval_scenes: logs to score open loop (``val``: the dataset's held-out episodes).
+        eval_scenes: logs to score open loop (``val``: the dataset's held-out episodes, or a
+            directory of logs).
+        eval_split: a worldtest version (``worldtest-v2``): score its curated tokens of the logs
+            in ``eval_scenes`` (empty: every ``scene_stride``-th frame).
         scene_stride: frames between scoring scenes of a log.
-        max_scenes: scoring scenes at most (0: all).
-        routes: closed-loop routes on the held-out maps.
+        max_scenes: scoring scenes at most, evenly spread (0: all).
+        routes: closed-loop routes.
+        route_suite: a worldbench version whose first ``routes`` routes are driven (empty: routes
+            on the held-out maps, ``heldout_split``).
         max_ticks: ticks per route at most (20 Hz).
-        seed: seed of everything.
+        drive: which checkpoints are driven closed loop: ``all``, ``largest`` (the last
+            checkpoint of the largest data size and of the variants) or ``none``.
+        seed: seed of data, stage 1, cache and evaluation.
         threads: torch threads.
     """
 
@@ -85,29 +136,79 @@ class StudyConfig:
     perception_steps: int = 600
     draws: int = 4
     planners: tuple[str, ...] = ("point", "diffusion")
-    data_sizes: tuple[int, ...] = (1, 2, 3, 4)
+    data_sizes: tuple = ("scaling_1", "scaling_2", "scaling_3", "scaling_4")
+    variants: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = ()
     steps: int = 2000
     checkpoints: int = 4
     batch_size: int = 8
     snippet_length: int = 4
     eval_scenes: str = "val"
+    eval_split: str = ""
     scene_stride: int = 5
     max_scenes: int = 0
     routes: int = 4
+    route_suite: str = ""
     max_ticks: int = 400
+    drive: str = "all"
     seed: int = 0
     threads: int = 1
-    runs: list = field(default_factory=list, repr=False)
+
+    def __post_init__(self) -> None:
+        self.data_sizes = tuple(
+            f"scaling_{k}" if isinstance(k, int) else k for k in self.data_sizes
+        )
+        self.seeds = tuple(self.seeds) or (self.seed,)
+        problems = [f"planner {p!r}" for p in self.planners if p not in PLANNER_CONFIGS]
+        for spec in self.variants:
+            kind, _, variant = spec.partition(":")
+            if kind not in PLANNER_CONFIGS or variant not in VARIANTS:
+                problems.append(f"variant {spec!r} (planner:variant)")
+        for split in self.data_sizes:
+            k = split.split("_", 1)[-1]
+            if not (split.startswith(("scaling_", "train_")) and k.isdigit()) or (
+                split.startswith("scaling_") and int(k) > 4
+            ):
+                problems.append(f"data size {split!r} (scaling_0..4 or train_<n>)")
+        if self.drive not in ("all", "largest", "none"):
+            problems.append(f"drive {self.drive!r} (all, largest, none)")
+        if problems:
+            raise ValueError(
+                f"study: unknown {', '.join(problems)}; planners: {sorted(PLANNER_CONFIGS)}, "
+                f"variants: {sorted(VARIANTS)}"
+            )
 
     @classmethod
     def smoke(cls, out: Path) -> StudyConfig:
         """Every stage at the smallest size that still exercises it."""
         return cls(
             out=out, budget_hours=0, episodes=3, max_frames=70, height=32, width=64,
-            perception_steps=2, draws=1, planners=("point",), data_sizes=(3, 4), steps=4,
-            checkpoints=2, batch_size=2, snippet_length=3, scene_stride=20, max_scenes=2,
-            routes=1, max_ticks=30,
+            perception_steps=2, draws=1, planners=("point",), data_sizes=(3, 4),
+            variants=("point:trajectory",), steps=4, checkpoints=2, batch_size=2, snippet_length=3,
+            scene_stride=20, max_scenes=2, routes=1, max_ticks=30,
         )  # fmt: skip
+
+    def study_runs(self) -> list[StudyRun]:
+        """Every planner run, in training order (seed by seed)."""
+        largest = self.data_sizes[-1]
+        runs = []
+        for seed in self.seeds:
+            runs += [
+                StudyRun(k, split, "", seed) for k in self.planners for split in self.data_sizes
+            ]
+            for spec in self.variants:
+                kind, variant = spec.split(":")
+                runs.append(StudyRun(kind, largest, variant, seed))
+        return runs
+
+    def drives(self, run: StudyRun) -> bool:
+        return self.drive == "all" or (self.drive == "largest" and run.split == self.data_sizes[-1])
+
+    def eval_key(self) -> dict:
+        """What makes two evaluations comparable (a stored one is reused only if it matches)."""
+        keys = ("eval_scenes", "eval_split", "scene_stride", "max_scenes", "routes", "route_suite",
+                "max_ticks", "seed", "height", "width")  # fmt: skip
+        return {k: getattr(self, k) for k in keys}
 
 
 def _image_overrides(cfg: StudyConfig) -> list[str]:
@@ -121,6 +222,24 @@ def _image_overrides(cfg: StudyConfig) -> list[str]:
     ]
 
 
+@contextlib.contextmanager
+def _locked(path: Path):
+    """One process at a time (two studies of different ``--seeds`` can share one ``--out``)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    tmp.replace(path)
+
+
 def _dataset(cfg: StudyConfig) -> Path:
     if cfg.data:
         return Path(cfg.data)
@@ -130,9 +249,10 @@ def _dataset(cfg: StudyConfig) -> Path:
         out=cfg.out, episodes=cfg.episodes, max_frames=cfg.max_frames, height=cfg.height,
         width=cfg.width, workers=1, seed=cfg.seed,
     )  # fmt: skip
-    if not (cfg.out / "data" / "manifest.json").is_file():
-        _collect(demo)
-        _convert(demo)
+    with _locked(cfg.out / ".data.lock"):
+        if not (cfg.out / "data" / "manifest.json").is_file():
+            _collect(demo)
+            _convert(demo)
     return cfg.out / "data"
 
 
@@ -143,15 +263,16 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
     from recipes.train_il import recipe_main
 
     run = cfg.out / "bev_pretrain"
-    if not (run / "checkpoints" / "last").is_file():
-        train_cfg = load_train_config(
-            "perception_pretrain",
-            [*_image_overrides(cfg), f"data.dataset={data}", f"output_dir={run}",
-             f"steps={cfg.perception_steps}", f"save_every={cfg.perception_steps}", "val_every=0",
-             f"data.batch_size={cfg.batch_size}", f"data.snippet_length={cfg.snippet_length}",
-             f"seed={cfg.seed}", "logger=csv"],
-        )  # fmt: skip
-        recipe_main(train_cfg)
+    with _locked(cfg.out / ".pretrain.lock"):
+        if not (run / "checkpoints" / "last").is_file():
+            train_cfg = load_train_config(
+                "perception_pretrain",
+                [*_image_overrides(cfg), f"data.dataset={data}", f"output_dir={run}",
+                 f"steps={cfg.perception_steps}", f"save_every={cfg.perception_steps}",
+                 "val_every=0", f"data.batch_size={cfg.batch_size}",
+                 f"data.snippet_length={cfg.snippet_length}", f"seed={cfg.seed}", "logger=csv"],
+            )  # fmt: skip
+            recipe_main(train_cfg)
     return run
 
 
@@ -159,31 +280,36 @@ def _cache(cfg: StudyConfig, data: Path, perception: Path) -> str:
     from bevad.data.bev_cache import BEVCache, BEVCacheError, build_bev_cache
     from bevad.policy import BevADPolicy
 
-    name = f"study_{perception.resolve().name}"
-    try:
-        BEVCache(data / "bev_cache" / name)  # reused; the recipe checks that it still fits
-    except BEVCacheError:
-        policy = BevADPolicy.from_pretrained(perception)
-        build_bev_cache(
-            policy, data, draws=cfg.draws, name=name, checkpoint=str(perception),
-            overwrite=True, seed=cfg.seed,
-        )  # fmt: skip
+    path = perception.resolve()
+    if path.name == "pretrained_model":  # RUN/checkpoints/STEP/pretrained_model: RUN_STEP
+        name = f"study_{path.parents[2].name}_{path.parent.name}"
+    else:
+        name = f"study_{path.name}"
+    with _locked(cfg.out / ".cache.lock"):
+        try:
+            BEVCache(data / "bev_cache" / name)  # reused; the recipe checks that it still fits
+        except BEVCacheError:
+            policy = BevADPolicy.from_pretrained(perception)
+            build_bev_cache(
+                policy, data, draws=cfg.draws, name=name, checkpoint=str(perception),
+                overwrite=True, seed=cfg.seed,
+            )  # fmt: skip
     return name
 
 
-def _planner_config(cfg: StudyConfig, kind: str, data: Path, perception: Path, cache: str,
-                    size: int, steps: int, out: Path):  # fmt: skip
+def _planner_config(cfg: StudyConfig, run: StudyRun, data: Path, perception: Path, cache: str,
+                    steps: int, out: Path):  # fmt: skip
     from recipes.config import load_train_config
 
     save_every = max(1, steps // cfg.checkpoints)
     return load_train_config(
-        PLANNER_CONFIGS[kind],
+        PLANNER_CONFIGS[run.planner],
         [*_image_overrides(cfg), f"data.dataset={data}", f"init_from={perception}",
-         f"data.bev_cache={cache}", f"data.split=scaling_{size}", f"steps={steps}",
-         f"data.augment={'true' if cfg.draws > 1 else 'false'}",
+         f"init_parts={INIT_PARTS}", f"data.bev_cache={cache}", f"data.split={run.split}",
+         f"steps={steps}", f"data.augment={'true' if cfg.draws > 1 else 'false'}",
          f"save_every={save_every}", "val_every=0", f"data.batch_size={cfg.batch_size}",
-         f"data.snippet_length={cfg.snippet_length}", f"seed={cfg.seed}", f"output_dir={out}",
-         f"log_every={max(1, steps // 50)}", "logger=csv"],
+         f"data.snippet_length={cfg.snippet_length}", f"seed={run.seed}", f"output_dir={out}",
+         f"log_every={max(1, steps // 50)}", "logger=csv", *VARIANTS.get(run.variant, [])],
     )  # fmt: skip
 
 
@@ -191,17 +317,9 @@ def _calibrate_steps(cfg: StudyConfig, data, perception, cache, spent_s: float) 
     """Steps per run so that all runs train in about half of what is left of the budget."""
     from recipes.train_il import ILRecipe
 
+    probe_run = StudyRun(cfg.planners[-1], cfg.data_sizes[-1], "", cfg.seeds[0])
     probe = ILRecipe(
-        _planner_config(
-            cfg,
-            cfg.planners[-1],
-            data,
-            perception,
-            cache,
-            cfg.data_sizes[-1],
-            8,
-            cfg.out / "calibration",
-        )  # fmt: skip
+        _planner_config(cfg, probe_run, data, perception, cache, 8, cfg.out / "calibration")
     )
     probe.setup()
     probe.train_step(probe.buffer.sample())  # warm-up
@@ -210,7 +328,7 @@ def _calibrate_steps(cfg: StudyConfig, data, perception, cache, spent_s: float) 
         probe.train_step(probe.buffer.sample())
     step_s = (time.perf_counter() - t0) / 5
     probe.cleanup()
-    runs = len(cfg.planners) * len(cfg.data_sizes)
+    runs = len(cfg.study_runs())
     left = max(cfg.budget_hours * 3600 - spent_s, 60.0)
     steps = int(0.5 * left / (runs * step_s))
     log.info("calibration: %.3f s per cached step; %d runs of %d steps", step_s, runs, steps)
@@ -222,6 +340,31 @@ def _eval_scenes(cfg: StudyConfig, data: Path) -> list:
     from bevad.data.splits import resolve_split
     from bevad.navsim_scenes import scenes_from_log
 
+    if cfg.eval_split:
+        from bevad.suites import load_suite
+        from bevad.suites.worldtest import log_paths
+
+        suite = load_suite(cfg.eval_split)
+        tokens = [t for e in suite.entries for t in e["tokens"]]
+        if cfg.max_scenes:
+            tokens = tokens[:: max(1, len(tokens) // cfg.max_scenes)][: cfg.max_scenes]
+        wanted = set(tokens)
+        needed = {e["log"] for e in suite.entries if wanted & set(e["tokens"])}
+        logs = [p for p in log_paths([cfg.eval_scenes], suite) if p.stem in needed]
+        by_token = {
+            s.token: s
+            for p in logs
+            for s in scenes_from_log(p, stride=suite.data["stride"], cameras=True)
+            if s.token in wanted
+        }
+        missing = sorted(wanted - set(by_token))
+        if missing:
+            raise ValueError(
+                f"{suite.full_name}: {len(missing)} curated tokens are not in the logs of "
+                f"{cfg.eval_scenes}, e.g. {missing[:3]} (collect them with `bevad collect --split "
+                f"{suite.full_name}`)"
+            )
+        return [by_token[t] for t in tokens]
     if cfg.eval_scenes == "val":
         ds = BevADDataset(data)
         val = set(resolve_split(ds.episodes, "val", seed=0) or [])
@@ -248,47 +391,146 @@ def _pdms(planner, scenes) -> float:
     return sum(valid) / len(valid) if valid else math.nan
 
 
+def _routes(cfg: StudyConfig) -> list:
+    if cfg.route_suite:
+        from bevad.suites.worldbench import worldbench_routes
+
+        return worldbench_routes(cfg.route_suite)[: cfg.routes]
+    from bevad.world.routes import heldout_split
+
+    return heldout_split(cfg.routes, seed=10_000 + cfg.seed)
+
+
 def _drive(cfg: StudyConfig, spec) -> dict:
     from bevad.closed_loop.criteria import CriteriaConfig
     from bevad.closed_loop.driver import drive_parallel
     from bevad.closed_loop.env import EnvConfig
     from bevad.closed_loop.metrics import summarize
-    from bevad.world.routes import heldout_split
 
-    routes = heldout_split(cfg.routes, seed=10_000 + cfg.seed)
-    criteria = CriteriaConfig()
+    routes = _routes(cfg)
+    if cfg.route_suite:
+        from bevad.suites.worldbench import worldbench_criteria
+
+        criteria = worldbench_criteria()
+    else:
+        criteria = CriteriaConfig()
     criteria.max_ticks = cfg.max_ticks
     env_cfg = EnvConfig(image_height=cfg.height, image_width=cfg.width, criteria=criteria)
     records = drive_parallel(
         routes, spec, env_cfg, workers=1, num_envs=len(routes), seed=cfg.seed, progress=False
     )
     s = summarize(records, num_routes=len(routes))
-    return {"DS": s.driving_score, "SR": 100.0 * s.success_rate, "RC": s.route_completion}
+    return {
+        "DS": s.driving_score, "SR": 100.0 * s.success_rate, "RC": s.route_completion,
+        "IR_s": s.ir_s, "IR_d": s.ir_d,
+    }  # fmt: skip
 
 
-def _evaluate(cfg: StudyConfig, checkpoint: Path, scenes) -> dict:
+def _evaluate(cfg: StudyConfig, checkpoint: Path, scenes, drive: bool) -> dict:
     from bevad.closed_loop.driver import AgentSpec
     from bevad.navsim_planner import BevADPlanner
     from bevad.policy import BevADPolicy
 
-    pdms = _pdms(BevADPlanner(BevADPolicy.from_pretrained(checkpoint / "pretrained_model")), scenes)
-    drive = _drive(cfg, AgentSpec(kind="policy", checkpoint=str(checkpoint / "pretrained_model")))
-    return {"PDMS": pdms, **drive}
+    model = checkpoint / "pretrained_model"
+    out = {"PDMS": _pdms(BevADPlanner(BevADPolicy.from_pretrained(model)), scenes)}
+    if drive:
+        out.update(_drive(cfg, AgentSpec(kind="policy", checkpoint=str(model))))
+    return out
 
 
-def _references(cfg: StudyConfig, scenes) -> dict:
+def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
+    """Constant velocity, an ego-status MLP fitted on the study's training logs, the expert's log
+    open loop; the expert and the lane follower closed loop. Computed once per ``--out``."""
+    import numpy as np
+
     from bevad.closed_loop.driver import AgentSpec
-    from navsim_adapter.baselines import ConstantVelocityPlanner, HumanPlanner
+    from bevad.data.dataset import BevADDataset
+    from bevad.navsim_scenes import scenes_from_log
+    from navsim_adapter.baselines import (
+        ConstantVelocityPlanner,
+        EgoStatusMLPPlanner,
+        HumanPlanner,
+        ego_status_features,
+    )
+    from navsim_adapter.ego_mlp import EgoStatusMLP
 
-    return {
-        "constant velocity": {"PDMS": _pdms(ConstantVelocityPlanner(), scenes)},
-        "expert": {"PDMS": _pdms(HumanPlanner(), scenes), **_drive(cfg, AgentSpec(kind="expert"))},
-    }
+    path = cfg.out / "references.json"
+    with _locked(cfg.out / ".references.lock"):
+        if path.is_file():
+            stored = json.loads(path.read_text())
+            if stored.get("eval_key") == cfg.eval_key():
+                return stored["references"]
+        logs = {Path(e.source) for e in BevADDataset(data).episodes}
+        train = [s for p in sorted(logs) for s in scenes_from_log(p, stride=cfg.scene_stride)]
+        mlp = EgoStatusMLP()
+        feats = np.stack([ego_status_features(s.get_agent_input()) for s in train])
+        mlp.fit(feats, np.stack([s.human_future for s in train]), epochs=50, lr=1e-3)
+        refs = {
+            "constant velocity": {"PDMS": _pdms(ConstantVelocityPlanner(), scenes)},
+            "ego-status MLP": {"PDMS": _pdms(EgoStatusMLPPlanner(mlp), scenes)},
+            "expert": {"PDMS": _pdms(HumanPlanner(), scenes), **_drive(cfg, AgentSpec("expert"))},
+            "lane follower": _drive(cfg, AgentSpec("lane_follower")),
+        }
+        _write_json(path, {"eval_key": cfg.eval_key(), "references": refs})
+    return refs
 
 
 def _checkpoints(run: Path) -> list[tuple[int, Path]]:
     steps = sorted(p for p in (run / "checkpoints").iterdir() if p.name.isdigit())
     return [(int(p.name), p) for p in steps]
+
+
+def _train(cfg: StudyConfig, run: StudyRun, data, perception, cache, steps: int) -> Path:
+    """Train one run (unless done); its wall time and samples/s go to ``train_time.json``."""
+    from recipes.train_il import recipe_main
+
+    out = cfg.out / "runs" / run.name
+    if not (out / "checkpoints" / "last").is_file():
+        t0 = time.perf_counter()
+        recipe_main(_planner_config(cfg, run, data, perception, cache, steps, out))
+        seconds = time.perf_counter() - t0
+        frames = steps * cfg.batch_size * cfg.snippet_length
+        _write_json(out / "train_time.json", {
+            "seconds": seconds, "steps": steps, "frames": frames, "samples_per_s": frames / seconds,
+            "threads": cfg.threads,
+        })  # fmt: skip
+    return out
+
+
+def _evaluate_run(cfg: StudyConfig, run: StudyRun, out: Path, scenes, episodes: int) -> list:
+    """Score a run's checkpoints (every one on the largest data size, else the last), once:
+    each evaluation is stored in ``eval/<step>.json`` with the evaluation sets it used."""
+    points = _checkpoints(out)
+    if run.split != cfg.data_sizes[-1] or run.variant:
+        points = points[-1:]
+    rows = []
+    for step, ckpt in points:
+        path = out / "eval" / f"{step:06d}.json"
+        stored = json.loads(path.read_text()) if path.is_file() else {}
+        drive = cfg.drives(run) and (cfg.drive == "all" or step == points[-1][0])
+        if stored.get("eval_key") != cfg.eval_key() or (drive and "DS" not in stored):
+            stored = {"eval_key": cfg.eval_key(), **asdict(run), "step": step,
+                      "episodes": episodes, **_evaluate(cfg, ckpt, scenes, drive)}  # fmt: skip
+            path.parent.mkdir(exist_ok=True)
+            _write_json(path, stored)
+            log.info("study: %s", {k: v for k, v in stored.items() if k != "eval_key"})
+        rows.append(stored)
+    return rows
+
+
+def collect_rows(cfg: StudyConfig) -> list[dict]:
+    """Every stored evaluation under ``out/runs`` with this study's evaluation sets (also those of
+    another process sharing ``out`` with other seeds), with the run's training speed."""
+    rows = []
+    for path in sorted((cfg.out / "runs").glob("*/eval/*.json")):
+        row = json.loads(path.read_text())
+        if row.pop("eval_key", None) != cfg.eval_key():
+            continue
+        timing = path.parent.parent / "train_time.json"
+        if timing.is_file():
+            row["samples_per_s"] = json.loads(timing.read_text())["samples_per_s"]
+        rows.append(row)
+    return rows
 
 
 def run_study(cfg: StudyConfig) -> dict:
@@ -297,7 +539,6 @@ def run_study(cfg: StudyConfig) -> dict:
 
     from bevad.data.dataset import BevADDataset
     from bevad.data.splits import resolve_split
-    from recipes.train_il import recipe_main
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -320,37 +561,28 @@ def run_study(cfg: StudyConfig) -> dict:
         steps = _calibrate_steps(cfg, data, perception, cache, time.perf_counter() - t_start)
     t = lap("calibration", t)
     ds = BevADDataset(data)
-    sizes = {
-        k: len(resolve_split(ds.episodes, f"scaling_{k}", seed=cfg.seed)) for k in cfg.data_sizes
-    }
+    episodes = {k: len(resolve_split(ds.episodes, k, seed=cfg.seed)) for k in cfg.data_sizes}
     scenes = _eval_scenes(cfg, data)
-    refs = _references(cfg, scenes)
+    refs = _references(cfg, data, scenes)
     t = lap("evaluation", t)
-    rows = []
-    largest = max(cfg.data_sizes)
-    for kind in cfg.planners:
-        for size in cfg.data_sizes:
-            run = cfg.out / "runs" / f"{kind}_scaling_{size}"
-            if not (run / "checkpoints" / "last").is_file():
-                recipe_main(_planner_config(cfg, kind, data, perception, cache, size, steps, run))
-            t = lap("training", t)
-            points = _checkpoints(run) if size == largest else _checkpoints(run)[-1:]
-            for step, ckpt in points:
-                row = {"planner": kind, "data_size": size, "episodes": sizes[size], "step": step}
-                row.update(_evaluate(cfg, ckpt, scenes))
-                rows.append(row)
-                log.info("study: %s", row)
-            t = lap("evaluation", t)
+    for run in cfg.study_runs():
+        out = _train(cfg, run, data, perception, cache, steps)
+        t = lap("training", t)
+        _evaluate_run(cfg, run, out, scenes, episodes[run.split])
+        t = lap("evaluation", t)
+    return write_results(cfg, refs, num_scenes=len(scenes), steps=steps, timings=timings,
+                         total_s=time.perf_counter() - t_start)  # fmt: skip
+
+
+def write_results(cfg: StudyConfig, refs: dict, **extra) -> dict:
+    """``results.json`` and ``report.md`` from every stored evaluation under ``out``."""
     results = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
-        "steps_per_run": steps,
-        "num_scenes": len(scenes),
         "references": refs,
-        "rows": rows,
-        "timings_s": timings,
-        "total_s": time.perf_counter() - t_start,
+        "rows": collect_rows(cfg),
+        **extra,
     }
-    (cfg.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    _write_json(cfg.out / "results.json", results)
     results["report"] = _report(cfg, results)
     return results
 
@@ -380,53 +612,124 @@ def _plot(series: dict, references: dict, path: Path, *, xlabel: str, ylabel: st
     return path
 
 
+METRICS = ("PDMS", "DS", "SR", "RC", "IR_s", "IR_d", "samples_per_s")
+
+
+def summarize_seeds(rows: list[dict]) -> list[dict]:
+    """One line per (planner, split, variant) at its last step: the mean over seeds of each metric
+    and the per-seed values (``values``: metric -> [(seed, value), ...])."""
+    last: dict[tuple, dict] = {}
+    for r in rows:
+        key = (r["planner"], r["split"], r["variant"], r["seed"])
+        if key not in last or r["step"] > last[key]["step"]:
+            last[key] = r
+    groups: dict[tuple, list[dict]] = {}
+    for (planner, split, variant, _), r in sorted(last.items()):
+        groups.setdefault((planner, split, variant), []).append(r)
+    out = []
+    for (planner, split, variant), rs in groups.items():
+        line = {"planner": planner, "split": split, "variant": variant,
+                "episodes": rs[0]["episodes"], "step": max(r["step"] for r in rs),
+                "seeds": [r["seed"] for r in rs], "values": {}}  # fmt: skip
+        for m in METRICS:
+            vals = [(r["seed"], r[m]) for r in rs if m in r]
+            if vals:
+                line[m] = sum(v for _, v in vals) / len(vals)
+                line["values"][m] = vals
+        out.append(line)
+    return out
+
+
+def _fmt(row: dict, metric: str) -> str:
+    if metric not in row:
+        return "-"
+    return {"PDMS": "{:.3f}", "IR_s": "{:.2f}", "IR_d": "{:.2f}"}.get(metric, "{:.1f}").format(
+        row[metric]
+    )
+
+
+def _cell(line: dict, metric: str) -> str:
+    if metric not in line:
+        return "-"
+    fmt = {"PDMS": "{:.3f}", "IR_s": "{:.2f}", "IR_d": "{:.2f}"}.get(metric, "{:.1f}")
+    vals = line["values"][metric]
+    text = fmt.format(line[metric])
+    return text if len(vals) == 1 else f"{text} ({', '.join(fmt.format(v) for _, v in vals)})"
+
+
 def _report(cfg: StudyConfig, results: dict) -> Path:
     rows, refs = results["rows"], results["references"]
-    largest = max(cfg.data_sizes)
-    last = {(r["planner"], r["data_size"]): r for r in rows}  # the final checkpoint of each run
+    summary = summarize_seeds(rows)
+    largest = cfg.data_sizes[-1]
     plots = []
+    base = [r for r in rows if not r["variant"]]
     for metric in ("PDMS", "DS"):
         ref_lines = {f"{n}": v[metric] for n, v in refs.items() if metric in v}
-        by_steps = {
-            kind: ([r["step"] for r in rows if r["planner"] == kind and r["data_size"] == largest],
-                   [r[metric] for r in rows if r["planner"] == kind and r["data_size"] == largest])
-            for kind in cfg.planners
-        }  # fmt: skip
-        by_data = {
-            kind: ([last[kind, k]["episodes"] for k in cfg.data_sizes],
-                   [last[kind, k][metric] for k in cfg.data_sizes])
-            for kind in cfg.planners
-        }  # fmt: skip
+        by_steps, by_data = {}, {}
+        for kind in cfg.planners:
+            pts: dict[int, list[float]] = {}
+            for r in base:
+                if r["planner"] == kind and r["split"] == largest and metric in r:
+                    pts.setdefault(r["step"], []).append(r[metric])
+            if pts:
+                by_steps[kind] = (sorted(pts), [sum(pts[k]) / len(pts[k]) for k in sorted(pts)])
+            lines = [
+                x for x in summary if x["planner"] == kind and not x["variant"] and metric in x
+            ]
+            lines.sort(key=lambda x: x["episodes"])
+            if lines:
+                by_data[kind] = ([x["episodes"] for x in lines], [x[metric] for x in lines])
         for axis, series, xlabel in (
-            ("steps", by_steps, f"training steps ({last[cfg.planners[0], largest]['episodes']} episodes)"),
-            ("data", by_data, f"training episodes ({results['steps_per_run']} steps)"),
-        ):  # fmt: skip
-            path = cfg.out / f"{metric.lower()}_vs_{axis}.png"
-            _plot(series, ref_lines, path, xlabel=xlabel, ylabel=metric)
-            plots.append(path.name)
-    lines = ["# bevad study", "", f"Sizes: {cfg}", "", f"Steps per run: {results['steps_per_run']}"]
-    lines += ["", "## Timings", "", "| stage | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in results["timings_s"].items()]
-    lines += ["", f"## Results ({results['num_scenes']} scenes open loop, {cfg.routes} routes)", ""]
-    lines += ["| planner | scaling split | episodes | step | PDMS | DS | SR % | RC |"]
-    lines += ["|---|---|---|---|---|---|---|---|"]
+            ("steps", by_steps, f"training steps ({largest})"),
+            ("data", by_data, f"training episodes ({results.get('steps', cfg.steps)} steps)"),
+        ):
+            if series:
+                path = cfg.out / f"{metric.lower()}_vs_{axis}.png"
+                _plot(series, ref_lines, path, xlabel=xlabel, ylabel=f"{metric} (seed mean)")
+                plots.append(path.name)
+    where = cfg.eval_split or cfg.eval_scenes
+    routes = cfg.route_suite or "held-out maps"
+    lines = ["# bevad study", "", f"Sizes: {cfg}", "", f"Steps per run: {results.get('steps')}"]
+    lines += ["", "## Timings (this process)", "", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in results.get("timings_s", {}).items()]
+    lines += ["", f"## Summary over seeds ({results.get('num_scenes', '?')} scenes of {where} open "
+              f"loop, {cfg.routes} routes of {routes}, at most {cfg.max_ticks} ticks)", "",
+              "Each cell: the mean over seeds (each seed's value).", ""]  # fmt: skip
+    head = ["planner", "variant", "split", "episodes", "step", "seeds", *METRICS]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for x in summary:
+        cells = [x["planner"], x["variant"] or "-", x["split"], str(x["episodes"]), str(x["step"]),
+                 ",".join(map(str, x["seeds"])), *(_cell(x, m) for m in METRICS)]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
     lines += [
-        f"| {r['planner']} | {r['data_size']} | {r['episodes']} | {r['step']} | {r['PDMS']:.3f} | "
-        f"{r['DS']:.1f} | {r['SR']:.1f} | {r['RC']:.1f} |"
-        for r in rows
+        "",
+        "| reference | PDMS | DS | SR | RC | IR_s | IR_d |",
+        "|---|---|---|---|---|---|---|",
     ]
-    lines += ["", "| reference | PDMS | DS |", "|---|---|---|"]
-    lines += [
-        f"| {n} | {v['PDMS']:.3f} | {v.get('DS', float('nan')):.1f} |" for n, v in refs.items()
-    ]
+    for n, v in refs.items():
+        cells = [_fmt(v, m) for m in ("PDMS", "DS", "SR", "RC", "IR_s", "IR_d")]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += ["", "## Every evaluation", ""]
+    head = ["planner", "variant", "split", "seed", "step", "PDMS", "DS", "SR", "RC", "IR_s", "IR_d"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in sorted(
+        rows, key=lambda r: (r["planner"], r["variant"], r["episodes"], r["seed"], r["step"])
+    ):
+        vals = [_fmt(r, m) for m in head[5:]]
+        lines.append("| " + " | ".join([r["planner"], r["variant"] or "-", r["split"],
+                                        str(r["seed"]), str(r["step"]), *vals]) + " |")  # fmt: skip
     lines += [""] + [f"![{p}]({p})" for p in plots]
     path = cfg.out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(v) for v in text.split(",") if v.strip())
+def _list(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def _sizes(text: str) -> tuple[str, ...]:
+    return tuple(f"scaling_{v}" if v.isdigit() else v for v in _list(text))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -436,39 +739,81 @@ def run(args: argparse.Namespace) -> int:
     else:
         cfg = StudyConfig(
             out=out, budget_hours=args.budget_hours, data=args.data, episodes=args.episodes,
-            perception=args.perception, planners=tuple(args.planners.split(",")),
-            data_sizes=_ints(args.data_sizes), eval_scenes=args.eval_scenes, routes=args.routes,
-            max_ticks=args.max_ticks, seed=args.seed,
+            perception=args.perception, draws=args.draws, planners=_list(args.planners),
+            data_sizes=_sizes(args.data_sizes), variants=_list(args.variants),
+            seeds=tuple(int(v) for v in _list(args.seeds)), checkpoints=args.checkpoints,
+            batch_size=args.batch_size, snippet_length=args.snippet_length,
+            eval_scenes=args.eval_scenes, eval_split=args.eval_split, max_scenes=args.max_scenes,
+            routes=args.routes, route_suite=args.route_suite, max_ticks=args.max_ticks,
+            drive=args.drive, seed=args.seed, threads=args.threads,
         )  # fmt: skip
         if args.steps:
             cfg.steps, cfg.budget_hours = args.steps, 0.0
-    unknown = sorted(set(cfg.planners) - set(PLANNER_CONFIGS))
-    if unknown:
-        raise ValueError(f"--planners: unknown {unknown}; choose from {sorted(PLANNER_CONFIGS)}")
-    if not all(0 <= k <= 4 for k in cfg.data_sizes):
-        raise ValueError(f"--data-sizes are scaling splits 0..4, got {cfg.data_sizes}")
-    results = run_study(cfg)
+    if args.report_only:
+        refs = json.loads((cfg.out / "references.json").read_text())["references"]
+        results = write_results(cfg, refs, steps=cfg.steps)
+    else:
+        results = run_study(cfg)
     print(f"report: {results['report']}")
     return 0
 
 
 def add_parser(subparsers) -> None:
     d = StudyConfig()
-    p = subparsers.add_parser("study", help="PDMS and DS of planners against steps and data size")
+    p = subparsers.add_parser(
+        "study",
+        help="PDMS and DS of planners against steps and data size",
+        description=__doc__.split("\n\n", 1)[1].split("\n\nThe paper", 1)[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("preset", choices=("tiny",), help="policy size (tiny: the CPU preset)")
     p.add_argument("--out", default="runs/study", help="output directory (default runs/study)")
     p.add_argument("--budget-hours", type=float, default=d.budget_hours, help="wall-clock budget")
     p.add_argument("--steps", type=int, default=0, help="steps per run (overrides the budget)")
     p.add_argument("--data", default="", help="converted dataset to reuse (default: collect)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes to collect")
-    p.add_argument("--perception", default="", help="stage-1 run to reuse (default: train one)")
+    p.add_argument(
+        "--perception", default="", help="stage-1 run or checkpoint to reuse (default: train one)"
+    )
+    p.add_argument("--draws", type=int, default=d.draws, help="augmentation draws of the BEV cache")
     p.add_argument("--planners", default="point,diffusion", help="planner kinds, comma separated")
-    p.add_argument("--data-sizes", default="1,2,3,4", help="scaling splits 0..4, comma separated")
+    p.add_argument(
+        "--data-sizes", default="1,2,3,4",
+        help="training splits, smallest first: scaling split numbers 0..4 or train_<n>",
+    )  # fmt: skip
+    p.add_argument(
+        "--variants", default="",
+        help=f"planner:variant runs on the largest size, comma separated ({', '.join(VARIANTS)})",
+    )  # fmt: skip
+    p.add_argument("--seeds", default="", help="seeds of the planner runs (default: --seed)")
+    p.add_argument(
+        "--checkpoints", type=int, default=d.checkpoints, help="points on the steps axis"
+    )
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="snippets per step")
+    p.add_argument(
+        "--snippet-length", type=int, default=d.snippet_length, help="frames per snippet"
+    )
     p.add_argument(
         "--eval-scenes", default="val", help="logs scored open loop: val (held-out) or a directory"
     )
-    p.add_argument("--routes", type=int, default=d.routes, help="closed-loop held-out routes")
+    p.add_argument(
+        "--eval-split", default="", help="score the curated tokens of this worldtest version"
+    )
+    p.add_argument("--max-scenes", type=int, default=0, help="scoring scenes at most (0: all)")
+    p.add_argument("--routes", type=int, default=d.routes, help="closed-loop routes")
+    p.add_argument(
+        "--route-suite", default="", help="drive the first --routes of this worldbench version"
+    )
     p.add_argument("--max-ticks", type=int, default=d.max_ticks, help="ticks per route at most")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of everything")
+    p.add_argument(
+        "--drive", choices=("all", "largest", "none"), default=d.drive,
+        help="which checkpoints drive (largest: the last of the largest size and the variants)",
+    )  # fmt: skip
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of data, stage 1 and evaluation")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
+    p.add_argument(
+        "--report-only", action="store_true",
+        help="rebuild report.md from the evaluations stored under --out",
+    )  # fmt: skip
     p.add_argument("--smoke", action="store_true", help="every stage at the smallest size")
     p.set_defaults(func=run)

@@ -1,10 +1,11 @@
-"""``bevad study`` end to end at its smallest size (bevad/study.py)."""
+"""``bevad study`` (bevad/study.py): end to end at its smallest size, its seed summary and errors."""
 
 import json
 
 import pytest
 
 from bevad.cli import main
+from bevad.study import StudyConfig, StudyRun, summarize_seeds
 
 
 @pytest.mark.slow
@@ -13,17 +14,87 @@ def test_study_smoke_runs_every_stage_and_writes_the_report(tmp_path):
     assert main(["study", "tiny", "--smoke", "--out", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
     rows = results["rows"]
-    # Steps axis: both checkpoints of the largest data size; data axis: the last of each size.
-    assert [(r["data_size"], r["step"]) for r in rows] == [(3, 4), (4, 2), (4, 4)]
+    # Steps axis: both checkpoints of the largest data size; data axis: the last of each size;
+    # the variant: its last checkpoint on the largest size.
+    got = [(r["split"], r["variant"], r["step"]) for r in rows]
+    assert got == [("scaling_3", "", 4), ("scaling_4", "", 2), ("scaling_4", "", 4),
+                   ("scaling_4", "trajectory", 4)]  # fmt: skip
     assert rows[0]["episodes"] <= rows[-1]["episodes"]
     for r in rows:
-        assert 0.0 <= r["PDMS"] <= 1.0 and 0.0 <= r["DS"] <= 100.0
+        assert 0.0 <= r["PDMS"] <= 1.0 and 0.0 <= r["DS"] <= 100.0 and r["IR_s"] >= 0.0
+        assert r["samples_per_s"] > 0.0
     refs = results["references"]
     assert refs["expert"]["PDMS"] > 0.5 and 0.0 <= refs["constant velocity"]["PDMS"] <= 1.0
-    # The planner runs trained from the BEV cache of the study's own stage-1 perception.
-    train_cfg = (out / "runs" / "point_scaling_4" / "config.yaml").read_text()
+    assert 0.0 <= refs["ego-status MLP"]["PDMS"] <= 1.0 and "DS" in refs["lane follower"]
+    # The planner runs trained from the BEV cache of the study's own stage-1 perception, loading
+    # only its perception and detection (tokenizer and planner start fresh).
+    train_cfg = (out / "runs" / "point_scaling_4_seed0" / "config.yaml").read_text()
     assert "bev_cache: study_bev_pretrain" in train_cfg and "freeze_bev: true" in train_cfg
+    assert "- perception\n- detection" in train_cfg
+    variant_cfg = (out / "runs" / "point_scaling_4_trajectory_seed0" / "config.yaml").read_text()
+    assert "representation: entangled" in variant_cfg
     assert (out / "data" / "bev_cache" / "study_bev_pretrain" / "info.json").is_file()
     report = (out / "report.md").read_text()
     for name in ("pdms_vs_steps.png", "pdms_vs_data.png", "ds_vs_steps.png", "ds_vs_data.png"):
         assert (out / name).stat().st_size > 1000 and f"]({name})" in report
+    # Rebuilding the report reads the stored evaluations, and nothing is evaluated again.
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/eval/*.json")}
+    (out / "report.md").unlink()
+    assert main(["study", "tiny", "--smoke", "--out", str(out), "--report-only"]) == 0
+    assert "| point | trajectory | scaling_4 |" in (out / "report.md").read_text()
+    assert stamps == {p: p.stat().st_mtime_ns for p in out.glob("runs/*/eval/*.json")}
+
+
+def _row(seed, step, **metrics):
+    return {"planner": "point", "split": "train_6", "variant": "", "seed": seed, "step": step,
+            "episodes": 12, **metrics}  # fmt: skip
+
+
+def test_the_seed_summary_averages_the_last_step_of_each_seed():
+    rows = [_row(0, 500, DS=10.0, PDMS=0.5), _row(0, 1000, DS=30.0, PDMS=0.7),
+            _row(1, 1000, DS=50.0, PDMS=0.8), _row(1, 500, DS=99.0, PDMS=0.1)]  # fmt: skip
+    (line,) = summarize_seeds(rows)
+    assert line["seeds"] == [0, 1] and line["step"] == 1000
+    assert line["DS"] == pytest.approx(40.0) and line["PDMS"] == pytest.approx(0.75)
+    assert line["values"]["DS"] == [(0, 30.0), (1, 50.0)] and "IR_s" not in line
+
+
+def test_runs_are_every_planner_and_size_then_the_variants_for_each_seed():
+    cfg = StudyConfig(planners=("point", "diffusion"), data_sizes=("train_3", "train_6"),
+                      variants=("point:p1_full",), seeds=(0, 1))  # fmt: skip
+    runs = cfg.study_runs()
+    assert len(runs) == 10 and runs[4] == StudyRun("point", "train_6", "p1_full", 0)
+    assert runs[4].name == "point_train_6_p1_full_seed0"
+    assert [r.seed for r in runs] == [0] * 5 + [1] * 5
+    assert StudyConfig(data_sizes=(1, 4)).data_sizes == ("scaling_1", "scaling_4")
+    assert StudyConfig(seed=3).seeds == (3,)
+    largest = StudyConfig(drive="largest", data_sizes=("train_3", "train_6"))
+    assert not largest.drives(StudyRun("point", "train_3"))
+    assert largest.drives(StudyRun("point", "train_6", "trajectory"))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"planners": ("mlp",)}, "planner 'mlp'"),
+        ({"variants": ("point:p9",)}, "variant 'point:p9'"),
+        ({"variants": ("p1_full",)}, "variant 'p1_full'"),
+        ({"data_sizes": ("scaling_7",)}, "data size 'scaling_7'"),
+        ({"data_sizes": ("half",)}, "data size 'half'"),
+        ({"drive": "some"}, "drive 'some'"),
+    ],
+)
+def test_bad_study_settings_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        StudyConfig(**kwargs)
+
+
+def test_routes_come_from_the_worldbench_suite_or_the_held_out_maps():
+    from bevad.study import _routes
+    from bevad.suites.worldbench import worldbench_routes
+    from bevad.world.routes import EVAL_MAPS
+
+    suite = _routes(StudyConfig(route_suite="worldbench-v2", routes=3))
+    assert suite == worldbench_routes("worldbench-v2")[:3]
+    held = _routes(StudyConfig(routes=2))
+    assert len(held) == 2 and all(r.map_id in EVAL_MAPS for r in held)
