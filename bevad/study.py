@@ -750,7 +750,10 @@ def run(args: argparse.Namespace) -> int:
         if args.steps:
             cfg.steps, cfg.budget_hours = args.steps, 0.0
     if args.report_only:
-        refs = json.loads((cfg.out / "references.json").read_text())["references"]
+        stored = cfg.out / "references.json"
+        if not stored.is_file():
+            raise FileNotFoundError(f"--report-only: no study under {cfg.out} ({stored} missing)")
+        refs = json.loads(stored.read_text())["references"]
         results = write_results(cfg, refs, steps=cfg.steps)
     else:
         results = run_study(cfg)

@@ -73,6 +73,11 @@ def test_runs_are_every_planner_and_size_then_the_variants_for_each_seed():
     assert largest.drives(StudyRun("point", "train_6", "trajectory"))
 
 
+def test_report_only_without_a_study_says_so(tmp_path, capsys):
+    assert main(["study", "tiny", "--out", str(tmp_path), "--report-only"]) != 0
+    assert f"no study under {tmp_path}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
