@@ -471,7 +471,9 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
             "expert": {"PDMS": _pdms(HumanPlanner(), scenes), **_drive(cfg, AgentSpec("expert"))},
             "lane follower": _drive(cfg, AgentSpec("lane_follower")),
         }
-        _write_json(path, {"eval_key": cfg.eval_key(), "references": refs})
+        _write_json(
+            path, {"eval_key": cfg.eval_key(), "references": refs, "num_scenes": len(scenes)}
+        )
     return refs
 
 
@@ -627,7 +629,9 @@ def summarize_seeds(rows: list[dict]) -> list[dict]:
     for (planner, split, variant, _), r in sorted(last.items()):
         groups.setdefault((planner, split, variant), []).append(r)
     out = []
-    for (planner, split, variant), rs in groups.items():
+    order = sorted(groups, key=lambda g: (g[0], g[2], groups[g][0]["episodes"], g[1]))
+    for planner, split, variant in order:
+        rs = groups[planner, split, variant]
         line = {"planner": planner, "split": split, "variant": variant,
                 "episodes": rs[0]["episodes"], "step": max(r["step"] for r in rs),
                 "seeds": [r["seed"] for r in rs], "values": {}}  # fmt: skip
@@ -753,8 +757,10 @@ def run(args: argparse.Namespace) -> int:
         stored = cfg.out / "references.json"
         if not stored.is_file():
             raise FileNotFoundError(f"--report-only: no study under {cfg.out} ({stored} missing)")
-        refs = json.loads(stored.read_text())["references"]
-        results = write_results(cfg, refs, steps=cfg.steps)
+        stored = json.loads(stored.read_text())
+        results = write_results(
+            cfg, stored["references"], steps=cfg.steps, num_scenes=stored.get("num_scenes", "?")
+        )
     else:
         results = run_study(cfg)
     print(f"report: {results['report']}")

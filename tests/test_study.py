@@ -53,7 +53,9 @@ def _row(seed, step, **metrics):
 def test_the_seed_summary_averages_the_last_step_of_each_seed():
     rows = [_row(0, 500, DS=10.0, PDMS=0.5), _row(0, 1000, DS=30.0, PDMS=0.7),
             _row(1, 1000, DS=50.0, PDMS=0.8), _row(1, 500, DS=99.0, PDMS=0.1)]  # fmt: skip
-    (line,) = summarize_seeds(rows)
+    small = {**_row(0, 1000, PDMS=0.2), "split": "train_3", "episodes": 6}
+    first, line = summarize_seeds([*rows, small])
+    assert first["split"] == "train_3"  # ordered by data size, not by the split's name
     assert line["seeds"] == [0, 1] and line["step"] == 1000
     assert line["DS"] == pytest.approx(40.0) and line["PDMS"] == pytest.approx(0.75)
     assert line["values"]["DS"] == [(0, 30.0), (1, 50.0)] and "IR_s" not in line
