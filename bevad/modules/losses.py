@@ -77,8 +77,6 @@ class LossKeys:
     trajectory: str | tuple = K.PLAN_NORMALIZED_TRAJECTORY
     navsim_trajectory: str | tuple = K.PLAN_NORMALIZED_NAVSIM_TRAJECTORY
     aux_path: str | tuple = K.PLAN_AUX_PATH
-    aux_path_target: str | tuple = K.TARGET_PATH
-    aux_path_valid: str | tuple = K.TARGET_PATH_VALID
     det_layer_logits: str | tuple = K.DET_LAYER_LOGITS
     det_layer_codes: str | tuple = K.DET_LAYER_CODES
     boxes: str | tuple = K.TARGET_BOXES
@@ -171,15 +169,21 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
             term = w.plan_weight * masked_smooth_l1(flat.get(getattr(k, g)), x0[g], valid[g])
             name = GROUP_LOSS_NAMES[g]
             out[name] = out.get(name, 0.0) + term
+        # The deformable layer's intermediate metric path decodes the first group's queries, so
+        # it is supervised by that group's target positions: the 1 m path for path + speed, the
+        # trajectory's (x, y) for a trajectory representation.
         aux = flat.get(k.aux_path, None)
-        target, target_valid = self._aux_target(flat)
-        if aux is not None and target is not None:
+        key, mask = rep.target_keys[rep.path_group]
+        if aux is not None and key in targets:
+            target = targets[key][..., :2]
             if aux.shape != target.shape:
                 raise ContractError(
                     [f"{K.key_name(k.aux_path)}: {tuple(aux.shape)} against its target "
                      f"{tuple(target.shape)}"], "BevADLoss",
                 )  # fmt: skip
-            out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(aux, target, target_valid)
+            out["loss_path_aux"] = w.aux_path_weight * masked_smooth_l1(
+                aux, target, targets.get(mask)
+            )
         if self.detection_config is not None:
             det = detection_losses(
                 flat.get(k.det_layer_logits),
@@ -192,21 +196,6 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
             )
             out.update({name: w.det_weight * v for name, v in det.items()})
         return TensorDict(out, batch_size=[])
-
-    def _aux_target(self, flat: TensorDictBase):
-        """What the deformable layer's intermediate metric path is supervised with: the points
-        its queries stand for. Path + speed: the GT path. A trajectory representation (whose
-        first group, the one the layer decodes, is the trajectory): the GT trajectory's
-        positions, not the 1 m path (the two have different lengths and meanings)."""
-        rep, k = self.representation, self.tensor_keys
-        if rep.path_group == "path":
-            key, mask = k.aux_path_target, k.aux_path_valid
-        else:
-            key, mask = rep.target_keys[rep.path_group]
-        if key not in flat.keys(True):
-            return None, None
-        valid = flat.get(mask, None) if mask is not None else None
-        return flat.get(key)[..., :2], valid
 
 
 _OPTIONAL = {K.TARGET_PATH_VALID, K.TARGET_TRAJECTORY_VALID, K.TARGET_NAVSIM_TRAJECTORY_VALID}
