@@ -40,14 +40,14 @@ and stage 1 take the rest; the report gives the time each stage took).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
 import json
 import logging
 import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from bevad.files import file_lock, write_json
 
 log = logging.getLogger(__name__)
 
@@ -222,22 +222,8 @@ def _image_overrides(cfg: StudyConfig) -> list[str]:
     ]
 
 
-@contextlib.contextmanager
-def _locked(path: Path):
-    """One process at a time (two studies of different ``--seeds`` can share one ``--out``)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=float))
-    tmp.replace(path)
+    write_json(path, data, default=float)
 
 
 def _dataset(cfg: StudyConfig) -> Path:
@@ -249,7 +235,7 @@ def _dataset(cfg: StudyConfig) -> Path:
         out=cfg.out, episodes=cfg.episodes, max_frames=cfg.max_frames, height=cfg.height,
         width=cfg.width, workers=1, seed=cfg.seed,
     )  # fmt: skip
-    with _locked(cfg.out / ".data.lock"):
+    with file_lock(cfg.out / ".data.lock"):
         if not (cfg.out / "data" / "manifest.json").is_file():
             _collect(demo)
             _convert(demo)
@@ -263,7 +249,7 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
     from recipes.train_il import recipe_main
 
     run = cfg.out / "bev_pretrain"
-    with _locked(cfg.out / ".pretrain.lock"):
+    with file_lock(cfg.out / ".pretrain.lock"):
         if not (run / "checkpoints" / "last").is_file():
             train_cfg = load_train_config(
                 "perception_pretrain",
@@ -285,7 +271,7 @@ def _cache(cfg: StudyConfig, data: Path, perception: Path) -> str:
         name = f"study_{path.parents[2].name}_{path.parent.name}"
     else:
         name = f"study_{path.name}"
-    with _locked(cfg.out / ".cache.lock"):
+    with file_lock(cfg.out / ".cache.lock"):
         try:
             BEVCache(data / "bev_cache" / name)  # reused; the recipe checks that it still fits
         except BEVCacheError:
@@ -455,7 +441,7 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
     from navsim_adapter.ego_mlp import EgoStatusMLP
 
     path = cfg.out / "references.json"
-    with _locked(cfg.out / ".references.lock"):
+    with file_lock(cfg.out / ".references.lock"):
         if path.is_file():
             stored = json.loads(path.read_text())
             if stored.get("eval_key") == cfg.eval_key():

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import json
 import logging
 import math
@@ -49,6 +48,7 @@ import bevad
 from bevad.config import config_to_dict
 from bevad.data.frames import ConvertConfig, validate_rows
 from bevad.data.targets import TargetConfig
+from bevad.files import file_lock, write_json
 from tensordict_specs import ContractConfig, frame_spec
 from tensordict_specs import keys as K
 
@@ -126,12 +126,6 @@ def _config_json(cfg: ConvertConfig) -> dict:
     return json.loads(json.dumps(config_to_dict(cfg)))
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=False))
-    os.replace(tmp, path)
-
-
 def _leaf_files(root: Path, td: TensorDictBase) -> dict[tuple[str, ...], Path]:
     out = {}
     for key in td.keys(include_nested=True, leaves_only=True):
@@ -148,7 +142,7 @@ def _set_length(root: Path, length: int) -> None:
             if isinstance(value, dict) and "shape" in value and "dtype" in value:
                 value["shape"][0] = length
         meta["shape"][0] = length
-        _write_json(meta_path, meta)
+        write_json(meta_path, meta)
 
 
 def _check_layout(root: Path, existing: TensorDictBase, rows: TensorDictBase) -> dict:
@@ -244,7 +238,7 @@ class BevADDataset:
         if root.exists() and any(root.iterdir()):
             raise DatasetError(f"{root} is a non-empty directory that is not a bevad dataset")
         root.mkdir(parents=True, exist_ok=True)
-        _write_json(
+        write_json(
             root / MANIFEST,
             {
                 "format_version": FORMAT_VERSION,
@@ -332,12 +326,8 @@ class BevADDataset:
     @contextlib.contextmanager
     def lock(self):
         """Exclusive writer lock (a second ``bevad convert`` into the same dataset waits)."""
-        with open(self.root / ".lock", "w") as f:
-            fcntl.flock(f, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
+        with file_lock(self.root / ".lock"):
+            yield
 
     def _reload_manifest(self) -> None:
         self.manifest = json.loads((self.root / MANIFEST).read_text())
@@ -438,7 +428,7 @@ class BevADDataset:
         self.manifest["num_frames"] = record.start + record.length
         self.manifest["contract"] = {"num_cameras": n_cam}
         self.manifest["software_version"] = bevad.__version__
-        _write_json(self.root / MANIFEST, self.manifest)
+        write_json(self.root / MANIFEST, self.manifest)
         self._frames = None
 
     # --- parallel writers: rows written in place by workers, committed here -----------------
