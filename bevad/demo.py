@@ -153,7 +153,7 @@ def _score(cfg: DemoConfig) -> dict:
         ConstantVelocityPlanner,
         EgoStatusMLPPlanner,
         HumanPlanner,
-        ego_status_features,
+        fit_ego_mlp,
     )
     from navsim_adapter.ego_mlp import EgoStatusMLP
     from navsim_adapter.runner import score_scenes
@@ -168,8 +168,7 @@ def _score(cfg: DemoConfig) -> dict:
     train_scenes = [s for p in train_logs for s in scenes_from_log(p)]
     mlp = EgoStatusMLP()
     if train_scenes:
-        feats = np.stack([ego_status_features(s.get_agent_input()) for s in train_scenes])
-        mlp.fit(feats, np.stack([s.human_future for s in train_scenes]), epochs=50, lr=1e-3)
+        fit_ego_mlp(mlp, train_scenes, epochs=50, lr=1e-3)
     planners = {
         "bevad (tiny)": BevADPlanner(BevADPolicy.from_pretrained(cfg.out / "train")),
         "constant velocity": ConstantVelocityPlanner(),

@@ -427,7 +427,6 @@ def _evaluate(cfg: StudyConfig, checkpoint: Path, scenes, drive: bool) -> dict:
 def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
     """Constant velocity, an ego-status MLP fitted on the study's training logs, the expert's log
     open loop; the expert and the lane follower closed loop. Computed once per ``--out``."""
-    import numpy as np
 
     from bevad.closed_loop.driver import AgentSpec
     from bevad.data.dataset import BevADDataset
@@ -436,7 +435,7 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
         ConstantVelocityPlanner,
         EgoStatusMLPPlanner,
         HumanPlanner,
-        ego_status_features,
+        fit_ego_mlp,
     )
     from navsim_adapter.ego_mlp import EgoStatusMLP
 
@@ -449,8 +448,7 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
         logs = {Path(e.source) for e in BevADDataset(data).episodes}
         train = [s for p in sorted(logs) for s in scenes_from_log(p, stride=cfg.scene_stride)]
         mlp = EgoStatusMLP()
-        feats = np.stack([ego_status_features(s.get_agent_input()) for s in train])
-        mlp.fit(feats, np.stack([s.human_future for s in train]), epochs=50, lr=1e-3)
+        fit_ego_mlp(mlp, train, epochs=50, lr=1e-3)
         refs = {
             "constant velocity": {"PDMS": _pdms(ConstantVelocityPlanner(), scenes)},
             "ego-status MLP": {"PDMS": _pdms(EgoStatusMLPPlanner(mlp), scenes)},

@@ -38,6 +38,7 @@ __all__ = [
     "Planner",
     "PlannerError",
     "ego_status_features",
+    "fit_ego_mlp",
     "load_planner",
     "planner_names",
     "register_checkpoint_loader",
@@ -107,6 +108,18 @@ def ego_status_features(agent_input: AgentInput) -> np.ndarray:
             agent_input.current_command,
         ]
     ).astype(np.float32)
+
+
+def fit_ego_mlp(model: EgoStatusMLP, scenes: Sequence[Scene], **fit_kwargs) -> list[float]:
+    """``model.fit`` on scenes: their ego status as features, their logged futures as targets.
+
+    Raises:
+        ValueError: if ``scenes`` is empty.
+    """
+    if not scenes:
+        raise ValueError("fit_ego_mlp: no scenes to fit on")
+    features = np.stack([ego_status_features(s.get_agent_input()) for s in scenes])
+    return model.fit(features, np.stack([s.human_future for s in scenes]), **fit_kwargs)
 
 
 class EgoStatusMLPPlanner(Planner):

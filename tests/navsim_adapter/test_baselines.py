@@ -7,6 +7,7 @@ from navsim_adapter.baselines import (
     EgoStatusMLPPlanner,
     PlannerError,
     ego_status_features,
+    fit_ego_mlp,
     load_planner,
     register_checkpoint_loader,
 )
@@ -51,6 +52,19 @@ def test_ego_mlp_learns_constant_velocity(tmp_path):
     planner = EgoStatusMLPPlanner(small_loaded)
     plan = planner.plan_batch([straight_scene(7.0)])[0]
     assert plan.shape == (8, 3) and abs(plan[-1, 0] - 28.0) < 6.0
+
+
+def test_fit_ego_mlp_is_fit_on_the_scenes_features_and_futures():
+    scenes = [straight_scene(float(v)) for v in (3.0, 6.0, 9.0)]
+    x = np.stack([ego_status_features(s.get_agent_input()) for s in scenes])
+    y = np.stack([s.human_future for s in scenes])
+    torch.manual_seed(0)
+    a = EgoStatusMLP(hidden=16)
+    torch.manual_seed(0)
+    b = EgoStatusMLP(hidden=16)
+    assert fit_ego_mlp(a, scenes, epochs=3, lr=1e-2) == b.fit(x, y, epochs=3, lr=1e-2)
+    with pytest.raises(ValueError, match="no scenes to fit on"):
+        fit_ego_mlp(a, [])
 
 
 def test_checkpoint_loader_hook(tmp_path):
