@@ -328,10 +328,10 @@ def _eval_scenes(cfg: StudyConfig, data: Path) -> list:
 
     if cfg.eval_split:
         from bevad.suites import load_suite
-        from bevad.suites.worldtest import log_paths
+        from bevad.suites.worldtest import log_paths, split_tokens
 
         suite = load_suite(cfg.eval_split)
-        tokens = [t for e in suite.entries for t in e["tokens"]]
+        tokens = split_tokens(suite)
         if cfg.max_scenes:
             tokens = tokens[:: max(1, len(tokens) // cfg.max_scenes)][: cfg.max_scenes]
         wanted = set(tokens)
@@ -628,21 +628,23 @@ def summarize_seeds(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _fmt(row: dict, metric: str) -> str:
-    if metric not in row:
-        return "-"
+def _number(metric: str, value: float) -> str:
     return {"PDMS": "{:.3f}", "IR_s": "{:.2f}", "IR_d": "{:.2f}"}.get(metric, "{:.1f}").format(
-        row[metric]
+        value
     )
 
 
+def _fmt(row: dict, metric: str) -> str:
+    return _number(metric, row[metric]) if metric in row else "-"
+
+
 def _cell(line: dict, metric: str) -> str:
+    """The seed mean, then each seed's value when there are several."""
     if metric not in line:
         return "-"
-    fmt = {"PDMS": "{:.3f}", "IR_s": "{:.2f}", "IR_d": "{:.2f}"}.get(metric, "{:.1f}")
     vals = line["values"][metric]
-    text = fmt.format(line[metric])
-    return text if len(vals) == 1 else f"{text} ({', '.join(fmt.format(v) for _, v in vals)})"
+    text = _number(metric, line[metric])
+    return text if len(vals) == 1 else f"{text} ({', '.join(_number(metric, v) for _, v in vals)})"
 
 
 def _report(cfg: StudyConfig, results: dict) -> Path:
