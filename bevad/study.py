@@ -48,6 +48,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from bevad.files import file_lock, write_json
+from bevad.study_report import write_report
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +69,9 @@ VARIANTS = {
 
 #: what the planners load from the stage-1 run: tokenizer and planner always start fresh
 INIT_PARTS = "[perception,detection]"
+
+#: ``--drive``: which checkpoints drive closed loop
+DRIVE_CHOICES = ("all", "last", "largest", "none")
 
 
 @dataclass(frozen=True)
@@ -119,8 +123,9 @@ class StudyConfig:
         route_suite: a worldbench version whose first ``routes`` routes are driven (empty: routes
             on the held-out maps, ``heldout_split``).
         max_ticks: ticks per route at most (20 Hz).
-        drive: which checkpoints are driven closed loop: ``all``, ``largest`` (the last
-            checkpoint of the largest data size and of the variants) or ``none``.
+        drive: which checkpoints are driven closed loop: ``all``, ``last`` (the last checkpoint
+            of every run: the closed-loop data-scaling curve), ``largest`` (the last checkpoint
+            of the largest data size and of the variants) or ``none``.
         seed: seed of data, stage 1, cache and evaluation.
         threads: torch threads.
     """
@@ -170,8 +175,8 @@ class StudyConfig:
                 split.startswith("scaling_") and int(k) > 4
             ):
                 problems.append(f"data size {split!r} (scaling_0..4 or train_<n>)")
-        if self.drive not in ("all", "largest", "none"):
-            problems.append(f"drive {self.drive!r} (all, largest, none)")
+        if self.drive not in DRIVE_CHOICES:
+            problems.append(f"drive {self.drive!r} ({', '.join(DRIVE_CHOICES)})")
         if problems:
             raise ValueError(
                 f"study: unknown {', '.join(problems)}; planners: {sorted(PLANNER_CONFIGS)}, "
@@ -202,7 +207,11 @@ class StudyConfig:
         return runs
 
     def drives(self, run: StudyRun) -> bool:
-        return self.drive == "all" or (self.drive == "largest" and run.split == self.data_sizes[-1])
+        """Whether any checkpoint of ``run`` is driven (``all`` drives every one, the others the
+        last)."""
+        if self.drive == "largest":
+            return run.split == self.data_sizes[-1]
+        return self.drive in ("all", "last")
 
     def eval_key(self) -> dict:
         """What makes two evaluations comparable (a stored one is reused only if it matches)."""
@@ -569,149 +578,8 @@ def write_results(cfg: StudyConfig, refs: dict, **extra) -> dict:
         **extra,
     }
     _write_json(cfg.out / "results.json", results)
-    results["report"] = _report(cfg, results)
+    results["report"] = write_report(cfg, results)
     return results
-
-
-def _plot(series: dict, references: dict, path: Path, *, xlabel: str, ylabel: str) -> Path:
-    """One line per planner (markers at the evaluated points), references as dashed lines."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as err:
-        raise ImportError("the study's plots need matplotlib: pip install 'bevad[viz]'") from err
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for name, (xs, ys) in series.items():
-        ax.plot(xs, ys, marker="o", label=name)
-    for i, (name, value) in enumerate(references.items()):
-        ax.axhline(value, linestyle="--", color=f"C{len(series) + i}", label=name)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(f"{ylabel} against {xlabel}")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-METRICS = ("PDMS", "DS", "SR", "RC", "IR_s", "IR_d", "samples_per_s")
-
-
-def summarize_seeds(rows: list[dict]) -> list[dict]:
-    """One line per (planner, split, variant) at its last step: the mean over seeds of each metric
-    and the per-seed values (``values``: metric -> [(seed, value), ...])."""
-    last: dict[tuple, dict] = {}
-    for r in rows:
-        key = (r["planner"], r["split"], r["variant"], r["seed"])
-        if key not in last or r["step"] > last[key]["step"]:
-            last[key] = r
-    groups: dict[tuple, list[dict]] = {}
-    for (planner, split, variant, _), r in sorted(last.items()):
-        groups.setdefault((planner, split, variant), []).append(r)
-    out = []
-    order = sorted(groups, key=lambda g: (g[0], g[2], groups[g][0]["episodes"], g[1]))
-    for planner, split, variant in order:
-        rs = groups[planner, split, variant]
-        line = {"planner": planner, "split": split, "variant": variant,
-                "episodes": rs[0]["episodes"], "step": max(r["step"] for r in rs),
-                "seeds": [r["seed"] for r in rs], "values": {}}  # fmt: skip
-        for m in METRICS:
-            vals = [(r["seed"], r[m]) for r in rs if m in r]
-            if vals:
-                line[m] = sum(v for _, v in vals) / len(vals)
-                line["values"][m] = vals
-        out.append(line)
-    return out
-
-
-def _number(metric: str, value: float) -> str:
-    return {"PDMS": "{:.3f}", "IR_s": "{:.2f}", "IR_d": "{:.2f}"}.get(metric, "{:.1f}").format(
-        value
-    )
-
-
-def _fmt(row: dict, metric: str) -> str:
-    return _number(metric, row[metric]) if metric in row else "-"
-
-
-def _cell(line: dict, metric: str) -> str:
-    """The seed mean, then each seed's value when there are several."""
-    if metric not in line:
-        return "-"
-    vals = line["values"][metric]
-    text = _number(metric, line[metric])
-    return text if len(vals) == 1 else f"{text} ({', '.join(_number(metric, v) for _, v in vals)})"
-
-
-def _report(cfg: StudyConfig, results: dict) -> Path:
-    rows, refs = results["rows"], results["references"]
-    summary = summarize_seeds(rows)
-    largest = cfg.data_sizes[-1]
-    plots = []
-    base = [r for r in rows if not r["variant"]]
-    for metric in ("PDMS", "DS"):
-        ref_lines = {f"{n}": v[metric] for n, v in refs.items() if metric in v}
-        by_steps, by_data = {}, {}
-        for kind in cfg.planners:
-            pts: dict[int, list[float]] = {}
-            for r in base:
-                if r["planner"] == kind and r["split"] == largest and metric in r:
-                    pts.setdefault(r["step"], []).append(r[metric])
-            if pts:
-                by_steps[kind] = (sorted(pts), [sum(pts[k]) / len(pts[k]) for k in sorted(pts)])
-            lines = [
-                x for x in summary if x["planner"] == kind and not x["variant"] and metric in x
-            ]
-            lines.sort(key=lambda x: x["episodes"])
-            if lines:
-                by_data[kind] = ([x["episodes"] for x in lines], [x[metric] for x in lines])
-        for axis, series, xlabel in (
-            ("steps", by_steps, f"training steps ({largest})"),
-            ("data", by_data, f"training episodes ({results.get('steps', cfg.steps)} steps)"),
-        ):
-            if series:
-                path = cfg.out / f"{metric.lower()}_vs_{axis}.png"
-                _plot(series, ref_lines, path, xlabel=xlabel, ylabel=f"{metric} (seed mean)")
-                plots.append(path.name)
-    where = cfg.eval_split or cfg.eval_scenes
-    routes = cfg.route_suite or "held-out maps"
-    lines = ["# bevad study", "", f"Sizes: {cfg}", "", f"Steps per run: {results.get('steps')}"]
-    lines += ["", "## Timings (this process)", "", "| stage | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in results.get("timings_s", {}).items()]
-    lines += ["", f"## Summary over seeds ({results.get('num_scenes', '?')} scenes of {where} open "
-              f"loop, {cfg.routes} routes of {routes}, at most {cfg.max_ticks} ticks)", "",
-              "Each cell: the mean over seeds (each seed's value).", ""]  # fmt: skip
-    head = ["planner", "variant", "split", "episodes", "step", "seeds", *METRICS]
-    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for x in summary:
-        cells = [x["planner"], x["variant"] or "-", x["split"], str(x["episodes"]), str(x["step"]),
-                 ",".join(map(str, x["seeds"])), *(_cell(x, m) for m in METRICS)]  # fmt: skip
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "| reference | PDMS | DS | SR | RC | IR_s | IR_d |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for n, v in refs.items():
-        cells = [_fmt(v, m) for m in ("PDMS", "DS", "SR", "RC", "IR_s", "IR_d")]
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    lines += ["", "## Every evaluation", ""]
-    head = ["planner", "variant", "split", "seed", "step", "PDMS", "DS", "SR", "RC", "IR_s", "IR_d"]
-    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in sorted(
-        rows, key=lambda r: (r["planner"], r["variant"], r["episodes"], r["seed"], r["step"])
-    ):
-        vals = [_fmt(r, m) for m in head[5:]]
-        lines.append("| " + " | ".join([r["planner"], r["variant"] or "-", r["split"],
-                                        str(r["seed"]), str(r["step"]), *vals]) + " |")  # fmt: skip
-    lines += [""] + [f"![{p}]({p})" for p in plots]
-    path = cfg.out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _list(text: str) -> tuple[str, ...]:
@@ -801,8 +669,9 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--max-ticks", type=int, default=d.max_ticks, help="ticks per route at most")
     p.add_argument(
-        "--drive", choices=("all", "largest", "none"), default=d.drive,
-        help="which checkpoints drive (largest: the last of the largest size and the variants)",
+        "--drive", choices=DRIVE_CHOICES, default=d.drive,
+        help="which checkpoints drive: all, last (each run's last), largest (the last of the "
+        "largest size and the variants), none",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed of data, stage 1 and evaluation")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")

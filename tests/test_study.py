@@ -5,7 +5,8 @@ import json
 import pytest
 
 from bevad.cli import main
-from bevad.study import StudyConfig, StudyRun, summarize_seeds
+from bevad.study import StudyConfig, StudyRun
+from bevad.study_report import summarize_seeds
 
 
 @pytest.mark.slow
@@ -73,6 +74,11 @@ def test_runs_are_every_planner_and_size_then_the_variants_for_each_seed():
     largest = StudyConfig(drive="largest", data_sizes=("train_3", "train_6"))
     assert not largest.drives(StudyRun("point", "train_3"))
     assert largest.drives(StudyRun("point", "train_6", "trajectory"))
+    last = StudyConfig(drive="last", data_sizes=("train_3", "train_6"))
+    assert last.drives(StudyRun("point", "train_3")) and last.drives(
+        StudyRun("diffusion", "train_6")
+    )
+    assert not StudyConfig(drive="none").drives(StudyRun("point", "train_6"))
 
 
 def test_report_only_without_a_study_says_so(tmp_path, capsys):
