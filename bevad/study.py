@@ -476,18 +476,27 @@ def _checkpoints(run: Path) -> list[tuple[int, Path]]:
 
 
 def _train(cfg: StudyConfig, run: StudyRun, data, perception, cache, steps: int) -> Path:
-    """Train one run (unless done); its wall time and samples/s go to ``train_time.json``."""
+    """Train one run unless it reached ``steps``: a run stopped after a checkpoint is resumed,
+    one stopped before any is started again. Its wall time and samples/s (of the steps trained
+    in this call) go to ``train_time.json``."""
     from recipes.train_il import recipe_main
 
     out = cfg.out / "runs" / run.name
-    if not (out / "checkpoints" / "last").is_file():
+    last = out / "checkpoints" / "last"
+    done = int(last.read_text()) if last.is_file() else 0
+    if done < steps:
+        if done:
+            log.info("study: %s stopped at step %d of %d, resuming", run.name, done, steps)
         t0 = time.perf_counter()
-        recipe_main(_planner_config(cfg, run, data, perception, cache, steps, out))
+        recipe_main(
+            _planner_config(cfg, run, data, perception, cache, steps, out),
+            resume=done > 0, overwrite=done == 0 and out.is_dir(),
+        )  # fmt: skip
         seconds = time.perf_counter() - t0
-        frames = steps * cfg.batch_size * cfg.snippet_length
+        frames = (steps - done) * cfg.batch_size * cfg.snippet_length
         _write_json(out / "train_time.json", {
-            "seconds": seconds, "steps": steps, "frames": frames, "samples_per_s": frames / seconds,
-            "threads": cfg.threads,
+            "seconds": seconds, "steps": steps - done, "frames": frames,
+            "samples_per_s": frames / seconds, "threads": cfg.threads,
         })  # fmt: skip
     return out
 

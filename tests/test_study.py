@@ -111,3 +111,43 @@ def test_routes_come_from_the_worldbench_suite_or_the_held_out_maps():
     assert suite == worldbench_routes("worldbench-v2")[:3]
     held = _routes(StudyConfig(routes=2))
     assert len(held) == 2 and all(r.map_id in EVAL_MAPS for r in held)
+
+
+@pytest.mark.parametrize(
+    "held, expected",
+    [
+        ({}, {"resume": False, "overwrite": False}),  # a new run
+        (
+            {"logs/train.csv": "step\n"},
+            {"resume": False, "overwrite": True},
+        ),  # killed before a save
+        ({"checkpoints/last": "000400\n"}, {"resume": True, "overwrite": False}),  # killed later
+        ({"checkpoints/last": "000800\n"}, None),  # done: not trained again
+    ],
+)
+def test_a_stopped_run_is_resumed_or_restarted_and_a_finished_one_kept(
+    tmp_path, monkeypatch, held, expected
+):
+    import recipes.train_il
+    from bevad import study
+
+    cfg = StudyConfig(out=tmp_path, batch_size=2, snippet_length=1)
+    run = StudyRun("point", "train_3")
+    out = tmp_path / "runs" / run.name
+    for name, text in held.items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(text)
+    calls = []
+    monkeypatch.setattr(study, "_planner_config", lambda *a: "config")
+
+    def fake_recipe(config, **kw):  # what the recipe leaves behind: its run directory
+        out.mkdir(parents=True, exist_ok=True)
+        calls.append(kw)
+
+    monkeypatch.setattr(recipes.train_il, "recipe_main", fake_recipe)
+    assert study._train(cfg, run, "data", "perception", "cache", steps=800) == out
+    assert calls == ([expected] if expected else [])
+    if expected:
+        timing = json.loads((out / "train_time.json").read_text())
+        assert timing["steps"] == (400 if expected["resume"] else 800)
+        assert timing["frames"] == timing["steps"] * 2
