@@ -124,7 +124,7 @@ def write_report(cfg: StudyConfig, results: dict) -> Path:
     routes = cfg.route_suite or "held-out maps"
     lines = ["# bevad study", "", f"Sizes: {cfg}", "", f"Steps per run: {results.get('steps')}"]
     lines += ["", "## Timings (this process)", "", "| stage | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in results.get("timings_s", {}).items()]
+    lines += [f"| {k} | {v:.1f} |" for k, v in results.get("timings", {}).items()]
     lines += ["", f"## Summary over seeds ({results.get('num_scenes', '?')} scenes of {where} open "
               f"loop, {cfg.routes} routes of {routes}, at most {cfg.max_ticks} ticks)", "",
               "Each cell: the mean over seeds (each seed's value).", ""]  # fmt: skip

@@ -151,3 +151,14 @@ def test_a_stopped_run_is_resumed_or_restarted_and_a_finished_one_kept(
         timing = json.loads((out / "train_time.json").read_text())
         assert timing["steps"] == (400 if expected["resume"] else 800)
         assert timing["frames"] == timing["steps"] * 2
+
+
+def test_the_report_lists_the_stage_timings_and_every_reference(tmp_path):
+    from bevad.study_report import write_report
+
+    cfg = StudyConfig(out=tmp_path, data_sizes=("train_3",))
+    results = {"rows": [], "steps": 800, "timings": {"training": 12.5, "evaluation": 3.25},
+               "references": {"expert": {"PDMS": 0.872, "DS": 96.9}}}  # fmt: skip
+    report = write_report(cfg, results).read_text()
+    assert "| training | 12.5 |" in report and "| evaluation | 3.2 |" in report
+    assert "| expert | 0.872 | 96.9 | - | - | - | - |" in report

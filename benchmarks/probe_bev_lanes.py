@@ -1,0 +1,213 @@
+"""Probe a frozen BEV for lane geometry: decode the road and the lane centrelines from cached BEV
+features, on training frames and on frames of held-out maps.
+
+Issue 13 asks whether a BEV supervised by boxes (and the planning loss) alone carries the lane
+geometry the planner needs. This answers it with probes on the features of a BEV cache
+(``bevad cache-bev``, draw 0): for every frame the map's drivable area and its driving-lane
+centrelines (a 1 m wide band) are rasterised in the ego frame over the BEV grid's extent, at
+``--scale`` times the grid's resolution, and three probes are fitted on the training frames:
+
+* ``prior``: a learned logit per pixel and no features (what the road's usual place ahead of the
+  ego alone explains);
+* ``linear``: the features bilinearly upsampled, one 1x1 convolution, plus the prior;
+* ``conv``: two 3x3 convolutions on the grid, then as ``linear``.
+
+Each is scored by IoU (probability > 0.5) on the held-out dataset's frames, over the whole grid
+and over the band the planner reads (0-32 m ahead, within 8 m left or right)::
+
+    bevad cache-bev --checkpoint CKPT --dataset runs/ho12/data --draws 1 --name NAME
+    python benchmarks/probe_bev_lanes.py --train runs/p24/data --test runs/ho12/data --cache NAME
+
+Both caches must come from the same perception. Prints one JSON object: per probe and
+target, IoU on the training and the held-out frames, and the fraction of positive pixels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from bevad.data.bev_cache import BEVCache, resolve_cache_path
+from bevad.data.dataset import BevADDataset
+from bevad.modules.bev_encoder import BEVGrid
+from bevad.world.maps import make_map
+from tensordict_specs import keys as K
+
+TARGETS = ("drivable", "centerline")
+WORLD_RES = 0.25  # metres per pixel of the world rasters the frames are cut from
+
+
+class WorldRaster:
+    """One map's drivable area and driving-lane centrelines, rasterised in the world frame."""
+
+    def __init__(self, map_id: str, pad: float = 50.0):
+        road = make_map(map_id)
+        x0, y0, x1, y1 = road.bounds
+        self.origin = np.array([x0 - pad, y0 - pad])
+        size = np.ceil((np.array([x1 + pad, y1 + pad]) - self.origin) / WORLD_RES).astype(int)
+        drivable = np.zeros((size[1], size[0]), np.uint8)  # rows: world y, columns: world x
+        area = road.drivable_area
+        for poly in getattr(area, "geoms", [area]):
+            cv2.fillPoly(drivable, [self._pixels(np.asarray(poly.exterior.coords))], 255)
+            for hole in poly.interiors:
+                cv2.fillPoly(drivable, [self._pixels(np.asarray(hole.coords))], 0)
+        centre = np.zeros_like(drivable)
+        for lane in road.lanes.values():
+            if lane.kind == "driving":
+                cv2.polylines(centre, [self._pixels(lane.centerline)], False, 255,
+                              thickness=round(1.0 / WORLD_RES))  # fmt: skip
+        self.image = np.stack([drivable, centre], -1)
+
+    def _pixels(self, xy: np.ndarray) -> np.ndarray:
+        return np.round((xy[:, :2] - self.origin) / WORLD_RES).astype(np.int32)
+
+    def ego_view(self, ego2world: np.ndarray, grid: BEVGrid, scale: int) -> np.ndarray:
+        """``[2, H*scale, W*scale]`` bool: the rasters at the BEV grid's cell centres."""
+        h, w = grid.height * scale, grid.width * scale
+        dx, dy = grid.cell_size[0] / scale, grid.cell_size[1] / scale
+        r, t = ego2world[:2, :2], ego2world[:2, 3]
+        # ego x = x_max - (row + 0.5) dx, ego y = y_max - (col + 0.5) dy; world = r @ ego + t
+        x_c, y_c = grid.x_range[1] - 0.5 * dx, grid.y_range[1] - 0.5 * dy
+        world0 = r @ np.array([x_c, y_c]) + t
+        m = np.array([
+            [-r[0, 1] * dy, -r[0, 0] * dx, world0[0] - self.origin[0]],
+            [-r[1, 1] * dy, -r[1, 0] * dx, world0[1] - self.origin[1]],
+        ]) / WORLD_RES  # fmt: skip
+        view = cv2.warpAffine(self.image, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        return (view > 127).transpose(2, 0, 1)
+
+
+def rasterise(dataset: BevADDataset, grid: BEVGrid, scale: int) -> torch.Tensor:
+    """``[N, 2, H*scale, W*scale]`` targets of every frame of ``dataset``."""
+    ego2world = dataset.frames.get(K.OBS_EGO2WORLD).numpy()
+    out = np.zeros((len(ego2world), 2, grid.height * scale, grid.width * scale), bool)
+    rasters: dict[str, WorldRaster] = {}
+    for ep in dataset.episodes:
+        if ep.map_id not in rasters:
+            rasters[ep.map_id] = WorldRaster(ep.map_id)
+        for row in range(ep.start, ep.start + ep.length):
+            out[row] = rasters[ep.map_id].ego_view(ego2world[row], grid, scale)
+    return torch.from_numpy(out)
+
+
+class Probe(nn.Module):
+    def __init__(self, kind: str, channels: int, size: tuple[int, int], scale: int):
+        super().__init__()
+        self.kind, self.scale = kind, scale
+        self.prior = nn.Parameter(torch.zeros(len(TARGETS), *size))
+        if kind == "conv":
+            self.body = nn.Sequential(
+                nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+                nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+            )  # fmt: skip
+        if kind != "prior":
+            self.head = nn.Conv2d(channels, len(TARGETS), 1)
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        if self.kind == "prior":
+            return self.prior.expand(feats.shape[0], -1, -1, -1)
+        x = self.body(feats) if self.kind == "conv" else feats
+        if self.scale > 1:
+            x = F.interpolate(x, scale_factor=self.scale, mode="bilinear", align_corners=False)
+        return self.head(x) + self.prior
+
+
+def _iou(probe: Probe, feats, targets, region: torch.Tensor, batch: int = 256) -> list[float]:
+    inter = torch.zeros(len(TARGETS))
+    union = torch.zeros(len(TARGETS))
+    with torch.no_grad():
+        for i in range(0, len(feats), batch):
+            pred = probe(feats[i : i + batch].float()) > 0
+            tgt = targets[i : i + batch]
+            inter += (pred & tgt & region).sum((0, 2, 3)).float()
+            union += ((pred | tgt) & region).sum((0, 2, 3)).float()
+    return (inter / union.clamp_min(1)).tolist()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--train", required=True, help="dataset whose frames fit the probes")
+    p.add_argument("--test", required=True, help="dataset of held-out frames (other maps)")
+    p.add_argument("--cache", required=True, help="BEV cache name (in both datasets)")
+    p.add_argument("--scale", type=int, default=2, help="target pixels per BEV cell side")
+    p.add_argument("--steps", type=int, default=1500, help="optimiser steps per probe")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--probes", default="prior,linear,conv")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.manual_seed(args.seed)
+
+    data, feats, targets = {}, {}, {}
+    for split, root in (("train", args.train), ("test", args.test)):
+        ds = BevADDataset(root)
+        cache = BEVCache(resolve_cache_path(root, args.cache))
+        cache.check(dataset=ds)
+        data[split] = (ds, cache)
+    sha = {s: c.info["perception_sha256"] for s, (_, c) in data.items()}
+    if len(set(sha.values())) != 1:
+        raise SystemExit(f"the two caches come from different perceptions: {sha}")
+    bev = data["train"][1].info["perception_config"]["bev"]
+    grid = BEVGrid(
+        bev["bev_height"], bev["bev_width"], tuple(bev["x_range"]), tuple(bev["y_range"])
+    )
+    t0 = time.perf_counter()
+    for split, (ds, cache) in data.items():
+        feats[split] = cache.draws.get(K.BEV_FEATURES)[0].as_subclass(torch.Tensor).clone()
+        targets[split] = rasterise(ds, grid, args.scale)
+    raster_s = time.perf_counter() - t0
+    h, w = targets["train"].shape[-2:]
+    # sanity: the ego stands on the road in (almost) every logged frame
+    centre = targets["train"][:, 0, h // 2 - 1 : h // 2 + 1, w // 2 - 1 : w // 2 + 1].float().mean()
+    dx, dy = grid.cell_size[0] / args.scale, grid.cell_size[1] / args.scale
+    x = grid.x_range[1] - (torch.arange(h) + 0.5) * dx
+    y = grid.y_range[1] - (torch.arange(w) + 0.5) * dy
+    ahead = ((x >= 0) & (x <= 32))[:, None] & (y.abs() <= 8)[None, :]
+    regions = {"grid": torch.ones(h, w, dtype=torch.bool), "ahead": ahead}
+    n_fit = len(feats["train"])
+    fit_rows = torch.randperm(n_fit)[: min(n_fit, 2000)]  # training frames the IoU is read on
+    result = {
+        "train_frames": n_fit, "test_frames": len(feats["test"]), "scale": args.scale,
+        "pixel_m": [dx, dy], "ego_on_road": float(centre), "raster_s": raster_s,
+        "positive_fraction": {
+            s: dict(zip(TARGETS, targets[s].float().mean((0, 2, 3)).tolist(), strict=True))
+            for s in targets
+        },
+        "probes": {},
+    }  # fmt: skip
+    channels = feats["train"].shape[1]
+    for kind in args.probes.split(","):
+        probe = Probe(kind, channels, (h, w), args.scale)
+        opt = torch.optim.Adam(probe.parameters(), lr=3e-3 if kind == "conv" else 1e-2)
+        pos = targets["train"].float().mean((0, 2, 3)).clamp(1e-3, 1 - 1e-3)
+        weight = ((1 - pos) / pos).sqrt()[None, :, None, None]  # balance the thin centrelines
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            rows = torch.randint(0, n_fit, (args.batch_size,))
+            logits = probe(feats["train"][rows].float())
+            loss = F.binary_cross_entropy_with_logits(
+                logits, targets["train"][rows].float(), pos_weight=weight
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        entry = {"fit_s": time.perf_counter() - t0, "loss": float(loss)}
+        for name, region in regions.items():
+            tr = _iou(probe, feats["train"][fit_rows], targets["train"][fit_rows], region)
+            te = _iou(probe, feats["test"], targets["test"], region)
+            for t, a, b in zip(TARGETS, tr, te, strict=True):
+                entry[f"{t}_iou_{name}"] = {"train": round(a, 4), "test": round(b, 4)}
+        result["probes"][kind] = entry
+        print(json.dumps({kind: entry}), flush=True)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
