@@ -9,11 +9,15 @@ centrelines (a 1 m wide band) are rasterised in the ego frame over the BEV grid'
 
 * ``prior``: a learned logit per pixel and no features (what the road's usual place ahead of the
   ego alone explains);
-* ``linear``: the features bilinearly upsampled, one 1x1 convolution, plus the prior;
+* ``linear``: one 1x1 convolution of the features, bilinearly upsampled, plus the prior;
 * ``conv``: two 3x3 convolutions on the grid, then as ``linear``.
 
 Each is scored by IoU (probability > 0.5) on the held-out dataset's frames, over the whole grid
-and over the band the planner reads (0-32 m ahead, within 8 m left or right)::
+and over the band the planner reads (0-32 m ahead, within 8 m left or right), and by the error
+of the lane centre the planner has to follow: in the raster row 10 m (and 20 m) ahead, the
+centreline pixel nearest the ego's straight line (within 3 m left or right) against the most
+likely centreline pixel of the probe in that window (``lane_y_err_10m``, metres; the prior's
+is the error of assuming the lane runs straight ahead, as ``replay_lateral.py``'s "straight")::
 
     bevad cache-bev --checkpoint CKPT --dataset runs/ho12/data --draws 1 --name NAME
     python benchmarks/probe_bev_lanes.py --train runs/p24/data --test runs/ho12/data --cache NAME
@@ -113,10 +117,10 @@ class Probe(nn.Module):
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
         if self.kind == "prior":
             return self.prior.expand(feats.shape[0], -1, -1, -1)
-        x = self.body(feats) if self.kind == "conv" else feats
-        if self.scale > 1:
+        x = self.head(self.body(feats) if self.kind == "conv" else feats)
+        if self.scale > 1:  # after the 1x1 head: both are linear per pixel, so they commute
             x = F.interpolate(x, scale_factor=self.scale, mode="bilinear", align_corners=False)
-        return self.head(x) + self.prior
+        return x + self.prior
 
 
 def _iou(probe: Probe, feats, targets, region: torch.Tensor, batch: int = 256) -> list[float]:
@@ -129,6 +133,25 @@ def _iou(probe: Probe, feats, targets, region: torch.Tensor, batch: int = 256) -
             inter += (pred & tgt & region).sum((0, 2, 3)).float()
             union += ((pred | tgt) & region).sum((0, 2, 3)).float()
     return (inter / union.clamp_min(1)).tolist()
+
+
+def _lane_y_error(probe, feats, targets, y: torch.Tensor, row: int, batch: int = 256) -> float:
+    """Mean |y| error (m) of the probe's centreline in raster ``row`` against the target's nearest
+    centreline to y = 0, over the frames that have one within 3 m."""
+    window = y.abs() <= 3.0
+    errors = []
+    with torch.no_grad():
+        for i in range(0, len(feats), batch):
+            tgt = targets[i : i + batch, 1, row][:, window]  # [B, w] bool
+            has = tgt.any(-1)
+            if not has.any():
+                continue
+            yw = y[window]
+            target_y = torch.where(tgt, yw.abs(), torch.inf).argmin(-1)
+            logits = probe(feats[i : i + batch].float())[:, 1, row][:, window]
+            pred_y = logits.argmax(-1)
+            errors.append((yw[pred_y] - yw[target_y]).abs()[has])
+    return float(torch.cat(errors).mean()) if errors else float("nan")
 
 
 def main(argv=None) -> int:
@@ -197,12 +220,17 @@ def main(argv=None) -> int:
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        entry = {"fit_s": time.perf_counter() - t0, "loss": float(loss)}
+        entry = {"fit_s": time.perf_counter() - t0, "loss": loss.item()}
         for name, region in regions.items():
             tr = _iou(probe, feats["train"][fit_rows], targets["train"][fit_rows], region)
             te = _iou(probe, feats["test"], targets["test"], region)
             for t, a, b in zip(TARGETS, tr, te, strict=True):
                 entry[f"{t}_iou_{name}"] = {"train": round(a, 4), "test": round(b, 4)}
+        for metres in (10, 20):
+            row = int((x - metres).abs().argmin())
+            tr = _lane_y_error(probe, feats["train"][fit_rows], targets["train"][fit_rows], y, row)
+            te = _lane_y_error(probe, feats["test"], targets["test"], y, row)
+            entry[f"lane_y_err_{metres}m"] = {"train": round(tr, 3), "test": round(te, 3)}
         result["probes"][kind] = entry
         print(json.dumps({kind: entry}), flush=True)
     print(json.dumps(result, indent=1))
