@@ -4,7 +4,8 @@ features, on training frames and on frames of held-out maps.
 Issue 13 asks whether a BEV supervised by boxes (and the planning loss) alone carries the lane
 geometry the planner needs. This answers it with probes on the features of a BEV cache
 (``bevad cache-bev``, draw 0): for every frame the map's drivable area and its driving-lane
-centrelines (a 1 m wide band) are rasterised in the ego frame over the BEV grid's extent, at
+centrelines (a 1 m wide band; :class:`bevad.world.bev_raster.MapRaster`) are cut out in the ego
+frame over the BEV grid's extent, at
 ``--scale`` times the grid's resolution, and three probes are fitted on the training frames:
 
 * ``prior``: a learned logit per pixel and no features (what the road's usual place ahead of the
@@ -32,7 +33,6 @@ import argparse
 import json
 import time
 
-import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -41,63 +41,23 @@ from torch.nn import functional as F
 from bevad.data.bev_cache import BEVCache, resolve_cache_path
 from bevad.data.dataset import BevADDataset
 from bevad.modules.bev_encoder import BEVGrid
+from bevad.world.bev_raster import LAYERS, MapRaster
 from bevad.world.maps import make_map
 from tensordict_specs import keys as K
 
-TARGETS = ("drivable", "centerline")
-WORLD_RES = 0.25  # metres per pixel of the world rasters the frames are cut from
-
-
-class WorldRaster:
-    """One map's drivable area and driving-lane centrelines, rasterised in the world frame."""
-
-    def __init__(self, map_id: str, pad: float = 50.0):
-        road = make_map(map_id)
-        x0, y0, x1, y1 = road.bounds
-        self.origin = np.array([x0 - pad, y0 - pad])
-        size = np.ceil((np.array([x1 + pad, y1 + pad]) - self.origin) / WORLD_RES).astype(int)
-        drivable = np.zeros((size[1], size[0]), np.uint8)  # rows: world y, columns: world x
-        area = road.drivable_area
-        for poly in getattr(area, "geoms", [area]):
-            cv2.fillPoly(drivable, [self._pixels(np.asarray(poly.exterior.coords))], 255)
-            for hole in poly.interiors:
-                cv2.fillPoly(drivable, [self._pixels(np.asarray(hole.coords))], 0)
-        centre = np.zeros_like(drivable)
-        for lane in road.lanes.values():
-            if lane.kind == "driving":
-                cv2.polylines(centre, [self._pixels(lane.centerline)], False, 255,
-                              thickness=round(1.0 / WORLD_RES))  # fmt: skip
-        self.image = np.stack([drivable, centre], -1)
-
-    def _pixels(self, xy: np.ndarray) -> np.ndarray:
-        return np.round((xy[:, :2] - self.origin) / WORLD_RES).astype(np.int32)
-
-    def ego_view(self, ego2world: np.ndarray, grid: BEVGrid, scale: int) -> np.ndarray:
-        """``[2, H*scale, W*scale]`` bool: the rasters at the BEV grid's cell centres."""
-        h, w = grid.height * scale, grid.width * scale
-        dx, dy = grid.cell_size[0] / scale, grid.cell_size[1] / scale
-        r, t = ego2world[:2, :2], ego2world[:2, 3]
-        # ego x = x_max - (row + 0.5) dx, ego y = y_max - (col + 0.5) dy; world = r @ ego + t
-        x_c, y_c = grid.x_range[1] - 0.5 * dx, grid.y_range[1] - 0.5 * dy
-        world0 = r @ np.array([x_c, y_c]) + t
-        m = np.array([
-            [-r[0, 1] * dy, -r[0, 0] * dx, world0[0] - self.origin[0]],
-            [-r[1, 1] * dy, -r[1, 0] * dx, world0[1] - self.origin[1]],
-        ]) / WORLD_RES  # fmt: skip
-        view = cv2.warpAffine(self.image, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-        return (view > 127).transpose(2, 0, 1)
+TARGETS = LAYERS
 
 
 def rasterise(dataset: BevADDataset, grid: BEVGrid, scale: int) -> torch.Tensor:
     """``[N, 2, H*scale, W*scale]`` targets of every frame of ``dataset``."""
     ego2world = dataset.frames.get(K.OBS_EGO2WORLD).numpy()
     out = np.zeros((len(ego2world), 2, grid.height * scale, grid.width * scale), bool)
-    rasters: dict[str, WorldRaster] = {}
+    rasters: dict[str, MapRaster] = {}
     for ep in dataset.episodes:
         if ep.map_id not in rasters:
-            rasters[ep.map_id] = WorldRaster(ep.map_id)
+            rasters[ep.map_id] = MapRaster(make_map(ep.map_id))
         for row in range(ep.start, ep.start + ep.length):
-            out[row] = rasters[ep.map_id].ego_view(ego2world[row], grid, scale)
+            out[row] = rasters[ep.map_id].view(ego2world[row], grid, scale)
     return torch.from_numpy(out)
 
 
