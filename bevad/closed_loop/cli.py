@@ -152,6 +152,7 @@ def _drive(args: argparse.Namespace) -> int:
     from bevad.closed_loop.env import EnvConfig
     from bevad.closed_loop.metrics import summarize
     from bevad.closed_loop.results import write_results_json
+    from bevad.control import ControllerConfig
     from bevad.world.routes import heldout_split
 
     suite = _routes_suite(args)
@@ -163,8 +164,9 @@ def _drive(args: argparse.Namespace) -> int:
         raise ValueError("--resume needs --out DIR (the run to resume)")
     kind = "policy" if args.policy else args.agent
     spec = AgentSpec(
-        kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device
-    )
+        kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device,
+        controller=ControllerConfig.from_overrides(args.controller) if args.controller else None,
+    )  # fmt: skip
     criteria = CriteriaConfig.leaderboard() if args.leaderboard_criteria else CriteriaConfig()
     if suite is not None:
         criteria.max_ticks = None  # worldbench routes are never cut (their time-out still holds)
@@ -228,6 +230,8 @@ def _drive(args: argparse.Namespace) -> int:
             sensors=[mount.name for mount in default_mounts()],
         )
         doc = _summary_dict(summary)
+        # what drove: a run with non-default controller settings must say so
+        doc["agent"] = {"kind": kind, "checkpoint": args.policy, "controller": args.controller}
         doc["route_failures"] = [{k: v for k, v in f.items() if k != "traceback"} for f in failures]
         (out / "summary.json").write_text(json.dumps(doc, indent=2))
         print(f"wrote {path} and {out / 'summary.json'}")
@@ -273,6 +277,11 @@ def add_parser(subparsers) -> None:
         help="control ticks per planner call (4: 5 Hz plan at 20 Hz control)",
     )
     who.add_argument("--device", default="cpu", help="torch device of the policy")
+    who.add_argument(
+        "--controller", action="append", default=[], metavar="KEY=VALUE",
+        help="a PID controller setting for --policy / expert-plan (repeatable), e.g. "
+        "brake_speed=0.2 (fields of bevad.control.ControllerConfig; default: BevAD's)",
+    )  # fmt: skip
     where = p.add_argument_group("routes")
     where.add_argument(
         "--routes",

@@ -257,6 +257,8 @@ class AgentSpec:
         model_interval: control ticks per planner call.
         cruise_speed: lane follower cruise speed, m/s.
         device: torch device of the policy.
+        controller: the PID controller's gains and rules for ``policy`` and ``expert-plan``
+            (None: BevAD's, :class:`~bevad.control.ControllerConfig`).
     """
 
     kind: str = "expert"
@@ -264,6 +266,7 @@ class AgentSpec:
     model_interval: int = 4
     cruise_speed: float = 8.0
     device: str = "cpu"
+    controller: ControllerConfig | None = None
 
 
 AGENTS = ("expert", "expert-plan", "lane_follower", "policy")
@@ -294,18 +297,24 @@ class ExpertPlanPlanner:
         return td
 
 
-def expert_plan_agent(model_interval: int = 4) -> PlanningAgent:
+def expert_plan_agent(
+    model_interval: int = 4, controller: ControllerConfig | None = None
+) -> PlanningAgent:
     """The closed-loop sanity agent: the expert's plan through decode, the driver and the PID."""
     return PlanningAgent(
         ExpertPlanPlanner(),
         representation="path",
         model_interval=model_interval,
+        controller=controller,
         needs_images=False,
     )
 
 
 def load_policy_agent(
-    checkpoint: str, model_interval: int = 4, device: str = "cpu"
+    checkpoint: str,
+    model_interval: int = 4,
+    device: str = "cpu",
+    controller: ControllerConfig | None = None,
 ) -> tuple[PlanningAgent, dict[str, int]]:
     """Load a saved BevAD policy as a :class:`PlanningAgent`; also returns the image size it wants.
 
@@ -328,8 +337,9 @@ def load_policy_agent(
         return policy(td.to(device)).to("cpu")
 
     return PlanningAgent(
-        planner, representation=representation, model_interval=model_interval
-    ), size
+        planner, representation=representation, model_interval=model_interval,
+        controller=controller,
+    ), size  # fmt: skip
 
 
 def make_agent(spec: AgentSpec) -> tuple[Any, dict[str, Any]]:
@@ -337,13 +347,16 @@ def make_agent(spec: AgentSpec) -> tuple[Any, dict[str, Any]]:
     if spec.kind == "expert":
         return ExpertAgent(), {"autopilot": True}
     if spec.kind == "expert-plan":
-        return expert_plan_agent(spec.model_interval), {"autopilot": False, "expert_plan": True}
+        agent = expert_plan_agent(spec.model_interval, spec.controller)
+        return agent, {"autopilot": False, "expert_plan": True}
     if spec.kind == "lane_follower":
         return LaneFollowerAgent(cruise_speed=spec.cruise_speed), {"autopilot": False}
     if spec.kind == "policy":
         if not spec.checkpoint:
             raise ValueError("agent kind 'policy' needs a checkpoint directory (--policy DIR)")
-        agent, size = load_policy_agent(spec.checkpoint, spec.model_interval, spec.device)
+        agent, size = load_policy_agent(
+            spec.checkpoint, spec.model_interval, spec.device, controller=spec.controller
+        )
         return agent, {"autopilot": False, **size}
     raise ValueError(f"unknown agent kind {spec.kind!r}; choose one of {list(AGENTS)}")
 

@@ -96,6 +96,8 @@ def test_drive_argument_errors():
         main(["drive", "--routes", "0"])
     with pytest.raises(ValueError, match="--record-mcap needs --out"):
         main(["drive", "--record-mcap"])
+    with pytest.raises(ValueError, match="unknown controller setting 'brake'"):
+        main(["drive", "--agent", "expert-plan", "--controller", "brake=0.2", "--routes", "1"])
 
 
 def test_drive_lane_follower_writes_leaderboard_results(tmp_path, capsys):
@@ -118,6 +120,8 @@ def test_drive_lane_follower_writes_leaderboard_results(tmp_path, capsys):
     assert "lane_follower: 2 routes" in out and "IR_s" in out
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc["_checkpoint"]["progress"] == [2, 2] and len(doc["labels"]) == 15
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["agent"] == {"kind": "lane_follower", "checkpoint": None, "controller": []}
     assert [r["route_id"] for r in doc["_checkpoint"]["records"]] == [
         "RouteScenario_0_rep0",
         "RouteScenario_1_rep0",

@@ -40,6 +40,16 @@ def test_make_agent_expert_plan():
     assert agent.needs_images is False
 
 
+def test_an_agent_spec_carries_its_controller_settings_to_the_agent():
+    from bevad.control import ControllerConfig
+
+    controller = ControllerConfig(brake_speed=0.2)
+    agent, _ = make_agent(AgentSpec(kind="expert-plan", controller=controller))
+    assert agent.control.cfg.brake_speed == 0.2
+    agent, _ = make_agent(AgentSpec(kind="expert-plan"))
+    assert agent.control.cfg == ControllerConfig()
+
+
 @pytest.mark.slow
 def test_expert_plan_drives_a_short_worldbench_route_clean():
     from bevad.suites import load_suite
