@@ -7,10 +7,7 @@ report can be rebuilt at any time (``bevad study ... --report-only``) without ev
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from bevad.study import StudyConfig
+from typing import Any
 
 __all__ = ["METRICS", "summarize_seeds", "write_report"]
 
@@ -89,8 +86,9 @@ def _cell(line: dict, metric: str) -> str:
     return text if len(vals) == 1 else f"{text} ({', '.join(_number(metric, v) for _, v in vals)})"
 
 
-def write_report(cfg: StudyConfig, results: dict) -> Path:
-    """``report.md`` (and its plots) under ``cfg.out`` from ``results`` (rows and references)."""
+def write_report(cfg: Any, results: dict) -> Path:
+    """``report.md`` (and its plots) under ``cfg.out`` from ``results`` (rows and references);
+    ``cfg`` is the :class:`bevad.study.StudyConfig` (not imported: the study imports this)."""
     rows, refs = results["rows"], results["references"]
     summary = summarize_seeds(rows)
     largest = cfg.data_sizes[-1]
