@@ -86,6 +86,9 @@ class DataConfig:
         shards: disjoint episode streams the global batch is drawn from (0: one per rank). Set
             it (a multiple of the rank count) to make the data, and so the losses of
             deterministic configs, the same on any number of processes or nodes.
+        drive_off_weight: training snippets that start where the expert drives off from
+            standstill are drawn this many times as often (1: uniform, the paper's). Not in the
+            paper: a remedy for the planner that never restarts (docs/study.md, section 11).
     """
 
     dataset: str = "runs/demo/data"
@@ -99,6 +102,7 @@ class DataConfig:
     prefetch: int = 0
     bev_cache: str = ""
     shards: int = 0
+    drive_off_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "snippet_length"):
@@ -107,6 +111,7 @@ class DataConfig:
         _require("data.val_fraction", self.val_fraction, 0 <= self.val_fraction < 1, "in [0, 1)")
         _require("data.dataset", self.dataset, bool(self.dataset.strip()), "a directory")
         _require("data.shards", self.shards, self.shards >= 0, ">= 0 (0: one per rank)")
+        _require("data.drive_off_weight", self.drive_off_weight, self.drive_off_weight > 0, "> 0")
 
 
 @dataclass

@@ -123,6 +123,7 @@ class ILRecipe:
             augment=d.augmentation if d.augment else False,
             prefetch=d.prefetch or None,
             bev_cache=d.bev_cache or None,
+            drive_off_weight=d.drive_off_weight,
             **common,
         )
         self.val_buffer = None

@@ -40,7 +40,7 @@ from bevad.data.augmentation import AugmentationConfig, BEVAugmentation
 from bevad.data.bev_cache import BEVCache, CachedBEVDraws, frames_without_images, resolve_cache_path
 from bevad.data.dataset import FRAMES, BevADDataset, DatasetError
 from bevad.data.lazy_images import McapImageStorage
-from bevad.data.sampler import StreamSampler
+from bevad.data.sampler import StreamSampler, drive_off_weights
 from bevad.data.splits import resolve_split
 from bevad.data.storage import SnippetStorage
 
@@ -83,6 +83,8 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         bev_cache: a frozen-BEV feature cache (a name under ``DATASET/bev_cache/`` or a path,
             see :mod:`bevad.data.bev_cache`): samples carry its ``bev.features`` instead of
             ``obs.images``, and ``augment`` picks one of its augmented draws per snippet.
+        drive_off_weight: draw snippets starting where the expert drives off from standstill
+            this many times as often (:func:`bevad.data.sampler.drive_off_weights`; 1: uniform).
 
     Raises:
         DatasetError: the directory is not a converted dataset (the message says how to make
@@ -108,6 +110,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
         order: str = "random",
         reuse_buffers: bool = True,
         bev_cache: str | Path | None = None,
+        drive_off_weight: float = 1.0,
     ):
         self.dataset_id = str(dataset_id)
         self.root = Path(root) if root is not None else default_root()
@@ -124,6 +127,9 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
             self.dataset.episodes, split, val_fraction=val_fraction, seed=seed
         )
         self.num_snippets, self.snippet_length = int(batch_size), int(snippet_length)
+        weights = None
+        if drive_off_weight != 1.0:
+            weights = drive_off_weights(frames_without_images(self.dataset), drive_off_weight)
         sampler = StreamSampler(
             snippet_length,
             episodes=self.episodes,
@@ -132,6 +138,7 @@ class BevADExperienceReplay(BaseDatasetExperienceReplay):
             world_size=world_size,
             shards=shards,
             order=order,
+            start_weights=weights,
         )
         transforms: list[Transform] = []
         aug_cfg = None

@@ -51,7 +51,7 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from tensordict_specs import keys as K
 
-__all__ = ["SamplerError", "StreamSampler", "valid_starts", "distributed_rank"]
+__all__ = ["SamplerError", "StreamSampler", "distributed_rank", "drive_off_weights", "valid_starts"]
 
 
 class SamplerError(ValueError):
@@ -96,6 +96,44 @@ def valid_starts(episode: torch.Tensor, frame: torch.Tensor, length: int) -> tor
     return torch.nonzero(window == length - 1).reshape(-1)
 
 
+def drive_off_weights(
+    frames, weight: float, *, max_speed: float = 0.1, min_distance: float = 1.0
+) -> torch.Tensor:
+    """``[rows]`` sampling weights that draw frames where the expert drives off from standstill
+    ``weight`` times as often as any other frame.
+
+    A drive-off frame: ego speed below ``max_speed`` m/s and a logged travel of more than
+    ``min_distance`` m by the end of the plan horizon. At standstill the logs mostly show the
+    expert waiting (lights, signs, leads), so a planner that cannot yet tell why plans a creep
+    between stay and go, which the controller's brake rule holds at zero: the car never
+    restarts (docs/study.md, section 11). Up-weighting the drive-offs is the data-side remedy.
+
+    Args:
+        frames: the dataset's frames (``obs.ego.speed`` and ``target.distance`` are read).
+        weight: relative weight of a drive-off frame (1: uniform).
+
+    Keyword Args:
+        max_speed: below this ego speed (m/s) a frame is at standstill.
+        min_distance: the logged travel (m) over the horizon that counts as driving off.
+
+    Raises:
+        SamplerError: for a weight that is not positive.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> f = TensorDict({("obs", "ego", "speed"): torch.tensor([[0.0], [0.0], [5.0]]),
+        ...                 ("target", "distance"): torch.tensor([[0.0, 2.0], [0.0, 0.5], [1.0, 2.0]])}, [3])
+        >>> drive_off_weights(f, 4.0).tolist()
+        [4.0, 1.0, 1.0]
+    """
+    if not weight > 0:
+        raise SamplerError(f"the drive-off weight must be > 0, got {weight!r}")
+    speed = frames.get(K.OBS_EGO_SPEED).reshape(-1)
+    travelled = frames.get(K.TARGET_DISTANCE)[..., -1].reshape(-1)
+    drive_off = (speed < max_speed) & (travelled > min_distance)
+    return torch.where(drive_off, float(weight), 1.0).to(torch.float64)
+
+
 def _partition_episodes(counts: dict[int, int], world_size: int) -> list[list[int]]:
     """Greedy longest-first assignment of episodes to ranks, balancing snippet counts."""
     loads = [0] * world_size
@@ -130,6 +168,8 @@ class StreamSampler(Sampler):
             ``"sequential"`` (evaluation: non-overlapping snippets in storage order, each once
             per epoch; :attr:`ran_out` turns True on the batch that completes an epoch, which
             is filled up from the start of the next so batches keep their shape).
+        start_weights: ``[rows]`` relative weight of a snippet starting at each storage row
+            (``"random"`` order only; None: uniform), e.g. :func:`drive_off_weights`.
 
     Raises:
         SamplerError: on a bad length, rank or shard count, or (at the first sample) when there
@@ -149,9 +189,17 @@ class StreamSampler(Sampler):
         episode_key: str = K.EPISODE,
         frame_key: str = K.FRAME,
         order: str = "random",
+        start_weights: torch.Tensor | None = None,
     ):
         if order not in ("random", "sequential"):
             raise SamplerError(f"order must be 'random' or 'sequential', got {order!r}")
+        if start_weights is not None:
+            start_weights = torch.as_tensor(start_weights, dtype=torch.float64).reshape(-1)
+            if order != "random":
+                raise SamplerError("start_weights weight random draws; sequential order has none")
+            if not torch.isfinite(start_weights).all() or (start_weights < 0).any():
+                raise SamplerError("start_weights must be finite and >= 0")
+        self.start_weights = start_weights
         self.order = order
         self._cursor = 0
         self._ran_out = False
@@ -185,6 +233,10 @@ class StreamSampler(Sampler):
         # Read just the two bookkeeping columns (never the images).
         episode = data.get(self.episode_key)[:n_rows].reshape(-1).clone()
         frame = data.get(self.frame_key)[:n_rows].reshape(-1).clone()
+        if self.start_weights is not None and self.start_weights.numel() != n_rows:
+            raise SamplerError(
+                f"start_weights has {self.start_weights.numel()} entries, the storage {n_rows} rows"
+            )
         starts = valid_starts(episode, frame, self.snippet_length)
         start_ep = episode[starts]
         if self.episodes is not None:
@@ -286,7 +338,14 @@ class StreamSampler(Sampler):
         ):
             if positions.numel() == 0:
                 raise SamplerError(f"shard {k} has no snippet of {self.snippet_length} frames")
-            picks.append(positions[torch.randint(positions.numel(), (b // per,), generator=gen)])
+            if self.start_weights is None:
+                pick = torch.randint(positions.numel(), (b // per,), generator=gen)
+            else:
+                w = self.start_weights[self._starts[positions]]
+                if not (w > 0).any():
+                    raise SamplerError(f"shard {k}: every snippet start has weight 0")
+                pick = torch.multinomial(w, b // per, replacement=True, generator=gen)
+            picks.append(positions[pick])
         return torch.cat(picks)
 
     # --- state ----------------------------------------------------------------------------------

@@ -17,6 +17,13 @@ def _rb(ds_dir, n=5, b=4, **kw):
     )
 
 
+def _frames(lengths):
+    """Bookkeeping columns only: ``lengths[i]`` consecutive frames of episode ``i``."""
+    episode = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    frame = torch.cat([torch.arange(n) for n in lengths])
+    return TensorDict({K.EPISODE: episode, K.FRAME: frame}, [len(episode)])
+
+
 def test_valid_starts_hand_case():
     episode = torch.tensor([0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2])
     frame = torch.tensor([0, 1, 2, 0, 1, 2, 3, 0, 1, 3, 4])  # episode 2 has a gap after frame 1
@@ -166,3 +173,42 @@ def test_shard_errors_and_state(small_dataset, tmp_path):
     other = StreamSampler(5, seed=9, rank=0, world_size=1, shards=1)
     with pytest.raises(SamplerError, match="checkpoint sampler has shards=2, this one 1"):
         other.load_state_dict(rb.sampler.state_dict())
+
+
+def test_start_weights_draw_rows_in_proportion_and_never_a_zero_weight():
+    from bevad.data.sampler import drive_off_weights
+
+    frames = _frames([40])  # one 40-frame episode
+    weights = torch.zeros(40, dtype=torch.float64)
+    weights[[3, 7]] = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    sampler = StreamSampler(1, seed=0, start_weights=weights)
+    rows, _ = sampler.sample(TensorStorage(frames), 4000)
+    drawn = rows.reshape(-1)
+    assert set(drawn.tolist()) == {3, 7}
+    assert (drawn == 7).float().mean().item() == pytest.approx(0.75, abs=0.03)
+    # the drive-off weighting: standstill frames whose plan travels > 1 m, the others 1
+    td = TensorDict({K.OBS_EGO_SPEED: torch.tensor([[0.0], [0.05], [0.0], [3.0]]),
+                     K.TARGET_DISTANCE: torch.tensor([[0.0, 1.5], [0.2, 0.9], [0.0, 0.0], [0.6, 4.0]])},
+                    [4])  # fmt: skip
+    assert drive_off_weights(td, 5.0).tolist() == [5.0, 1.0, 1.0, 1.0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"start_weights": torch.tensor([1.0, -1.0])}, "finite and >= 0"),
+        ({"start_weights": torch.tensor([1.0, float("nan")])}, "finite and >= 0"),
+        ({"start_weights": torch.ones(5), "order": "sequential"}, "sequential order has none"),
+    ],
+)
+def test_bad_start_weights_are_refused(kwargs, message):
+    with pytest.raises(SamplerError, match=message):
+        StreamSampler(1, **kwargs)
+
+
+def test_start_weights_must_cover_the_storage_and_some_start():
+    frames = _frames([10])
+    with pytest.raises(SamplerError, match="start_weights has 5 entries, the storage 10 rows"):
+        StreamSampler(1, start_weights=torch.ones(5)).sample(TensorStorage(frames), 2)
+    with pytest.raises(SamplerError, match="every snippet start has weight 0"):
+        StreamSampler(1, start_weights=torch.zeros(10)).sample(TensorStorage(frames), 2)

@@ -198,6 +198,7 @@ def test_init_parts_loads_only_the_named_parts(tiny_dataset, tmp_path):
     [
         (["init_from=runs/x", "init_parts=[backbone]"], "init_parts = 'backbone' is not one of"),
         (["init_parts=[perception]"], "needs init_from"),
+        (["data.drive_off_weight=0"], r"data.drive_off_weight = 0(\.0)? must be > 0"),
     ],
 )
 def test_init_parts_errors_name_the_problem(overrides, message):
