@@ -65,6 +65,8 @@ VARIANTS = {
     "p1_masked": ["policy.tokenizer.pool=1", "policy.tokenizer.unshuffle=1"],
     # representation (paper Table 3): temporal waypoints instead of path + speed
     "trajectory": ["policy.planner.representation=entangled"],
+    # not the paper's: drive-offs from standstill drawn 3x as often (docs/study.md, section 11)
+    "drive_off": ["data.drive_off_weight=3"],
 }  # fmt: skip
 
 #: what the planners load from the stage-1 run: tokenizer and planner always start fresh

@@ -81,6 +81,18 @@ def test_runs_are_every_planner_and_size_then_the_variants_for_each_seed():
     assert not StudyConfig(drive="none").drives(StudyRun("point", "train_6"))
 
 
+def test_a_variant_adds_its_overrides_to_the_planner_config(tmp_path):
+    from bevad.study import _planner_config
+
+    cfg = StudyConfig(variants=("diffusion:drive_off",), data_sizes=("train_6",))
+    run = cfg.study_runs()[-1]
+    assert run == StudyRun("diffusion", "train_6", "drive_off", 0)
+    train = _planner_config(cfg, run, tmp_path / "data", tmp_path / "p", "c", 10, tmp_path / "o")
+    assert train.data.drive_off_weight == 3.0 and train.data.split == "train_6"
+    plain = _planner_config(cfg, cfg.study_runs()[0], tmp_path, tmp_path, "c", 10, tmp_path)
+    assert plain.data.drive_off_weight == 1.0
+
+
 def test_report_only_without_a_study_says_so(tmp_path, capsys):
     assert main(["study", "tiny", "--out", str(tmp_path), "--report-only"]) != 0
     assert f"no study under {tmp_path}" in capsys.readouterr().err
