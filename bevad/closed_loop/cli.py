@@ -152,6 +152,7 @@ def _drive(args: argparse.Namespace) -> int:
     from bevad.closed_loop.env import EnvConfig
     from bevad.closed_loop.metrics import summarize
     from bevad.closed_loop.results import write_results_json
+    from bevad.config import load_config
     from bevad.control import ControllerConfig
     from bevad.world.routes import heldout_split
 
@@ -165,7 +166,7 @@ def _drive(args: argparse.Namespace) -> int:
     kind = "policy" if args.policy else args.agent
     spec = AgentSpec(
         kind=kind, checkpoint=args.policy, model_interval=args.model_interval, device=args.device,
-        controller=ControllerConfig.from_overrides(args.controller) if args.controller else None,
+        controller=load_config(ControllerConfig, overrides=args.controller) if args.controller else None,
     )  # fmt: skip
     criteria = CriteriaConfig.leaderboard() if args.leaderboard_criteria else CriteriaConfig()
     if suite is not None:
@@ -280,7 +281,8 @@ def add_parser(subparsers) -> None:
     who.add_argument(
         "--controller", action="append", default=[], metavar="KEY=VALUE",
         help="a PID controller setting for --policy / expert-plan (repeatable), e.g. "
-        "brake_speed=0.2 (fields of bevad.control.ControllerConfig; default: BevAD's)",
+        "brake_speed=0.2 or desired_speed_indices=[1,4] (fields of "
+        "bevad.control.ControllerConfig; default: BevAD's)",
     )  # fmt: skip
     where = p.add_argument_group("routes")
     where.add_argument(

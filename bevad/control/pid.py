@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -113,45 +113,6 @@ class ControllerConfig:
         if not self.desired_speed_indices:
             raise ValueError("ControllerConfig.desired_speed_indices must name at least one index")
         self.desired_speed_indices = tuple(int(i) for i in self.desired_speed_indices)
-
-    @classmethod
-    def from_overrides(cls, overrides: list[str]) -> ControllerConfig:
-        """BevAD's settings with ``KEY=VALUE`` overrides (``bevad drive --controller``).
-
-        Examples:
-            >>> ControllerConfig.from_overrides(["brake_speed=0.2", "desired_speed_indices=1,4"])
-            ... # doctest: +ELLIPSIS
-            ControllerConfig(...brake_speed=0.2...)
-
-        Raises:
-            ValueError: for an item without ``=``, an unknown key (the message lists the
-                known ones) or a value of the wrong type.
-        """
-        known = {f.name: f for f in fields(cls)}
-        values: dict[str, object] = {}
-        for item in overrides:
-            key, sep, text = item.partition("=")
-            key = key.strip()
-            if not sep:
-                raise ValueError(f"controller setting {item!r} is not KEY=VALUE")
-            if key not in known:
-                raise ValueError(
-                    f"unknown controller setting {key!r}; ControllerConfig has {sorted(known)}"
-                )
-            default = getattr(cls, key)
-            try:
-                if isinstance(default, tuple):
-                    values[key] = tuple(int(v) for v in text.split(",") if v.strip())
-                else:
-                    values[key] = type(default)(text)
-            except ValueError:
-                kind = (
-                    "ints, comma separated"
-                    if isinstance(default, tuple)
-                    else type(default).__name__
-                )
-                raise ValueError(f"controller setting {key}={text!r}: expected {kind}") from None
-        return cls(**values)
 
 
 class WindowPID:

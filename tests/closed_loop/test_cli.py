@@ -96,7 +96,7 @@ def test_drive_argument_errors():
         main(["drive", "--routes", "0"])
     with pytest.raises(ValueError, match="--record-mcap needs --out"):
         main(["drive", "--record-mcap"])
-    with pytest.raises(ValueError, match="unknown controller setting 'brake'"):
+    with pytest.raises(ValueError, match="unknown config key 'brake'"):
         main(["drive", "--agent", "expert-plan", "--controller", "brake=0.2", "--routes", "1"])
 
 

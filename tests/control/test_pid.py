@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 
+from bevad.config import ConfigError, load_config
 from bevad.control import (
     ControllerConfig,
     LateralController,
@@ -165,23 +166,28 @@ def test_left_curve_steers_left():
 
 
 def test_controller_overrides_set_fields_and_name_bad_settings():
-    cfg = ControllerConfig.from_overrides(["brake_speed=0.2", "desired_speed_indices=2,4"])
+    # bevad drive --controller KEY=VALUE goes through the project's config loader
+    cfg = load_config(
+        ControllerConfig, overrides=["brake_speed=0.2", "desired_speed_indices=[2,4]"]
+    )
     assert cfg.brake_speed == 0.2 and cfg.desired_speed_indices == (2, 4)
     assert cfg.steer_kp == ControllerConfig().steer_kp  # the rest stays BevAD's
-    assert ControllerConfig.from_overrides([]) == ControllerConfig()
-    with pytest.raises(ValueError, match=r"unknown controller setting 'brake'.*'brake_speed'"):
-        ControllerConfig.from_overrides(["brake=0.2"])
-    with pytest.raises(ValueError, match="is not KEY=VALUE"):
-        ControllerConfig.from_overrides(["brake_speed"])
-    with pytest.raises(ValueError, match=r"brake_speed='slow': expected float"):
-        ControllerConfig.from_overrides(["brake_speed=slow"])
-    with pytest.raises(ValueError, match=r"steer_window='1.5': expected int"):
-        ControllerConfig.from_overrides(["steer_window=1.5"])
+    assert load_config(ControllerConfig, overrides=[]) == ControllerConfig()
+    with pytest.raises(ConfigError, match=r"unknown config key 'brake'.*brake_speed"):
+        load_config(ControllerConfig, overrides=["brake=0.2"])
+    with pytest.raises(ConfigError, match="must look like key.sub=value"):
+        load_config(ControllerConfig, overrides=["brake_speed"])
+    with pytest.raises(
+        ConfigError, match=r"'brake_speed'.*'slow'.*could not be converted to Float"
+    ):
+        load_config(ControllerConfig, overrides=["brake_speed=slow"])
+    with pytest.raises(ConfigError, match=r"'steer_window'.*'1.5'.*could not be converted to Int"):
+        load_config(ControllerConfig, overrides=["steer_window=1.5"])
 
 
 def test_a_lower_brake_speed_lets_a_creeping_plan_start_the_car():
     creep = np.full(15, 0.3)  # what a planner averaging stay and go plans at standstill
     assert LongitudinalController().step(creep, speed=0.0) == (0.0, 1.0)  # BevAD's rule holds it
-    lower = LongitudinalController(ControllerConfig.from_overrides(["brake_speed=0.2"]))
+    lower = LongitudinalController(ControllerConfig(brake_speed=0.2))
     throttle, brake = lower.step(creep, speed=0.0)
     assert brake == 0.0 and throttle > 0.0
