@@ -223,6 +223,7 @@ class StreamSampler(Sampler):
         self._starts: torch.Tensor | None = None
         self._shard_of_start: torch.Tensor | None = None
         self._positions: list[torch.Tensor] | None = None
+        self._position_weights: list[torch.Tensor | None] = []  # per own shard, with _positions
         self._built_for = -1
         self.num_batches = 0
 
@@ -333,17 +334,21 @@ class StreamSampler(Sampler):
             self._positions = [
                 torch.nonzero(self._shard_of_start == k).reshape(-1) for k in self.own_shards
             ]
-        for k, gen, positions in zip(
-            self.own_shards, self._generators, self._positions, strict=True
-        ):
+            self._position_weights = [
+                None if self.start_weights is None else self.start_weights[self._starts[pos]]
+                for pos in self._positions
+            ]
+        for k, gen, positions, w in zip(
+            self.own_shards, self._generators, self._positions, self._position_weights,
+            strict=True,
+        ):  # fmt: skip
             if positions.numel() == 0:
                 raise SamplerError(f"shard {k} has no snippet of {self.snippet_length} frames")
-            if self.start_weights is None:
+            if w is None:
                 pick = torch.randint(positions.numel(), (b // per,), generator=gen)
+            elif not (w > 0).any():
+                raise SamplerError(f"shard {k}: every snippet start has weight 0")
             else:
-                w = self.start_weights[self._starts[positions]]
-                if not (w > 0).any():
-                    raise SamplerError(f"shard {k}: every snippet start has weight 0")
                 pick = torch.multinomial(w, b // per, replacement=True, generator=gen)
             picks.append(positions[pick])
         return torch.cat(picks)
