@@ -42,7 +42,7 @@ import torch
 from bevad.closed_loop.criteria import CriteriaConfig
 from bevad.closed_loop.driver import drive, expert_plan_agent, load_policy_agent
 from bevad.closed_loop.env import EXPERT_DISTANCE, EXPERT_PATH, EnvConfig
-from bevad.control import ControllerConfig, distance_to_speed
+from bevad.control import LongitudinalController, distance_to_speed
 from bevad.world.collect import WorldSource
 from bevad.world.routes import heldout_split
 from tensordict_specs import keys as K
@@ -51,8 +51,8 @@ AHEAD = (5, 10, 20)  # metres: path points 1 m apart, point k is k + 1 m ahead
 BINS = (0.0, 0.3, 0.8, float("inf"))  # metres off the expert's line
 
 
-SPEED_AT = list(ControllerConfig().desired_speed_indices)  # what the controller follows
-BRAKE_BELOW = ControllerConfig().brake_speed  # m/s: a desired speed below this brakes
+DESIRED = LongitudinalController()  # its desired_speed is what the controller follows
+BRAKE_BELOW = DESIRED.cfg.brake_speed  # m/s: a desired speed below this brakes
 
 
 class Recorder:
@@ -67,8 +67,10 @@ class Recorder:
         out = self.planner(td)
         pol = out.get(K.PLAN_PATH).detach().numpy()
         exp = td.get(EXPERT_PATH).numpy()
-        pol_v = out.get(K.PLAN_SPEED).detach().numpy()[:, SPEED_AT].mean(-1)
-        exp_v = distance_to_speed(td.get(EXPERT_DISTANCE).numpy())[:, SPEED_AT].mean(-1)
+        pol_v = [DESIRED.desired_speed(v) for v in out.get(K.PLAN_SPEED).detach().numpy()]
+        exp_v = [
+            DESIRED.desired_speed(v) for v in distance_to_speed(td.get(EXPERT_DISTANCE).numpy())
+        ]
         ego_v = td.get(K.OBS_EGO_SPEED).numpy()[:, 0]
         idx = [a - 1 for a in AHEAD]
         for b in range(pol.shape[0]):
