@@ -4,6 +4,7 @@ The chain (each stage named, so ``policy.module["planner"]`` works)::
 
     perception   StreamingBEV       obs.* , is_init        -> bev.features (+ memory keys)
     detection    DetectionModule    bev.features           -> det.*
+    map          MapModule          bev.features           -> map.logits  (``map.enabled`` only)
     tokenizer    SceneTokenizerModule bev.features         -> scene.tokens / mask / positions
     planner      PlannerModule      scene.*, obs.command, obs.ego.speed (, bev.features) -> plan.*
 
@@ -95,7 +96,8 @@ class BevADPolicy(TensorDictSequential):
         """The :class:`BevADLoss` matching this policy's planner and detection head."""
         cfg = self.config
         det = cfg.detection if (cfg.detection.enabled and "detection" in self.module) else None
-        return BevADLoss(self.planner.planner.representation, cfg.loss, det)
+        map_cfg = cfg.map if "map" in self.module else None
+        return BevADLoss(self.planner.planner.representation, cfg.loss, det, map_cfg)
 
     def save_pretrained(self, directory: str | Path) -> Path:
         """Write ``config.yaml`` and ``model.safetensors`` into ``directory``.
@@ -161,6 +163,10 @@ def make_policy(config: PolicyConfig | str = "tiny", overrides: Sequence[str] = 
     if cfg.detection.enabled:
         head = DetectionHead(cfg.detection, bev_range=cfg.scene.bev_range)
         stages["detection"] = DetectionModule(head, cfg.scene.bev_channels)
+    if cfg.map.enabled:
+        from bevad.modules.map_head import MapHead, MapModule
+
+        stages["map"] = MapModule(MapHead(cfg.map, cfg.scene.bev_channels))
     if cfg.tokenizer is not None:
         from bevad.modules.tokenizer import SceneTokenizer, SceneTokenizerModule
 

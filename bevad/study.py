@@ -40,6 +40,7 @@ and stage 1 take the rest; the report gives the time each stage took).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -273,15 +274,24 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
     return run
 
 
+def cache_name(perception: Path) -> str:
+    """The study's BEV-cache name for a perception: ``study_RUN_STEP_DIGEST`` for
+    ``RUN/checkpoints/STEP/pretrained_model`` (``study_DIR_DIGEST`` otherwise). The digest of the
+    resolved path tells apart perceptions whose run directories share a name (``a/train`` and
+    ``b/train``), which would otherwise reuse each other's cache."""
+    path = perception.resolve()
+    if path.name == "pretrained_model":
+        label = f"{path.parents[2].name}_{path.parent.name}"
+    else:
+        label = path.name
+    return f"study_{label}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+
+
 def _cache(cfg: StudyConfig, data: Path, perception: Path) -> str:
     from bevad.data.bev_cache import BEVCache, BEVCacheError, build_bev_cache
     from bevad.policy import BevADPolicy
 
-    path = perception.resolve()
-    if path.name == "pretrained_model":  # RUN/checkpoints/STEP/pretrained_model: RUN_STEP
-        name = f"study_{path.parents[2].name}_{path.parent.name}"
-    else:
-        name = f"study_{path.name}"
+    name = cache_name(perception)
     with file_lock(cfg.out / ".cache.lock"):
         try:
             BEVCache(data / "bev_cache" / name)  # reused; the recipe checks that it still fits

@@ -51,7 +51,7 @@ PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
 #: top-level parts of a policy's weights that ``init_parts`` can name
-POLICY_PARTS = ("perception", "detection", "tokenizer", "planner")
+POLICY_PARTS = ("perception", "detection", "map", "tokenizer", "planner")
 
 
 def _require(where: str, value, ok: bool, rule: str) -> None:
@@ -156,9 +156,10 @@ class TrainConfig:
         optim: optimizer.
         stage: ``perception`` (detection warm-up), ``planning`` or ``joint`` (paper stage 2 with
             detection kept as an auxiliary task).
-        freeze_bev: freeze the perception stack (image backbone + BEV encoder) and detection.
+        freeze_bev: freeze the perception stack (image backbone + BEV encoder), detection and
+            the map head.
         init_from: a checkpoint whose weights start this run (stage 2 after stage 1).
-        init_parts: which parts of ``init_from`` to load (``perception``, ``detection``,
+        init_parts: which parts of ``init_from`` to load (``perception``, ``detection``, ``map``,
             ``tokenizer``, ``planner``); empty: every tensor whose name and shape fit. A stage-2
             ablation that must start its tokenizer and planner fresh from an end-to-end run loads
             ``[perception, detection]``.
@@ -227,10 +228,14 @@ class TrainConfig:
             "num_threads", self.num_threads, self.num_threads >= 0, ">= 0 (0: torch's default)"
         )
         _require("seed", self.seed, self.seed >= 0, ">= 0")
-        if self.stage == "perception" and not self.policy.detection.enabled:
+        if (
+            self.stage == "perception"
+            and not self.policy.detection.enabled
+            and not self.policy.map.enabled
+        ):
             raise ConfigError(
-                "stage=perception trains the BEV with detection supervision, but "
-                "policy.detection.enabled is false"
+                "stage=perception trains the BEV with detection (or map) supervision, but "
+                "policy.detection.enabled and policy.map.enabled are false"
             )
         if self.stage == "perception" and self.freeze_bev:
             raise ConfigError("stage=perception with freeze_bev=true would train nothing")

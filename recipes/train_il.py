@@ -56,7 +56,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ILRecipe", "recipe_main"]
 
-_PERCEPTION_STAGES = ("perception", "detection")
+_PERCEPTION_STAGES = ("perception", "detection", "map")
+#: the loss terms of the perception stages (stage=perception trains these alone)
+_PERCEPTION_TERMS = ("loss_det", "loss_map")
 
 
 class ILRecipe:
@@ -141,9 +143,25 @@ class ILRecipe:
                 self._val_start = self.val_buffer.sampler.state_dict()
             except ValueError as err:  # e.g. too few episodes for a val split
                 log.warning("validation disabled: %s", err)
+        self._add_map_targets()
         if self.val_buffer is not None and self.cfg.val_pdms_scenes > 0 and self.dist.is_main:
             self._setup_pdms()
         self._check_data_matches_policy()
+
+    def _add_map_targets(self) -> None:
+        """The map head's targets on the sample path, after the augmentation (not from a BEV
+        cache: the frozen map head is left out of that training chain)."""
+        p = self.cfg.policy
+        if not p.map.enabled or self.cfg.data.bev_cache:
+            return
+        from bevad.data.map_targets import MapTargets
+        from bevad.modules.bev_encoder import BEVGrid
+
+        r = p.scene.bev_range
+        grid = BEVGrid(p.scene.bev_height, p.scene.bev_width, (-r, r), (-r, r))
+        for buffer in (self.buffer, self.val_buffer):
+            if buffer is not None:
+                buffer.append_transform(MapTargets(buffer.dataset.episodes, grid, p.map.scale))
 
     def _setup_pdms(self) -> None:
         from recipes.pdms_validation import PDMSValidator
@@ -192,11 +210,11 @@ class ILRecipe:
         self.policy: BevADPolicy = policy.to(self.device)
         self._train_mode()
         # The chain a training step runs: the whole policy, or from cached BEV features only the
-        # stages after perception (detection is frozen with it, so it is left out too).
+        # stages after perception (detection and the map head are frozen with it: left out too).
         self.train_chain = self.policy
         if self.buffer.bev_cache is not None:
             self._check_bev_cache()
-            stages = [n for n in self.policy.module.keys() if n not in ("perception", "detection")]
+            stages = [n for n in self.policy.module.keys() if n not in _PERCEPTION_STAGES]
             self.train_chain = BevADPolicy(
                 OrderedDict((n, self.policy.module[n]) for n in stages), config=self.policy.config
             )
@@ -340,9 +358,9 @@ class ILRecipe:
         stage = self.cfg.stage
         terms = [k for k in losses.keys() if str(k).startswith("loss_")]
         if stage == "perception":
-            terms = [k for k in terms if str(k).startswith("loss_det")]
+            terms = [k for k in terms if str(k).startswith(_PERCEPTION_TERMS)]
         elif stage == "planning":
-            terms = [k for k in terms if not str(k).startswith("loss_det")]
+            terms = [k for k in terms if not str(k).startswith(_PERCEPTION_TERMS)]
         if not terms:
             raise ConfigError(f"stage={stage} has no loss terms with this policy config")
         return sum(losses[k] for k in terms)

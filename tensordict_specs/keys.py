@@ -45,6 +45,9 @@ TARGET_BOXES = (TARGET, "boxes")  # float32 [M, 7] (x, y, z, length, width, heig
 TARGET_BOX_VELOCITY = (TARGET, "box_velocity")  # float32 [M, 2], ego frame
 TARGET_LABELS = (TARGET, "labels")  # int64 [M], index into DETECTION_CLASSES
 TARGET_BOX_MASK = (TARGET, "box_mask")  # bool [M], True for real (not padded) boxes
+# bool [2, H_bev*s, W_bev*s]: drivable area and lane centrelines in the (augmented) BEV frame,
+# added on the sample path by bevad.data.map_targets.MapTargets (not stored in datasets)
+TARGET_MAP = (TARGET, "map")
 
 # --- augmentation ------------------------------------------------------------------------------
 AUG = "aug"
@@ -79,6 +82,7 @@ DET_BOXES = (DET, "boxes")  # float32 [Q, 7]
 DET_BOX_VELOCITY = (DET, "box_velocity")  # float32 [Q, 2]
 DET_LAYER_LOGITS = (DET, "layer_logits")  # float32 [L, Q, N_cls], every decoder layer
 DET_LAYER_CODES = (DET, "layer_codes")  # float32 [L, Q, 10], box codes of every decoder layer
+MAP_LOGITS = ("map", "logits")  # float32 [2, H_bev*s, W_bev*s], the map head's per-pixel logits
 
 # --- action ------------------------------------------------------------------------------------
 ACTION = "action"

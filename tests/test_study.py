@@ -30,11 +30,12 @@ def test_study_smoke_runs_every_stage_and_writes_the_report(tmp_path):
     # The planner runs trained from the BEV cache of the study's own stage-1 perception, loading
     # only its perception and detection (tokenizer and planner start fresh).
     train_cfg = (out / "runs" / "point_scaling_4_seed0" / "config.yaml").read_text()
-    assert "bev_cache: study_bev_pretrain" in train_cfg and "freeze_bev: true" in train_cfg
+    assert "bev_cache: study_bev_pretrain_" in train_cfg and "freeze_bev: true" in train_cfg
     assert "- perception\n- detection" in train_cfg
     variant_cfg = (out / "runs" / "point_scaling_4_trajectory_seed0" / "config.yaml").read_text()
     assert "representation: entangled" in variant_cfg
-    assert (out / "data" / "bev_cache" / "study_bev_pretrain" / "info.json").is_file()
+    (cache,) = (out / "data" / "bev_cache").glob("study_bev_pretrain_*")
+    assert (cache / "info.json").is_file() and f"bev_cache: {cache.name}" in train_cfg
     report = (out / "report.md").read_text()
     for name in ("pdms_vs_steps.png", "pdms_vs_data.png", "ds_vs_steps.png", "ds_vs_data.png"):
         assert (out / name).stat().st_size > 1000 and f"]({name})" in report
@@ -174,3 +175,13 @@ def test_the_report_lists_the_stage_timings_and_every_reference(tmp_path):
     report = write_report(cfg, results).read_text()
     assert "| training | 12.5 |" in report and "| evaluation | 3.2 |" in report
     assert "| expert | 0.872 | 96.9 | - | - | - | - |" in report
+
+
+def test_cache_names_tell_apart_perceptions_of_same_named_runs(tmp_path):
+    from bevad.study import cache_name
+
+    a = tmp_path / "a" / "train" / "checkpoints" / "001500" / "pretrained_model"
+    b = tmp_path / "b" / "train" / "checkpoints" / "001500" / "pretrained_model"
+    assert cache_name(a).startswith("study_train_001500_") and cache_name(a) != cache_name(b)
+    assert cache_name(a) == cache_name(a.parent / ".." / "001500" / "pretrained_model")
+    assert cache_name(tmp_path / "bev_pretrain").startswith("study_bev_pretrain_")

@@ -46,6 +46,7 @@ __all__ = [
     "PRESETS",
     "DetectionConfig",
     "LossConfig",
+    "MapConfig",
     "PlannerConfig",
     "PlanningHeadConfig",
     "PolicyConfig",
@@ -516,6 +517,42 @@ class DetectionConfig:
 
 
 @dataclass
+class MapConfig:
+    """The auxiliary BEV map head: drivable area and lane centrelines per BEV pixel.
+
+    Not in the paper, whose BEV is supervised by detection (and planning) alone; the reference
+    code has a semantic map head that its paper configs leave off. Off by default. Issue 13's
+    probe found the world's box-supervised BEV places lane centres no better than "straight
+    ahead" (``docs/study.md``); this head is the remedy measured there.
+
+    Args:
+        enabled: build the head and its loss (``loss_map``); training then needs the map targets
+            (:class:`bevad.data.map_targets.MapTargets`, which the recipe adds).
+        hidden: channels of the head's two 3x3 convolutions.
+        scale: target pixels per BEV cell side (2: a 32 x 32 BEV over +-32 m predicts 1 m pixels).
+        weight: multiplies ``loss_map``.
+        pos_weight: BCE weight of the positive pixels per layer (drivable, centreline): the
+            centreline band covers a few per cent of the pixels.
+    """
+
+    enabled: bool = False
+    hidden: int = 64
+    scale: int = 2
+    weight: float = 1.0
+    pos_weight: tuple[float, float] = (1.0, 4.0)
+
+    def __post_init__(self) -> None:
+        _positive(self, "hidden", "scale")
+        if not isinstance(self.scale, int):
+            raise PolicyConfigError(f"MapConfig.scale = {self.scale!r} must be an int")
+        if self.weight < 0 or len(self.pos_weight) != 2 or min(self.pos_weight) <= 0:
+            raise PolicyConfigError(
+                f"MapConfig: weight must be >= 0 and pos_weight two positive numbers "
+                f"(drivable, centreline), got weight={self.weight!r}, pos_weight={self.pos_weight!r}"
+            )
+
+
+@dataclass
 class LossConfig:
     """Task weights (paper: lambda_det = 1, lambda_plan = 100; the BEV path loss: 1).
 
@@ -546,6 +583,7 @@ class PolicyConfig:
         head: the planning head.
         planner: the planner.
         detection: the detection head.
+        map: the auxiliary map head (off in the paper and by default).
         loss: task weights.
         name: the preset this config came from (informational).
     """
@@ -556,6 +594,7 @@ class PolicyConfig:
     head: PlanningHeadConfig = field(default_factory=PlanningHeadConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
+    map: MapConfig = field(default_factory=MapConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     name: str = "custom"
 

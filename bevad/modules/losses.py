@@ -7,7 +7,8 @@ reference's "traj" term) or ``loss_traj`` (entangled / NAVSIM). For a diffusion 
 prediction is the x0 estimate from a noised target, so this is the paper's eq. (diffusion-loss).
 The deformable layer's intermediate metric path adds ``loss_path_aux`` (weight 1, unnormalised).
 Detection: ``loss_det_cls``, ``loss_det_box`` and their ``_aux`` terms for earlier layers, times
-``det_weight`` (lambda_det = 1).
+``det_weight`` (lambda_det = 1). With the (non-paper) map head, ``loss_map``
+(:func:`bevad.modules.map_head.map_loss`).
 
 Every term is already weighted; :meth:`BevADLoss.total` sums the ``loss_*`` entries.
 """
@@ -21,9 +22,10 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from bevad.modules.configuration_bevad import DetectionConfig, LossConfig
+from bevad.modules.configuration_bevad import DetectionConfig, LossConfig, MapConfig
 from bevad.modules.detection import detection_losses
 from bevad.modules.loss_reduction import mean_denominator
+from bevad.modules.map_head import map_loss
 from bevad.modules.representations import PlanRepresentation
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
@@ -83,6 +85,8 @@ class LossKeys:
     labels: str | tuple = K.TARGET_LABELS
     box_mask: str | tuple = K.TARGET_BOX_MASK
     box_velocity: str | tuple = K.TARGET_BOX_VELOCITY
+    map_logits: str | tuple = K.MAP_LOGITS
+    map_target: str | tuple = K.TARGET_MAP
 
 
 class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
@@ -94,6 +98,7 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
         representation: the planner's representation (group names and target encoding).
         loss: task weights.
         detection: the detection config, or None when the policy has no detection head.
+        map: the map head's config, or None when the policy has none.
 
     Examples:
         >>> from bevad.modules.representations import DisentangledRepresentation
@@ -113,11 +118,13 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
         representation: PlanRepresentation,
         loss: LossConfig | None = None,
         detection: DetectionConfig | None = None,
+        map: MapConfig | None = None,
     ):
         super().__init__()
         self.representation = representation
         self.loss_config = loss or LossConfig()
         self.detection_config = detection
+        self.map_config = map
         self._init_keys()
 
     def _refresh_keys(self) -> None:
@@ -134,6 +141,9 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
                 "loss_det_cls_aux",
                 "loss_det_box_aux",
             ]
+        if self.map_config is not None:
+            self.in_keys += [k.map_logits, k.map_target]
+            self.out_keys += ["loss_map"]
 
     @staticmethod
     def total(losses: TensorDictBase) -> torch.Tensor:
@@ -149,7 +159,7 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
         rep, w, k = self.representation, self.loss_config, self.tensor_keys
         required = list(self.in_keys)
         missing = [
-            f"{K.key_name(key)}: missing"
+            f"{K.key_name(key)}: missing" + _HINTS.get(key, "")
             for key in required
             if td.get(key, None) is None and key not in _OPTIONAL
         ]
@@ -195,7 +205,15 @@ class BevADLoss(AcceptedKeysMixin, TensorDictModuleBase):
                 flat.get(k.box_velocity, None),
             )
             out.update({name: w.det_weight * v for name, v in det.items()})
+        if self.map_config is not None:
+            out["loss_map"] = map_loss(
+                flat.get(k.map_logits), flat.get(k.map_target), self.map_config
+            )
         return TensorDict(out, batch_size=[])
 
 
+_HINTS = {
+    K.TARGET_MAP: " (the map head's targets: add bevad.data.map_targets.MapTargets to the sample "
+    "path, as the training recipe does when policy.map.enabled)"
+}
 _OPTIONAL = {K.TARGET_PATH_VALID, K.TARGET_TRAJECTORY_VALID, K.TARGET_NAVSIM_TRAJECTORY_VALID}

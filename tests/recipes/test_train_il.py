@@ -10,6 +10,7 @@ from bevad.config import ConfigError
 from bevad.train.checkpoint import CheckpointError
 from recipes.config import list_configs, load_train_config
 from recipes.train_il import ILRecipe, recipe_main
+from tensordict_specs import keys as K
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import MICRO
@@ -218,3 +219,29 @@ def load_checkpoint_weights(path):
     from bevad.train.checkpoint import load_checkpoint
 
     return load_checkpoint(path)["model_state"]
+
+
+def test_map_head_trains_from_map_targets_on_the_sample_path(tiny_dataset, tmp_path):
+    """With policy.map.enabled the recipe adds MapTargets after the augmentation; stage=perception
+    then trains the BEV on the perception terms alone (here the map term, detection off)."""
+    import json
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    for episode in manifest["episodes"]:  # synthetic logs: lend them a built-in map
+        episode["map_id"] = "town01"
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    recipe = ILRecipe(
+        _cfg(data, tmp_path / "run", "steps=2", "log_every=1", "stage=perception",
+             "policy.map.enabled=true", "policy.detection.enabled=false")
+    )  # fmt: skip
+    recipe.setup()
+    assert "MapTargets" in repr(recipe.buffer.transform)
+    out = recipe.train()
+    assert out["train/loss"] == pytest.approx(out["train/loss_map"]) and out["train/loss_map"] > 0
+    sample = recipe.buffer.sample()
+    assert sample[K.TARGET_MAP].shape == (2, 3, 2, 32, 32)  # 16 x 16 BEV, scale 2
+    with pytest.raises(ConfigError, match=r"policy.detection.enabled and policy.map.enabled"):
+        _cfg(data, tmp_path / "x", "stage=perception", "policy.detection.enabled=false")
