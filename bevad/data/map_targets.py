@@ -8,10 +8,17 @@ world's maps are rebuilt from their id (:func:`bevad.world.maps.make_map`), then
 (:class:`bevad.world.bev_raster.MapRaster`); one affine warp a frame cuts the view.
 
 Examples:
-    >>> rb = make_replay_buffer(path, batch_size=2, snippet_length=4,  # doctest: +SKIP
-    ...                         transform=MapTargets(rb.dataset, grid, scale=2))
-    >>> rb.sample()[K.TARGET_MAP].shape  # doctest: +SKIP
-    torch.Size([2, 4, 2, 64, 64])
+    >>> from tensordict import TensorDict
+    >>> from bevad.modules.bev_encoder import BEVGrid
+    >>> from bevad.world.bev_raster import pose_on_lane
+    >>> from bevad.world.maps import make_map
+    >>> lane = next(l for l in make_map("town01").lanes.values() if l.kind == "driving")
+    >>> td = TensorDict({K.EPISODE: torch.zeros(1, 2, dtype=torch.long),
+    ...                  K.OBS_EGO2WORLD: torch.tensor(pose_on_lane(lane, 0.5)).expand(1, 2, 4, 4)}, [1, 2])
+    >>> grid = BEVGrid(32, 32, (-32.0, 32.0), (-32.0, 32.0))
+    >>> target = MapTargets({0: "town01"}, grid, scale=2)(td)[K.TARGET_MAP]
+    >>> target.shape, bool(target[0, 0, :, 31:33, 31:33].all())  # road and lane under the ego
+    (torch.Size([1, 2, 2, 64, 64]), True)
 """
 
 from __future__ import annotations
