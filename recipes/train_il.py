@@ -150,15 +150,14 @@ class ILRecipe:
 
     def _add_map_targets(self) -> None:
         """The map head's targets on the sample path, after the augmentation (not from a BEV
-        cache: the frozen map head is left out of that training chain)."""
+        cache: the frozen map head is left out of that training chain; nor without perception,
+        which makes the BEV the head reads)."""
         p = self.cfg.policy
-        if not p.map.enabled or self.cfg.data.bev_cache:
+        if not p.map.enabled or self.cfg.data.bev_cache or p.perception is None:
             return
         from bevad.data.map_targets import MapTargets
-        from bevad.modules.bev_encoder import BEVGrid
 
-        r = p.scene.bev_range
-        grid = BEVGrid(p.scene.bev_height, p.scene.bev_width, (-r, r), (-r, r))
+        grid = p.perception.bev.grid
         for buffer in (self.buffer, self.val_buffer):
             if buffer is not None:
                 buffer.append_transform(MapTargets(buffer.dataset.episodes, grid, p.map.scale))

@@ -9,8 +9,9 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite
 
 from tensordict_specs import ContractConfig, ContractError, check, observation_spec
+from tensordict_specs import keys as K
 
-__all__ = ["check_observation"]
+__all__ = ["check_bev_features", "check_observation"]
 
 
 def subspec(spec: Composite, keys: Sequence) -> Composite:
@@ -68,3 +69,17 @@ def check_observation(
     problems = check(td, spec) + list(extra_problems)
     if problems:
         raise ContractError(problems, where)
+
+
+def check_bev_features(td: TensorDictBase, key, channels: int, where: str):
+    """``td[key]``, a ``[*td.batch_size, channels, H, W]`` BEV; else :class:`ContractError`
+    naming the key (missing, or its shape against the expected one)."""
+    bev = td.get(key, None)
+    if bev is None:
+        raise ContractError([f"{K.key_name(key)}: missing"], where)
+    if bev.dim() != td.batch_dims + 3 or bev.shape[-3] != channels:
+        raise ContractError(
+            [f"{K.key_name(key)}: shape {list(bev.shape)}, expected [..., {channels}, H, W]"],
+            where,
+        )
+    return bev

@@ -26,12 +26,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from bevad.modules._checks import check_bev_features
 from bevad.modules.configuration_bevad import DetectionConfig
 from bevad.modules.deformable import DeformableAttention
 from bevad.modules.loss_reduction import mean_denominator
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
-from tensordict_specs.validate import ContractError
 
 __all__ = [
     "CODE_WEIGHTS",
@@ -213,17 +213,7 @@ class DetectionModule(AcceptedKeysMixin, TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """Write the detection keys into ``td``."""
         lead, k = td.batch_size, self.tensor_keys
-        bev = td.get(k.bev, None)
-        if bev is None:
-            raise ContractError([f"{K.key_name(k.bev)}: missing"], "DetectionModule")
-        if bev.dim() != len(lead) + 3 or bev.shape[-3] != self.bev_channels:
-            raise ContractError(
-                [
-                    f"{K.key_name(k.bev)}: shape {list(bev.shape)}, expected "
-                    f"[..., {self.bev_channels}, H, W]"
-                ],
-                "DetectionModule",
-            )
+        bev = check_bev_features(td, k.bev, self.bev_channels, "DetectionModule")
         logits, codes = self.head(bev.reshape(-1, *bev.shape[len(lead) :]))
 
         def put(key, value):

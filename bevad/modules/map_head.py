@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.nn import functional as F
 
+from bevad.modules._checks import check_bev_features
 from bevad.modules.configuration_bevad import MapConfig
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
@@ -77,14 +78,7 @@ class MapModule(AcceptedKeysMixin, TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         k, lead = self.tensor_keys, td.batch_size
-        bev = td.get(k.bev, None)
-        channels = self.head.body[0].in_channels
-        if bev is None or bev.dim() != len(lead) + 3 or bev.shape[-3] != channels:
-            got = "missing" if bev is None else f"shape {list(bev.shape)}"
-            raise ContractError(
-                [f"{K.key_name(k.bev)}: {got}, expected [*{list(lead)}, {channels}, H, W]"],
-                "MapModule",
-            )
+        bev = check_bev_features(td, k.bev, self.head.body[0].in_channels, "MapModule")
         logits = self.head(bev.reshape(-1, *bev.shape[-3:]))
         td.set(k.logits, logits.reshape(*lead, *logits.shape[-3:]))
         return td
