@@ -46,6 +46,7 @@ __all__ = [
     "project_points",
     "rear_axle_to_center",
     "rotation_from_euler",
+    "route_ahead",
     "se2_matrix",
     "se2_to_se3",
     "se3_matrix",
@@ -301,3 +302,45 @@ def backproject_pixels(uv, depth, intrinsics, cam2ego):
     y = (uv[..., 1] - cy[..., None]) / fy[..., None] * depth
     cam = _stack(xp, [x, y, depth], -1)
     return transform_points(_like(cam2ego, uv), cam)
+
+
+def route_ahead(route_xy: np.ndarray, pose: np.ndarray, num_points: int = 30, spacing: float = 2.0):
+    """The route ahead of an ego as the closed-loop env's ``obs.route`` gives it (numpy only).
+
+    The ego's ``xy`` is projected onto the polyline ``route_xy`` ``[R, 2]`` (world frame; the
+    nearest point of any segment), and the route is sampled ``spacing, 2 spacing, ...`` metres
+    of arc length beyond it, continuing straight along the end segment past the route's end
+    (as :meth:`bevad.world.path.RoutePath.sample` does). A route that passes the same place twice
+    projects onto its nearest pass.
+
+    Args:
+        route_xy: ``[R, 2]`` world polyline, ``R >= 2``.
+        pose: ``(x, y, heading)`` of the ego in the world.
+        num_points: N_r.
+        spacing: metres between points.
+
+    Returns:
+        ``[N_r, 2]`` float64 in the ego frame.
+
+    Examples:
+        >>> route = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+        >>> np.round(route_ahead(route, np.array([6.0, 1.0, 0.0]), 3, 2.0), 6).tolist()
+        [[2.0, -1.0], [4.0, -1.0], [4.0, 1.0]]
+    """
+    pts = np.asarray(route_xy, dtype=np.float64).reshape(-1, 2)
+    if len(pts) < 2:
+        raise ValueError(f"route_ahead needs a route of at least 2 points, got {len(pts)}")
+    seg = np.diff(pts, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    xy = np.asarray(pose[:2], dtype=np.float64)
+    u = np.clip(((xy - pts[:-1]) * seg).sum(1) / np.maximum(length**2, 1e-12), 0.0, 1.0)
+    nearest = pts[:-1] + u[:, None] * seg
+    i = int(np.argmin(((nearest - xy) ** 2).sum(1)))
+    s0 = cum[i] + u[i] * length[i]
+    s = s0 + spacing * np.arange(1, num_points + 1)
+    j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(pts) - 2)
+    w = (s - cum[j]) / np.maximum(cum[j + 1] - cum[j], 1e-12)
+    world = pts[j] + w[:, None] * seg[j]
+    heading = np.zeros((num_points, 1))
+    return world_to_local_poses(np.concatenate([world, heading], 1), np.asarray(pose, float))[:, :2]

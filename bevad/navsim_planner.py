@@ -147,6 +147,8 @@ class BevADPlanner(Planner):
         td[K.OBS_NAVSIM_COMMAND] = torch.as_tensor(np.asarray(agent.current_command) > 0.5)
         td[K.OBS_EGO2WORLD] = torch.eye(4)
         td[K.IS_INIT] = torch.tensor([True])
+        if "route" in sensors:  # the built-in world's scenes carry the route ahead
+            td[K.OBS_ROUTE] = f32(sensors["route"])
         return td
 
     @torch.no_grad()

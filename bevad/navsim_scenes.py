@@ -26,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bevad.geometry import world_to_local_poses
+from bevad.geometry import route_ahead, world_to_local_poses
 from bevad.logs.reader import LogError, LogReader, skip_message
 from bevad.world.lane_graph import MAP_LAYERS, RoadMap
 from bevad.world.maps import make_map
 from navsim_adapter.map_api import MapAPI
 from navsim_adapter.scene import AgentInput, EgoInit, Observation, Scene
+from tensordict_specs import keys as K
 
 __all__ = ["map_api_from_roadmap", "nuplan_type", "scenes_from_frames", "scenes_from_log"]
 
@@ -177,7 +178,7 @@ def scenes_from_frames(
             velocities=dyn[:, :2].copy(),
             accelerations=dyn[:, 2:].copy(),
             commands=np.stack([_one_hot(f.navsim_command) for f in hist]),
-            cameras=_sensors(cur, cameras),
+            cameras=_sensors(cur, cameras, centerline),
         )
         scenes.append(
             Scene(
@@ -218,12 +219,16 @@ def _route_lanes(map_api: MapAPI, lane_ids: Sequence[int]) -> list[str]:
     return [lane for rb in blocks for lane in map_api.children(rb)]
 
 
-def _sensors(frame, cameras: Sequence | None) -> dict | None:
-    """The agent input's sensor payload: images, and calibration when the rig is known."""
+def _sensors(frame, cameras: Sequence | None, route: np.ndarray) -> dict | None:
+    """The agent input's sensor payload: images, and calibration when the rig is known (with
+    the CARLA command, speed, yaw rate and the route ahead as the closed-loop env gives them)."""
     if frame.images is None:
         return None
     out = {"images": frame.images}
     if cameras is not None:
+        if len(route) >= 2:
+            pose = np.asarray(frame.ego.pose, np.float64)
+            out["route"] = route_ahead(route, pose, K.ROUTE_POINTS, K.ROUTE_SPACING)
         out["intrinsics"] = np.stack([c.intrinsics for c in cameras]).astype(np.float32)
         out["cam2ego"] = np.stack([c.cam2ego for c in cameras]).astype(np.float32)
         out["carla_command"] = int(frame.command)

@@ -68,6 +68,8 @@ VARIANTS = {
     "trajectory": ["policy.planner.representation=entangled"],
     # not the paper's: drive-offs from standstill drawn 3x as often (docs/study.md, section 11)
     "drive_off": ["data.drive_off_weight=3"],
+    # not the paper's: conditioned on the route point 30 m ahead (docs/model.md, target point)
+    "target_point": ["policy.planner.target_point=30"],
 }  # fmt: skip
 
 #: what the planners load from the stage-1 run: tokenizer and planner always start fresh

@@ -144,6 +144,7 @@ class ILRecipe:
             except ValueError as err:  # e.g. too few episodes for a val split
                 log.warning("validation disabled: %s", err)
         self._add_map_targets()
+        self._add_route_inputs()
         if self.val_buffer is not None and self.cfg.val_pdms_scenes > 0 and self.dist.is_main:
             self._setup_pdms()
         self._check_data_matches_policy()
@@ -161,6 +162,21 @@ class ILRecipe:
         for buffer in (self.buffer, self.val_buffer):
             if buffer is not None:
                 buffer.append_transform(MapTargets(buffer.dataset.episodes, grid, p.map.scale))
+
+    def _add_route_inputs(self) -> None:
+        """``obs.route`` on the sample path for a planner conditioned on a route target point,
+        after the augmentation (from a BEV cache too), as the closed-loop env gives it."""
+        if self.cfg.policy.planner.target_point <= 0:
+            return
+        from bevad.data.route_inputs import RouteAhead, episode_routes
+
+        routes: dict[int, dict] = {}  # one read of the logs per dataset
+        for buffer in (self.buffer, self.val_buffer):
+            if buffer is not None:
+                dataset = buffer.dataset
+                if id(dataset) not in routes:
+                    routes[id(dataset)] = episode_routes(dataset.episodes)
+                buffer.append_transform(RouteAhead(routes[id(dataset)]))
 
     def _setup_pdms(self) -> None:
         from recipes.pdms_validation import PDMSValidator

@@ -84,3 +84,19 @@ def test_bevad_planner_needs_cameras(tmp_path):
 def test_loader_declines_what_is_not_a_bevad_checkpoint(tmp_path):
     assert load_checkpoint_planner(tmp_path / "missing") is None
     assert load_checkpoint_planner(tmp_path) is None
+
+
+def test_a_target_point_planner_reads_the_route_ahead_from_the_payload():
+    from tensordict_specs import ContractError
+    from tensordict_specs import keys as K
+
+    planner = BevADPlanner(make_policy("tiny", [*MICRO, "planner.target_point=20"]))
+    scene = _camera_scene("r")
+    route = np.stack([2.0 * np.arange(1, 31), np.zeros(30)], -1)
+    scene.agent_input.cameras["route"] = route
+    obs = planner.observation(scene)
+    np.testing.assert_allclose(obs[K.OBS_ROUTE].numpy(), route)
+    (plan,) = planner.plan_batch([scene])
+    assert plan.shape == (8, 3) and np.isfinite(plan).all()
+    with pytest.raises(ContractError, match=r"obs.route: missing \(planner.target_point"):
+        planner.plan_batch([_camera_scene("no_route")])

@@ -127,3 +127,25 @@ def test_score_workers_read_and_score_each_log_and_give_the_one_worker_csv(tmp_p
     one, two = (tmp_path / "one.csv").read_bytes(), (tmp_path / "two.csv").read_bytes()
     assert one.count(b"\n") > 10  # header, scenes of all three logs, the average
     assert two == one
+
+
+def test_camera_payload_carries_the_route_ahead_as_the_env_gives_it(episode):
+    """A planner conditioned on a route target point reads ``obs.route`` from the payload."""
+    import dataclasses
+
+    from bevad.geometry import route_ahead
+    from bevad.navsim_scenes import _sensors
+    from bevad.world.rig import RigConfig, build_rig
+    from tensordict_specs import keys as K
+
+    info, frames, _ = episode
+    frame = dataclasses.replace(frames[30], images=np.zeros((6, 8, 16, 3), np.uint8))
+    route = np.asarray(info.route, np.float64).reshape(-1, 2)
+    out = _sensors(frame, build_rig(RigConfig(width=16, height=8)), route)
+    assert out["route"].shape == (K.ROUTE_POINTS, 2)
+    np.testing.assert_allclose(
+        out["route"], route_ahead(route, np.asarray(frame.ego.pose), 30, 2.0), atol=0
+    )
+    # the ego drives along its route: the route ahead starts 2 m in front of it
+    np.testing.assert_allclose(out["route"][0], [2.0, 0.0], atol=0.3)
+    assert "route" not in _sensors(frame, build_rig(RigConfig(width=16, height=8)), route[:1])

@@ -103,8 +103,8 @@ class EnvConfig:
     image_width: int = 256
     render: bool = True
     render_interval: int = 1
-    route_points: int = 30
-    route_spacing: float = 2.0
+    route_points: int = K.ROUTE_POINTS
+    route_spacing: float = K.ROUTE_SPACING
     autopilot: bool = False
     criteria: CriteriaConfig = field(default_factory=CriteriaConfig)
     wrong_lane_angle: float | None = 120.0

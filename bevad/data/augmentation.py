@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 _POSE_KEYS = (K.TARGET_TRAJECTORY, K.TARGET_NAVSIM_TRAJECTORY)  # [..., N, 3] (x, y, heading)
-_POINT_KEYS = (K.TARGET_PATH,)  # [..., N, 2]
+_POINT_KEYS = (K.TARGET_PATH, K.OBS_ROUTE)  # [..., N, 2]
 
 
 @dataclass

@@ -39,6 +39,7 @@ from bevad.config import config_to_dict, load_config
 from bevad.modules.backbone import BackboneConfig
 from bevad.modules.bev_encoder import BEVEncoderConfig
 from bevad.modules.representations import REPRESENTATIONS
+from tensordict_specs.keys import ROUTE_SPACING
 from tensordict_specs.specs import NUM_CAMERAS, Horizons
 
 __all__ = [
@@ -426,6 +427,10 @@ class PlannerConfig(Horizons):
         timestep_resolution: the step is embedded as ``tau // resolution``.
         solver: ``ddim`` (paper) or ``dpm2m``.
         deterministic_seed: seed of the initial noise under ``DETERMINISTIC`` interaction type.
+        target_point: condition the plan on the route point this many metres ahead, read from
+            ``obs.route`` (the route ahead, 2 m apart) and embedded into ``c`` like the command;
+            0 = off (the paper: command and ego speed only). A documented deviation
+            (``docs/model.md``); must be a multiple of 2 m.
     """
 
     kind: str = "diffusion"
@@ -440,6 +445,7 @@ class PlannerConfig(Horizons):
     timestep_resolution: int = 10
     solver: str = "ddim"
     deterministic_seed: int = 0
+    target_point: float = 0.0
 
     def __post_init__(self) -> None:
         _choice(self, "kind", PLANNERS)
@@ -468,6 +474,12 @@ class PlannerConfig(Horizons):
             raise PolicyConfigError(
                 f"PlannerConfig.beta_end = {self.beta_end!r} must lie in (beta_start = "
                 f"{self.beta_start!r}, 1)"
+            )
+        tp = self.target_point
+        if tp < 0 or tp % ROUTE_SPACING:
+            raise PolicyConfigError(
+                f"PlannerConfig.target_point = {tp!r} must be 0 (off) or a positive multiple of "
+                f"the route's {ROUTE_SPACING:g} m point spacing"
             )
 
 

@@ -1,6 +1,7 @@
 """Point-estimate and diffusion planners over the DiT planning head, and their TensorDict module.
 
-Reads ``scene.tokens``, ``scene.mask``, ``scene.positions``, ``obs.command``, ``obs.ego.speed``
+Reads ``scene.tokens``, ``scene.mask``, ``scene.positions``, ``obs.command``, ``obs.ego.speed``,
+``obs.route`` (with ``PlannerConfig.target_point``)
 (and ``bev.features`` with the last-layer BEV attention); writes ``plan.path``, ``plan.speed``,
 ``plan.distance``, ``plan.trajectory``, ``plan.trajectory_valid``, the normalised groups under
 ``plan.normalized`` and, with the BEV attention, ``plan.aux_path``.
@@ -57,6 +58,7 @@ class SceneContext:
         command: one-hot ``[B, N_cmd]``.
         speed: ``[B, 1]`` m/s.
         bev: ``[B, C, H, W]`` or None.
+        target: ``[B, 2]`` route target point (ego frame, m) or None.
     """
 
     tokens: torch.Tensor
@@ -65,6 +67,7 @@ class SceneContext:
     command: torch.Tensor
     speed: torch.Tensor
     bev: torch.Tensor | None = None
+    target: torch.Tensor | None = None
 
 
 class OutputDecoder(nn.Module):
@@ -125,6 +128,7 @@ class _PlannerBase(nn.Module):
             planner.num_commands,
             with_time=self.with_time,
             timestep_resolution=planner.timestep_resolution,
+            target_scale=planner.target_point,
         )
         self.head = PlanningHead(
             head.num_layers, d, head.num_heads, head.ffn_dim, head.dropout,
@@ -165,7 +169,7 @@ class _PlannerBase(nn.Module):
 
     def _run_head(self, queries, ctx: SceneContext, timestep=None, cache=None):
         keep = self._keep_ego(queries.shape[0], queries.device)
-        c = self.cond(ctx.command, ctx.speed, timestep, keep_ego=keep)
+        c = self.cond(ctx.command, ctx.speed, timestep, keep_ego=keep, target=ctx.target)
         hidden, aux = self.head(
             queries + self.query_pos, c, ctx.tokens, ctx.mask, ctx.positions, ctx.bev,
             self.num_path, cache=cache,
@@ -314,6 +318,7 @@ class PlannerKeys:
     command: str | tuple = K.OBS_COMMAND
     speed: str | tuple = K.OBS_EGO_SPEED
     bev: str | tuple = K.BEV_FEATURES
+    route: str | tuple = K.OBS_ROUTE
 
 
 class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
@@ -365,6 +370,8 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
         )
         if self.planner.head.has_bev_attention:
             names.append("bev")
+        if self.planner.planner_config.target_point > 0:
+            names.append("route")
         rep = self.planner.representation
         # targets are read too, in training, but stay out of in_keys: inference does not need them
         # and select_subsequence(in_keys=...) should not ask for them.
@@ -394,12 +401,21 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
         problems = []
         keys = dataclasses.asdict(self.tensor_keys)
         got = {name: td.get(key, None) for name, key in keys.items()}
+        reach = self.planner.planner_config.target_point
         need = ["tokens", "mask", "command", "speed"] + (
             ["bev"] if self.planner.head.has_bev_attention else []
         )
+        if reach > 0:
+            need.append("route")
         for name in need:
             if got[name] is None:
-                problems.append(f"{K.key_name(keys[name])}: missing")
+                hint = (
+                    " (planner.target_point reads the route ahead: the closed-loop env gives it, "
+                    "bevad.data.route_inputs.RouteAhead adds it to training batches)"
+                    if name == "route"
+                    else ""
+                )
+                problems.append(f"{K.key_name(keys[name])}: missing{hint}")
         tokens, mask = got["tokens"], got["mask"]
         if tokens is not None and (tokens.dim() != lead + 2 or tokens.shape[-1] != d):
             problems.append(
@@ -429,6 +445,19 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
             problems.append(
                 f"{K.key_name(keys['bev'])}: shape {list(bev.shape)}, expected [..., {c}, H, W]"
             )
+        route = got["route"] if reach > 0 else None
+        index = round(reach / K.ROUTE_SPACING) - 1  # obs.route[k] lies (k + 1) * spacing ahead
+        if route is not None and (route.dim() != lead + 2 or route.shape[-1] != 2):
+            problems.append(
+                f"{K.key_name(keys['route'])}: shape {list(route.shape)}, expected [..., N_r, 2]"
+            )
+        elif route is not None and route.shape[-2] <= index:
+            problems.append(
+                f"{K.key_name(keys['route'])}: {route.shape[-2]} points reach "
+                f"{route.shape[-2] * K.ROUTE_SPACING:g} m, but planner.target_point = {reach:g} m"
+            )
+        elif route is not None and not torch.isfinite(route[..., index, :]).all():
+            problems.append(f"{K.key_name(keys['route'])}: NaN or inf at the target point")
         if problems:
             raise ContractError(problems, where=type(self.planner).__name__)
 
@@ -443,6 +472,7 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
             command=flat(got["command"], True),
             speed=flat(got["speed"], True).float(),
             bev=flat(bev, True),
+            target=None if route is None else flat(route[..., index, :], True).float(),
         )
 
     def _targets(self, td: TensorDictBase) -> dict | None:

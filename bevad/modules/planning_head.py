@@ -99,13 +99,15 @@ def ego_to_bev_reference(xy: torch.Tensor, bev_range: float) -> torch.Tensor:
 
 
 class ConditionEmbedder(nn.Module):
-    """``c = emb(command) + keep * emb(v_0) [+ emb(tau // resolution)]``.
+    """``c = emb(command) + keep * emb(v_0) [+ emb(target point)] [+ emb(tau // resolution)]``.
 
     Args:
         d_model: D.
         num_commands: size of the one-hot command.
         with_time: add the diffusion-step embedding.
         timestep_resolution: the step is embedded as ``tau // resolution`` (reference: 10).
+        target_scale: > 0 adds an MLP embedding of a route target point ``(x, y)`` in metres,
+            divided by this scale (its distance ahead) first; 0: no target point (the paper).
 
     Examples:
         >>> emb = ConditionEmbedder(16, 6, with_time=True)
@@ -120,9 +122,16 @@ class ConditionEmbedder(nn.Module):
         num_commands: int,
         with_time: bool = False,
         timestep_resolution: int = 10,
+        target_scale: float = 0.0,
     ):
         super().__init__()
         self.d_model = d_model
+        self.target_scale = float(target_scale)
+        self.target = (
+            nn.Sequential(nn.Linear(2, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+            if target_scale > 0
+            else None
+        )
         self.timestep_resolution = timestep_resolution
         self.command = nn.Embedding(num_commands, d_model)
         self.speed_dim = max(2, (d_model // 4) // 2 * 2)
@@ -145,6 +154,7 @@ class ConditionEmbedder(nn.Module):
         timestep: torch.Tensor | None = None,
         *,
         keep_ego: torch.Tensor,
+        target: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Conditioning vector.
 
@@ -155,6 +165,8 @@ class ConditionEmbedder(nn.Module):
 
         Keyword Args:
             keep_ego: ``[B]`` 0/1 multiplier of the speed embedding (ego-status dropout).
+            target: ``[B, 2]`` route target point in the ego frame (required iff built with a
+                ``target_scale``).
 
         Returns:
             ``[B, D]``.
@@ -163,6 +175,10 @@ class ConditionEmbedder(nn.Module):
         c = c + keep_ego.to(c.dtype).unsqueeze(-1) * self.speed(
             sinusoidal_embedding(speed[..., 0], self.speed_dim)
         )
+        if self.target is not None:
+            if target is None:
+                raise ValueError("ConditionEmbedder built with a target_scale needs a target")
+            c = c + self.target(target.to(c.dtype) / self.target_scale)
         if self.time is not None:
             if timestep is None:
                 raise ValueError("ConditionEmbedder built with_time needs a timestep")

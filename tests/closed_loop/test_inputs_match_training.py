@@ -6,7 +6,8 @@ MCAP, the log goes through ``convert_logs`` and the training replay buffer, and 
 tensordicts are compared key by key, frame by frame: images (after the resize to the policy's
 size; the log's JPEG is the only difference: the closed-loop image through the same codec is
 the training image bit for bit), camera order, intrinsics, cam2ego, ego
-state, commands, ``is_init`` and ego2world. Image normalisation happens inside the policy
+state, commands, ``is_init``, ego2world and the route ahead (``obs.route``, which training cuts
+from the log's route with :class:`~bevad.data.route_inputs.RouteAhead`). Image normalisation happens inside the policy
 (``ImageEncoder``) on both paths, so equal uint8 images mean equal normalised images.
 """
 
@@ -22,6 +23,7 @@ from bevad.closed_loop.env import EnvConfig
 from bevad.data.convert import convert_logs
 from bevad.data.frames import ConvertConfig
 from bevad.data.registry import make_replay_buffer
+from bevad.data.route_inputs import RouteAhead
 from bevad.world.routes import heldout_split
 from tensordict_specs import keys as K
 
@@ -42,6 +44,7 @@ CLOSE_KEYS = [
     K.OBS_EGO_YAW_RATE,
     K.OBS_EGO2WORLD,
 ]
+ROUTE_ATOL = 1e-4  # m: float32 poses (measured: under 4e-6 m)
 
 
 class RecordingPlanner:
@@ -73,6 +76,7 @@ def both_paths(tmp_path_factory):
     assert len(report.converted) == 1, report
     n = report.frames
     rb = make_replay_buffer(tmp / "data", batch_size=1, snippet_length=n, split=None)
+    rb.append_transform(RouteAhead(rb.dataset.episodes))
     return planner.inputs, rb.sample()[0], n
 
 
@@ -119,3 +123,11 @@ def test_images_equal_up_to_the_logs_jpeg_in_camera_order(both_paths):
         g, w = got.float(), want.float()
         cross = (g[:, None] - w[None]).abs().mean(dim=(2, 3, 4))  # [cam_closed, cam_train]
         assert bool((cross.argmin(dim=1) == torch.arange(6)).all()), cross
+
+
+def test_the_route_ahead_in_training_is_the_closed_loop_route(both_paths):
+    closed, train, _ = both_paths
+    for i, obs in enumerate(closed):
+        got, want = obs.get(K.OBS_ROUTE)[0], train.get(K.OBS_ROUTE)[i]
+        assert got.shape == want.shape == (K.ROUTE_POINTS, 2), (got.shape, want.shape)
+        torch.testing.assert_close(got, want, atol=ROUTE_ATOL, rtol=0, msg=f"frame {i}")

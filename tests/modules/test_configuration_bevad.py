@@ -65,6 +65,14 @@ def test_overrides_and_null_stages():
             "PlannerConfig.solver = 'euler' is not one of ddim, dpm2m",
         ),
         (
+            lambda: PlannerConfig(target_point=5.0),
+            "PlannerConfig.target_point = 5.0 must be 0 .off. or a positive multiple of the route's 2 m",
+        ),
+        (
+            lambda: PlannerConfig(target_point=-2.0),
+            r"PlannerConfig.target_point = -2.0 must be 0",
+        ),
+        (
             lambda: DetectionConfig(d_model=30, num_heads=8),
             "DetectionConfig.num_heads = 8 must divide d_model = 30",
         ),

@@ -189,3 +189,45 @@ def test_scene_cache_gives_the_same_samples():
         module.planner.cache_scene = False
         fresh = module(td.clone())[K.PLAN_TRAJECTORY]
     assert torch.allclose(cached, fresh, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["diffusion", "point"])
+def test_target_point_conditions_the_plan_on_the_route_point_ahead(kind):
+    """planner.target_point=D reads obs.route[D / 2 m - 1] into c; other route points are unused."""
+    cfg, module = _module(f"planner.kind={kind}", "planner.target_point=20")
+    module = _wake(module).eval()
+    assert K.OBS_ROUTE in module.in_keys
+    td = planner_batch(cfg, (2,))
+    route = torch.stack([2.0 * torch.arange(1, 31), torch.zeros(30)], -1).expand(2, 30, 2).clone()
+    td[K.OBS_ROUTE] = route
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        straight = module(td.clone())[K.PLAN_PATH]
+        far = td.clone()
+        far[K.OBS_ROUTE][:, 20:] += 5.0  # beyond the 20 m point: no effect
+        torch.testing.assert_close(module(far)[K.PLAN_PATH], straight)
+        left = td.clone()
+        left[K.OBS_ROUTE][:, 9, 1] = 6.0  # the point 20 m ahead turns left
+        assert not torch.allclose(module(left)[K.PLAN_PATH], straight, atol=1e-4)
+    # off (the paper): obs.route is not an input
+    _, plain = _module(f"planner.kind={kind}")
+    assert K.OBS_ROUTE not in plain.in_keys
+
+
+def test_target_point_inputs_are_checked():
+    cfg, module = _module("planner.target_point=20")
+    td = planner_batch(cfg, (2,))
+    with pytest.raises(ContractError, match=r"obs.route: missing \(planner.target_point reads"):
+        module(td)
+    td[K.OBS_ROUTE] = torch.zeros(2, 5, 2)
+    with pytest.raises(
+        ContractError, match=r"obs.route: 5 points reach 10 m, but planner.target_point = 20 m"
+    ):
+        module(td)
+    td[K.OBS_ROUTE] = torch.zeros(2, 30, 3)
+    with pytest.raises(
+        ContractError, match=r"obs.route: shape \[2, 30, 3\], expected \[..., N_r, 2\]"
+    ):
+        module(td)
+    td[K.OBS_ROUTE] = torch.full((2, 30, 2), float("nan"))
+    with pytest.raises(ContractError, match="obs.route: NaN or inf at the target point"):
+        module(td)

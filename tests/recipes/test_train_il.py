@@ -245,3 +245,18 @@ def test_map_head_trains_from_map_targets_on_the_sample_path(tiny_dataset, tmp_p
     assert sample[K.TARGET_MAP].shape == (2, 3, 2, 32, 32)  # 16 x 16 BEV, scale 2
     with pytest.raises(ConfigError, match=r"policy.detection.enabled and policy.map.enabled"):
         _cfg(data, tmp_path / "x", "stage=perception", "policy.detection.enabled=false")
+
+
+def test_a_target_point_planner_trains_on_the_route_ahead_of_each_sample(tiny_dataset, tmp_path):
+    """With policy.planner.target_point the recipe adds RouteAhead (the routes of the source
+    logs) after the augmentation, and the planner trains on it."""
+    recipe = ILRecipe(
+        _cfg(tiny_dataset, tmp_path / "run", "steps=1", "policy.planner.target_point=10")
+    )
+    recipe.setup()
+    assert "RouteAhead" in repr(recipe.buffer.transform)
+    sample = recipe.buffer.sample()
+    route = sample[K.OBS_ROUTE]
+    assert route.shape == (*sample.batch_size, K.ROUTE_POINTS, 2) and torch.isfinite(route).all()
+    assert (route[..., 0].diff(dim=-1) > 0).float().mean() > 0.9  # the route runs ahead
+    assert torch.isfinite(torch.tensor(recipe.train()["train/loss"]))
