@@ -23,10 +23,7 @@ OBS_EGO_YAW_RATE = (OBS, "ego", "yaw_rate")  # float32 [1], rad/s
 OBS_COMMAND = (OBS, "command")  # bool one-hot [6], CARLA road options
 OBS_NAVSIM_COMMAND = (OBS, "navsim_command")  # bool one-hot [4], NAVSIM driving command
 OBS_EGO2WORLD = (OBS, "ego2world")  # float32 [4, 4]
-OBS_ROUTE = (
-    OBS,
-    "route",
-)  # float32 [N_r, 2], the route ahead in the ego frame, ROUTE_SPACING apart
+OBS_ROUTE = (OBS, "route")  # float32 [N_r, 2], the route ahead, ego frame, ROUTE_SPACING apart
 ROUTE_POINTS = 30  # N_r of obs.route (closed loop; bevad.data.route_inputs on the sample path)
 ROUTE_SPACING = 2.0  # metres of route between obs.route points, the first one ROUTE_SPACING ahead
 IS_INIT = "is_init"  # bool [1], True at the first frame of a stream

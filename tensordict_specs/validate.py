@@ -13,7 +13,7 @@ from torchrl.data import Binary, Bounded, Composite, OneHot, TensorSpec
 
 from tensordict_specs.keys import key_name
 
-__all__ = ["ContractError", "check", "validate"]
+__all__ = ["ContractError", "check", "require_keys", "validate"]
 
 
 class ContractError(ValueError):
@@ -117,3 +117,22 @@ def validate(td: TensorDictBase, spec: Composite, *, where: str | None = None) -
     if problems:
         raise ContractError(problems, where)
     return td
+
+
+def require_keys(td: TensorDictBase, keys, where: str | None = None) -> None:
+    """Raise one :class:`ContractError` naming each of ``keys`` that ``td`` lacks.
+
+    For a transform or module that only needs its inputs present (their shapes are its own
+    business), where a full spec would be more than it checks.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> try:
+        ...     require_keys(TensorDict({"a": torch.zeros(1)}, [1]), ["a", ("obs", "b")], "T")
+        ... except ContractError as err:
+        ...     print(err.problems)
+        ['obs.b: missing']
+    """
+    missing = [f"{key_name(k)}: missing" for k in keys if td.get(k, None) is None]
+    if missing:
+        raise ContractError(missing, where)

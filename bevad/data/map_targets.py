@@ -30,7 +30,7 @@ from torchrl.envs.transforms import Transform
 
 from bevad.data.dataset import DatasetError
 from tensordict_specs import keys as K
-from tensordict_specs.validate import ContractError
+from tensordict_specs.validate import require_keys
 
 __all__ = ["MapTargets"]
 
@@ -82,9 +82,7 @@ class MapTargets(Transform):
         return self._rasters[map_id]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        missing = [K.key_name(k) for k in self.in_keys if td.get(k, None) is None]
-        if missing:
-            raise ContractError([f"{m}: missing" for m in missing], "MapTargets")
+        require_keys(td, self.in_keys, "MapTargets")
         episodes = td.get(K.EPISODE).reshape(-1).tolist()
         poses = td.get(K.OBS_EGO2WORLD).reshape(-1, 4, 4).double().cpu().numpy()
         h, w = self.grid.height * self.scale, self.grid.width * self.scale

@@ -29,7 +29,7 @@ from torchrl.envs.transforms import Transform
 from bevad.data.dataset import DatasetError
 from bevad.geometry import route_ahead
 from tensordict_specs import keys as K
-from tensordict_specs.validate import ContractError
+from tensordict_specs.validate import require_keys
 
 __all__ = ["RouteAhead", "episode_routes"]
 
@@ -76,7 +76,9 @@ class RouteAhead(Transform):
         ContractError: for a batch without ``episode`` or ``obs.ego2world``.
     """
 
-    def __init__(self, episodes, num_points: int = 30, spacing: float = 2.0):
+    def __init__(
+        self, episodes, num_points: int = K.ROUTE_POINTS, spacing: float = K.ROUTE_SPACING
+    ):
         super().__init__(in_keys=[K.EPISODE, K.OBS_EGO2WORLD], out_keys=[K.OBS_ROUTE])
         if int(num_points) != num_points or num_points < 1:
             raise ValueError(f"num_points must be an int >= 1, got {num_points!r}")
@@ -91,9 +93,7 @@ class RouteAhead(Transform):
         self.num_points, self.spacing = int(num_points), float(spacing)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [K.key_name(k) for k in self.in_keys if tensordict.get(k, None) is None]
-        if missing:
-            raise ContractError([f"{m}: missing" for m in missing], where="RouteAhead")
+        require_keys(tensordict, self.in_keys, "RouteAhead")
         episodes = tensordict.get(K.EPISODE).reshape(-1).tolist()
         e2w = tensordict.get(K.OBS_EGO2WORLD).reshape(-1, 4, 4).double().cpu().numpy()
         out = np.empty((len(episodes), self.num_points, 2), np.float32)
