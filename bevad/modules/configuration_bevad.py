@@ -431,6 +431,10 @@ class PlannerConfig(Horizons):
             ``obs.route`` (the route ahead, 2 m apart) and embedded into ``c`` like the command;
             0 = off (the paper: command and ego speed only). A documented deviation
             (``docs/model.md``); must be a multiple of 2 m.
+        target_count: how many route points to embed, evenly spaced up to ``target_point``
+            (``target_point * k / target_count``, k = 1..count; 1: the single point). More points
+            hand the planner the route's shape, e.g. 8 points up to 32 m, 4 m apart; their
+            spacing must be a multiple of 2 m.
     """
 
     kind: str = "diffusion"
@@ -446,6 +450,7 @@ class PlannerConfig(Horizons):
     solver: str = "ddim"
     deterministic_seed: int = 0
     target_point: float = 0.0
+    target_count: int = 1
 
     def __post_init__(self) -> None:
         _choice(self, "kind", PLANNERS)
@@ -480,6 +485,12 @@ class PlannerConfig(Horizons):
             raise PolicyConfigError(
                 f"PlannerConfig.target_point = {tp!r} must be 0 (off) or a positive multiple of "
                 f"the route's {ROUTE_SPACING:g} m point spacing"
+            )
+        n = self.target_count
+        if not (isinstance(n, int) and n >= 1) or (tp / n) % ROUTE_SPACING:
+            raise PolicyConfigError(
+                f"PlannerConfig.target_count = {n!r} must be an integer >= 1 that splits "
+                f"target_point = {tp:g} m into steps of a multiple of {ROUTE_SPACING:g} m"
             )
 
 

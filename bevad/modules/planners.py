@@ -58,7 +58,7 @@ class SceneContext:
         command: one-hot ``[B, N_cmd]``.
         speed: ``[B, 1]`` m/s.
         bev: ``[B, C, H, W]`` or None.
-        target: ``[B, 2]`` route target point (ego frame, m) or None.
+        target: ``[B, n, 2]`` route target points (ego frame, m) or None.
     """
 
     tokens: torch.Tensor
@@ -129,6 +129,7 @@ class _PlannerBase(nn.Module):
             with_time=self.with_time,
             timestep_resolution=planner.timestep_resolution,
             target_scale=planner.target_point,
+            target_count=planner.target_count,
         )
         self.head = PlanningHead(
             head.num_layers, d, head.num_heads, head.ffn_dim, head.dropout,
@@ -446,12 +447,14 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
                 f"{K.key_name(keys['bev'])}: shape {list(bev.shape)}, expected [..., {c}, H, W]"
             )
         route = got["route"] if reach > 0 else None
-        index = round(reach / K.ROUTE_SPACING) - 1  # obs.route[k] lies (k + 1) * spacing ahead
+        count = self.planner.planner_config.target_count
+        step = round(reach / count / K.ROUTE_SPACING)
+        index = step * torch.arange(1, count + 1) - 1  # obs.route[k] lies (k + 1) * spacing ahead
         if route is not None and (route.dim() != lead + 2 or route.shape[-1] != 2):
             problems.append(
                 f"{K.key_name(keys['route'])}: shape {list(route.shape)}, expected [..., N_r, 2]"
             )
-        elif route is not None and route.shape[-2] <= index:
+        elif route is not None and route.shape[-2] <= index[-1]:
             problems.append(
                 f"{K.key_name(keys['route'])}: {route.shape[-2]} points reach "
                 f"{route.shape[-2] * K.ROUTE_SPACING:g} m, but planner.target_point = {reach:g} m"
@@ -472,7 +475,7 @@ class PlannerModule(AcceptedKeysMixin, TensorDictModuleBase):
             command=flat(got["command"], True),
             speed=flat(got["speed"], True).float(),
             bev=flat(bev, True),
-            target=None if route is None else flat(route[..., index, :], True).float(),
+            target=None if route is None else flat(route[..., index, :], True).float(),  # [B, n, 2]
         )
 
     def _targets(self, td: TensorDictBase) -> dict | None:

@@ -106,8 +106,10 @@ class ConditionEmbedder(nn.Module):
         num_commands: size of the one-hot command.
         with_time: add the diffusion-step embedding.
         timestep_resolution: the step is embedded as ``tau // resolution`` (reference: 10).
-        target_scale: > 0 adds an MLP embedding of a route target point ``(x, y)`` in metres,
-            divided by this scale (its distance ahead) first; 0: no target point (the paper).
+        target_scale: > 0 adds an MLP embedding of route target points ``(x, y)`` in metres,
+            divided by this scale (the farthest point's distance ahead) first; 0: no target
+            point (the paper).
+        target_count: route points in that embedding (their ``(x, y)`` concatenated).
 
     Examples:
         >>> emb = ConditionEmbedder(16, 6, with_time=True)
@@ -123,12 +125,15 @@ class ConditionEmbedder(nn.Module):
         with_time: bool = False,
         timestep_resolution: int = 10,
         target_scale: float = 0.0,
+        target_count: int = 1,
     ):
         super().__init__()
         self.d_model = d_model
         self.target_scale = float(target_scale)
         self.target = (
-            nn.Sequential(nn.Linear(2, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+            nn.Sequential(
+                nn.Linear(2 * target_count, d_model), nn.SiLU(), nn.Linear(d_model, d_model)
+            )
             if target_scale > 0
             else None
         )
@@ -165,8 +170,8 @@ class ConditionEmbedder(nn.Module):
 
         Keyword Args:
             keep_ego: ``[B]`` 0/1 multiplier of the speed embedding (ego-status dropout).
-            target: ``[B, 2]`` route target point in the ego frame (required iff built with a
-                ``target_scale``).
+            target: ``[B, target_count, 2]`` (or ``[B, 2]`` for one) route target points in
+                the ego frame (required iff built with a ``target_scale``).
 
         Returns:
             ``[B, D]``.
@@ -178,7 +183,7 @@ class ConditionEmbedder(nn.Module):
         if self.target is not None:
             if target is None:
                 raise ValueError("ConditionEmbedder built with a target_scale needs a target")
-            c = c + self.target(target.to(c.dtype) / self.target_scale)
+            c = c + self.target(target.to(c.dtype).flatten(1) / self.target_scale)
         if self.time is not None:
             if timestep is None:
                 raise ValueError("ConditionEmbedder built with_time needs a timestep")

@@ -73,6 +73,14 @@ def test_overrides_and_null_stages():
             r"PlannerConfig.target_point = -2.0 must be 0",
         ),
         (
+            lambda: PlannerConfig(target_point=30.0, target_count=4),
+            r"PlannerConfig.target_count = 4 must be an integer >= 1 that splits target_point = 30 m",
+        ),
+        (
+            lambda: PlannerConfig(target_point=32.0, target_count=0),
+            r"PlannerConfig.target_count = 0 must be an integer >= 1",
+        ),
+        (
             lambda: DetectionConfig(d_model=30, num_heads=8),
             "DetectionConfig.num_heads = 8 must divide d_model = 30",
         ),

@@ -213,6 +213,38 @@ def test_target_point_conditions_the_plan_on_the_route_point_ahead(kind):
     assert K.OBS_ROUTE not in plain.in_keys
 
 
+def test_target_count_embeds_route_points_evenly_spaced_up_to_the_target_point():
+    """target_point=16, target_count=4 reads the route points 4, 8, 12 and 16 m ahead
+    (obs.route[1, 3, 5, 7]); the points between and beyond them are unused."""
+    cfg, module = _module("planner.target_point=16", "planner.target_count=4")
+    module = _wake(module).eval()
+    assert module.planner.cond.target[0].in_features == 8
+    td = planner_batch(cfg, (2,))
+    td[K.OBS_ROUTE] = (
+        torch.stack([2.0 * torch.arange(1, 31), torch.zeros(30)], -1).expand(2, 30, 2).clone()
+    )
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        base = module(td.clone())[K.PLAN_PATH]
+        for k, used in [
+            (0, False),
+            (1, True),
+            (2, False),
+            (3, True),
+            (5, True),
+            (7, True),
+            (8, False),
+        ]:
+            moved = td.clone()
+            moved[K.OBS_ROUTE][:, k, 1] = 3.0
+            changed = not torch.allclose(module(moved)[K.PLAN_PATH], base, atol=1e-5)
+            assert changed == used, f"route point {k}"
+    td[K.OBS_ROUTE] = torch.zeros(2, 7, 2)  # reaches 14 m, the 4th point lies 16 m ahead
+    with pytest.raises(
+        ContractError, match="obs.route: 7 points reach 14 m, but planner.target_point = 16 m"
+    ):
+        module(td)
+
+
 def test_target_point_inputs_are_checked():
     cfg, module = _module("planner.target_point=20")
     td = planner_batch(cfg, (2,))
