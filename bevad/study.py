@@ -68,9 +68,29 @@ VARIANTS = {
     "trajectory": ["policy.planner.representation=entangled"],
     # not the paper's: drive-offs from standstill drawn 3x as often (docs/study.md, section 11)
     "drive_off": ["data.drive_off_weight=3"],
-    # not the paper's: conditioned on the route point 30 m ahead (docs/model.md, target point)
+    # not the paper's: conditioned on the route point 30 m (16 m) ahead (docs/model.md, target point)
     "target_point": ["policy.planner.target_point=30"],
+    "target_point_16": ["policy.planner.target_point=16"],
+    # not the reference's for the point estimator: no ego speed at inference (docs/study.md, 14)
+    "ego_off": ["policy.head.ego_status_at_inference=false"],
 }  # fmt: skip
+
+
+def variant_overrides(variant: str) -> list[str]:
+    """The overrides of a variant; ``a+b`` composes variants (``target_point_16+ego_off``).
+
+    Raises:
+        ValueError: naming the parts that are not in :data:`VARIANTS`.
+    """
+    parts = [v for v in variant.split("+") if v] if variant else []
+    unknown = [v for v in parts if v not in VARIANTS]
+    if unknown or (variant and not parts):
+        raise ValueError(
+            f"unknown variant {variant!r} ({', '.join(unknown) or 'empty'}); "
+            f"variants: {sorted(VARIANTS)}, composed with '+'"
+        )
+    return [o for v in parts for o in VARIANTS[v]]
+
 
 #: what the planners load from the stage-1 run: tokenizer and planner always start fresh
 INIT_PARTS = "[perception,detection]"
@@ -133,6 +153,9 @@ class StudyConfig:
             of the largest data size and of the variants) or ``none``.
         seed: seed of data, stage 1, cache and evaluation.
         threads: torch threads.
+        controller: ``KEY=VALUE`` overrides of the PID controller the planners drive with
+            (:class:`bevad.control.ControllerConfig`, e.g. ``brake_speed=0.2``; the references
+            do not use it). Part of the evaluation key when given.
     """
 
     out: Path = Path("runs/study")
@@ -163,6 +186,7 @@ class StudyConfig:
     drive: str = "all"
     seed: int = 0
     threads: int = 1
+    controller: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.data_sizes = tuple(
@@ -172,8 +196,16 @@ class StudyConfig:
         problems = [f"planner {p!r}" for p in self.planners if p not in PLANNER_CONFIGS]
         for spec in self.variants:
             kind, _, variant = spec.partition(":")
-            if kind not in PLANNER_CONFIGS or variant not in VARIANTS:
-                problems.append(f"variant {spec!r} (planner:variant)")
+            try:
+                variant_overrides(variant)
+                known = bool(variant)
+            except ValueError:
+                known = False
+            if kind not in PLANNER_CONFIGS or not known:
+                problems.append(f"variant {spec!r} (planner:variant[+variant])")
+        self.controller = tuple(self.controller)
+        if self.controller:
+            self.controller_config()  # unknown keys and bad values fail here, before training
         for split in self.data_sizes:
             k = split.split("_", 1)[-1]
             if not (split.startswith(("scaling_", "train_")) and k.isdigit()) or (
@@ -218,11 +250,30 @@ class StudyConfig:
             return run.split == self.data_sizes[-1]
         return self.drive in ("all", "last")
 
-    def eval_key(self) -> dict:
-        """What makes two evaluations comparable (a stored one is reused only if it matches)."""
+    def controller_config(self):
+        """The planners' :class:`bevad.control.ControllerConfig` (None: the defaults)."""
+        from bevad.config import load_config
+        from bevad.control import ControllerConfig
+
+        return (
+            load_config(ControllerConfig, overrides=list(self.controller))
+            if self.controller
+            else None
+        )
+
+    def reference_key(self) -> dict:
+        """What makes two reference evaluations comparable."""
         keys = ("eval_scenes", "eval_split", "scene_stride", "max_scenes", "routes", "route_suite",
                 "max_ticks", "seed", "height", "width")  # fmt: skip
         return {k: getattr(self, k) for k in keys}
+
+    def eval_key(self) -> dict:
+        """What makes two planner evaluations comparable (a stored one is reused only if it
+        matches): the reference key and, when given, the controller overrides."""
+        key = self.reference_key()
+        if self.controller:
+            key["controller"] = list(self.controller)
+        return key
 
 
 def _image_overrides(cfg: StudyConfig) -> list[str]:
@@ -318,7 +369,7 @@ def _planner_config(cfg: StudyConfig, run: StudyRun, data: Path, perception: Pat
          f"steps={steps}", f"data.augment={'true' if cfg.draws > 1 else 'false'}",
          f"save_every={save_every}", "val_every=0", f"data.batch_size={cfg.batch_size}",
          f"data.snippet_length={cfg.snippet_length}", f"seed={run.seed}", f"output_dir={out}",
-         f"log_every={max(1, steps // 50)}", "logger=csv", *VARIANTS.get(run.variant, [])],
+         f"log_every={max(1, steps // 50)}", "logger=csv", *variant_overrides(run.variant)],
     )  # fmt: skip
 
 
@@ -443,7 +494,8 @@ def _evaluate(cfg: StudyConfig, checkpoint: Path, scenes, drive: bool) -> dict:
     model = checkpoint / "pretrained_model"
     out = {"PDMS": _pdms(BevADPlanner(BevADPolicy.from_pretrained(model)), scenes)}
     if drive:
-        out.update(_drive(cfg, AgentSpec(kind="policy", checkpoint=str(model))))
+        spec = AgentSpec(kind="policy", checkpoint=str(model), controller=cfg.controller_config())
+        out.update(_drive(cfg, spec))
     return out
 
 
@@ -466,7 +518,7 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
     with file_lock(cfg.out / ".references.lock"):
         if path.is_file():
             stored = json.loads(path.read_text())
-            if stored.get("eval_key") == cfg.eval_key():
+            if stored.get("eval_key") == cfg.reference_key():
                 return stored["references"]
         logs = {Path(e.source) for e in BevADDataset(data).episodes}
         train = [s for p in sorted(logs) for s in scenes_from_log(p, stride=cfg.scene_stride)]
@@ -479,7 +531,7 @@ def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
             "lane follower": _drive(cfg, AgentSpec("lane_follower")),
         }
         _write_json(
-            path, {"eval_key": cfg.eval_key(), "references": refs, "num_scenes": len(scenes)}
+            path, {"eval_key": cfg.reference_key(), "references": refs, "num_scenes": len(scenes)}
         )
     return refs
 
@@ -627,6 +679,7 @@ def run(args: argparse.Namespace) -> int:
             eval_scenes=args.eval_scenes, eval_split=args.eval_split, max_scenes=args.max_scenes,
             routes=args.routes, route_suite=args.route_suite, max_ticks=args.max_ticks,
             drive=args.drive, seed=args.seed, threads=args.threads,
+            controller=tuple(args.controller),
         )  # fmt: skip
         if args.steps:
             cfg.steps, cfg.budget_hours = args.steps, 0.0
@@ -698,6 +751,10 @@ def add_parser(subparsers) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=d.seed, help="seed of data, stage 1 and evaluation")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
+    p.add_argument(
+        "--controller", nargs="*", default=[], metavar="KEY=VALUE",
+        help="PID controller overrides for the planners' drives, e.g. brake_speed=0.2",
+    )  # fmt: skip
     p.add_argument(
         "--report-only", action="store_true",
         help="rebuild report.md from the evaluations stored under --out",

@@ -94,6 +94,36 @@ def test_a_variant_adds_its_overrides_to_the_planner_config(tmp_path):
     assert plain.data.drive_off_weight == 1.0
 
 
+def test_variants_compose_with_plus_and_keep_their_order(tmp_path):
+    from bevad.study import _planner_config, variant_overrides
+
+    assert variant_overrides("target_point_16+ego_off") == [
+        "policy.planner.target_point=16",
+        "policy.head.ego_status_at_inference=false",
+    ]
+    assert variant_overrides("") == []
+    cfg = StudyConfig(variants=("point:target_point_16+ego_off",), data_sizes=("train_6",))
+    run = cfg.study_runs()[-1]
+    assert run.name == "point_train_6_target_point_16+ego_off_seed0"
+    train = _planner_config(cfg, run, tmp_path / "data", tmp_path / "p", "c", 10, tmp_path / "o")
+    assert train.policy.planner.target_point == 16
+    assert train.policy.head.ego_status_at_inference is False
+    with pytest.raises(ValueError, match=r"unknown variant 'ego_off\+p9' \(p9\)"):
+        variant_overrides("ego_off+p9")
+
+
+def test_controller_overrides_drive_the_planners_and_key_their_evaluations():
+    plain = StudyConfig()
+    assert plain.controller_config() is None and "controller" not in plain.eval_key()
+    cfg = StudyConfig(controller=("brake_speed=0.2",))
+    assert cfg.controller_config().brake_speed == 0.2
+    # planner evaluations under another controller are not reused; the references are
+    assert cfg.eval_key() == {**plain.eval_key(), "controller": ["brake_speed=0.2"]}
+    assert cfg.reference_key() == plain.reference_key() == plain.eval_key()
+    with pytest.raises(ValueError, match="brake_sped"):
+        StudyConfig(controller=("brake_sped=0.2",))
+
+
 def test_report_only_without_a_study_says_so(tmp_path, capsys):
     assert main(["study", "tiny", "--out", str(tmp_path), "--report-only"]) != 0
     assert f"no study under {tmp_path}" in capsys.readouterr().err
@@ -105,6 +135,8 @@ def test_report_only_without_a_study_says_so(tmp_path, capsys):
         ({"planners": ("mlp",)}, "planner 'mlp'"),
         ({"variants": ("point:p9",)}, "variant 'point:p9'"),
         ({"variants": ("p1_full",)}, "variant 'p1_full'"),
+        ({"variants": ("point:ego_off+p9",)}, r"variant 'point:ego_off\+p9'"),
+        ({"variants": ("point:",)}, "variant 'point:'"),
         ({"data_sizes": ("scaling_7",)}, "data size 'scaling_7'"),
         ({"data_sizes": ("half",)}, "data size 'half'"),
         ({"drive": "some"}, "drive 'some'"),
