@@ -197,8 +197,7 @@ class StudyConfig:
         for spec in self.variants:
             kind, _, variant = spec.partition(":")
             try:
-                variant_overrides(variant)
-                known = bool(variant)
+                known = bool(variant_overrides(variant))  # every variant has overrides; "" none
             except ValueError:
                 known = False
             if kind not in PLANNER_CONFIGS or not known:
