@@ -242,6 +242,7 @@ def build_bev_cache(
     name: str = "default",
     dtype: str = "float32",
     chunk: int = 16,
+    streams: int = 0,
     checkpoint: str = "",
     overwrite: bool = False,
     progress: bool = True,
@@ -258,7 +259,10 @@ def build_bev_cache(
         seed: seeds the draws (episode ``e`` uses ``seed * 1_000_003 + e``).
         name: cache name under ``DATASET/bev_cache/``.
         dtype: stored feature dtype (``float32`` is exact; ``float16`` halves the disk).
-        chunk: frames per perception call (the memory carries over between calls).
+        chunk: frames of each stream per perception call (the memory carries over between
+            calls).
+        streams: episodes run side by side as one batch of streams (0: ``16 // draws``); a
+            frame's features do not depend on it, only the speed does (docs/benchmarks.md).
         checkpoint: where the weights came from, recorded in ``info.json``.
         overwrite: replace an existing cache of that name.
         progress: show a progress bar over frames.
@@ -298,25 +302,47 @@ def build_bev_cache(
     frames = dataset.frames
     t0 = time.perf_counter()
     bar = tqdm(total=len(dataset), desc="cache-bev", unit="frame", disable=not progress)
-    for ep in dataset.episodes:
-        rows = frames[ep.start : ep.start + ep.length]
-        inputs = _episode_draws(rows, draws, augmentation, seed * 1_000_003 + ep.episode)
+    streams = streams or max(1, 16 // draws)
+    episodes = dataset.episodes
+    for g0 in range(0, len(episodes), streams):
+        group = episodes[g0 : g0 + streams]
+        rows = [frames[ep.start : ep.start + ep.length] for ep in group]
+        inputs = [
+            _episode_draws(r, draws, augmentation, seed * 1_000_003 + ep.episode)
+            for r, ep in zip(rows, group, strict=True)
+        ]
         perception.reset()
-        for c0 in range(0, ep.length, chunk):
-            c1 = min(c0 + chunk, ep.length)
-            td = rows[c0:c1].exclude(K.IS_INIT).expand(draws, c1 - c0).clone(False)
-            td = apply_bev_transform(td, inputs[:, c0:c1].get(K.AUG_BEV_FROM_EGO))
+        for c0 in range(0, max(ep.length for ep in group), chunk):
+            # A stream that has ended repeats its last frame; those outputs are dropped.
+            steps = [torch.arange(c0, c0 + chunk).clamp(max=ep.length - 1) for ep in group]
+            td = torch.stack(
+                [
+                    r[i].exclude(K.IS_INIT).expand(draws, chunk)
+                    for r, i in zip(rows, steps, strict=True)
+                ]
+            ).reshape(len(group) * draws, chunk)
+            aug = torch.stack([x[:, i] for x, i in zip(inputs, steps, strict=True)]).reshape(
+                len(group) * draws, chunk
+            )
+            td = apply_bev_transform(td, aug.get(K.AUG_BEV_FROM_EGO))
             for key in (K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):
-                td.set(key, inputs[:, c0:c1].get(key))
-            is_init = torch.zeros(draws, c1 - c0, 1, dtype=torch.bool)
+                td.set(key, aug.get(key))
+            is_init = torch.zeros(len(group) * draws, chunk, 1, dtype=torch.bool)
             is_init[:, 0] = c0 == 0  # one stream per episode: only its first frame starts it
             td.set(K.IS_INIT, is_init)
-            feats = perception(td).get(K.BEV_FEATURES)
-            rows_out = slice(ep.start + c0, ep.start + c1)
-            out.get(K.BEV_FEATURES)[:, rows_out] = feats.to(out.get(K.BEV_FEATURES).dtype)
-            for key in _DRAW_INPUTS:
-                out.get(key)[:, rows_out] = inputs[:, c0:c1].get(key).float()
-            bar.update(c1 - c0)
+            feats = perception(td).get(K.BEV_FEATURES).unflatten(0, (len(group), draws))
+            aug = aug.unflatten(0, (len(group), draws))
+            for g, ep in enumerate(group):
+                n = min(chunk, ep.length - c0)
+                if n <= 0:
+                    continue
+                rows_out = slice(ep.start + c0, ep.start + c0 + n)
+                out.get(K.BEV_FEATURES)[:, rows_out] = feats[g, :, :n].to(
+                    out.get(K.BEV_FEATURES).dtype
+                )
+                for key in _DRAW_INPUTS:
+                    out.get(key)[:, rows_out] = aug[g, :, :n].get(key).float()
+                bar.update(n)
     bar.close()
     perception.reset()
     info = {

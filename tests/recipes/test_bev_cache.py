@@ -189,3 +189,41 @@ def test_augmenting_from_a_two_draw_cache_warns(cached, caplog):
         CachedBEVDraws(cache, dataset, augment=True)
     assert len(caplog.records) == 1 and "2 draws" in caplog.records[0].getMessage()
     assert "--draws 4" in caplog.records[0].getMessage()
+
+
+def test_streams_side_by_side_give_each_episodes_own_features(tmp_path):
+    """Episodes of different lengths run as one batch of streams (the shorter ones padded with
+    their last frame) get the features and inputs of a build one episode at a time."""
+    from bevad.data.convert import convert_logs
+    from bevad.data.frames import ConvertConfig
+    from bevad.world.collect import CollectConfig, collect
+    from bevad.world.testing import SyntheticSource
+
+    for name, episodes, frames, seed in (("a", 2, 21, 0), ("b", 2, 13, 1)):
+        collect(
+            CollectConfig(out=tmp_path / name, episodes=episodes, seed=seed, width=64, height=32,
+                          progress=False),
+            source=SyntheticSource(num_frames=frames),
+        )  # fmt: skip
+    data = tmp_path / "data"
+    convert_logs([tmp_path / "a", tmp_path / "b"], data, ConvertConfig(image_height=32,
+                 image_width=64), progress=False)  # fmt: skip
+    policy = BevADPolicy.from_pretrained(_save_policy(tmp_path / "stage1", seed=1))
+    built = {
+        streams: BEVCache(
+            build_bev_cache(
+                policy, data, draws=2, chunk=8, streams=streams, name=f"s{streams}", progress=False
+            )  # fmt: skip
+        ).draws
+        for streams in (1, 3)
+    }
+    from bevad.data.dataset import BevADDataset
+
+    assert sorted({e.length for e in BevADDataset(data).episodes}) == [13, 21]
+    one, three = built[1], built[3]
+    assert one.batch_size == three.batch_size
+    assert (one.get(K.BEV_FEATURES).abs().sum(dim=(2, 3, 4)) > 0).all()  # every frame written
+    torch.testing.assert_close(three.get(K.BEV_FEATURES), one.get(K.BEV_FEATURES), rtol=1e-5,
+                               atol=1e-5)  # fmt: skip
+    for key in (K.AUG_BEV_FROM_EGO, K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):
+        assert torch.equal(three.get(key), one.get(key))
