@@ -231,6 +231,42 @@ def _empty_draws(path: Path, draws: int, frames: int, channels: int, grid: tuple
     return template.expand(draws, frames).memmap_like(path)
 
 
+class _Lane:
+    """Episodes run one after another in one row of the batch: the dataset rows in order, which
+    of them start an episode (``is_init``), and the augmented inputs of its episodes."""
+
+    def __init__(self, episodes) -> None:
+        self.episodes = list(episodes)
+        self.rows = torch.cat(
+            [torch.arange(e.start, e.start + e.length) for e in self.episodes]
+        ) if self.episodes else torch.zeros(0, dtype=torch.int64)  # fmt: skip
+        self.first = torch.zeros(len(self.rows), dtype=torch.bool)
+        self.first[torch.tensor([0] + [e.length for e in self.episodes[:-1]]).cumsum(0)] = True
+        self._inputs = None
+
+    def inputs(self, draws, augmentation, seed, frames) -> TensorDictBase:
+        """``[K, len(rows)]`` augmented inputs (:func:`_episode_draws` of each episode)."""
+        if self._inputs is None:
+            self._inputs = torch.cat(
+                [_episode_draws(frames[e.start : e.start + e.length], draws, augmentation,
+                                seed * 1_000_003 + e.episode) for e in self.episodes],
+                dim=1,
+            )  # fmt: skip
+        return self._inputs
+
+
+def _lanes(episodes, streams: int) -> list[_Lane]:
+    """Episodes spread over ``streams`` lanes of about equal length (longest first, each to the
+    shortest lane so far), so that the batch pads little at the end."""
+    groups: list[list] = [[] for _ in range(min(streams, len(episodes)))]
+    totals = [0] * len(groups)
+    for ep in sorted(episodes, key=lambda e: -e.length):
+        i = totals.index(min(totals))
+        groups[i].append(ep)
+        totals[i] += ep.length
+    return [_Lane(sorted(g, key=lambda e: e.start)) for g in groups]
+
+
 @torch.no_grad()
 def build_bev_cache(
     policy,
@@ -261,7 +297,8 @@ def build_bev_cache(
         dtype: stored feature dtype (``float32`` is exact; ``float16`` halves the disk).
         chunk: frames of each stream per perception call (the memory carries over between
             calls).
-        streams: episodes run side by side as one batch of streams (0: ``16 // draws``); a
+        streams: lanes run side by side as one batch (0: ``16 // draws``); each lane runs its
+            share of the episodes one after another, ``is_init`` at each one's first frame. A
             frame's features do not depend on it, only the speed does (docs/benchmarks.md).
         checkpoint: where the weights came from, recorded in ``info.json``.
         overwrite: replace an existing cache of that name.
@@ -302,47 +339,34 @@ def build_bev_cache(
     frames = dataset.frames
     t0 = time.perf_counter()
     bar = tqdm(total=len(dataset), desc="cache-bev", unit="frame", disable=not progress)
-    streams = streams or max(1, 16 // draws)
-    episodes = dataset.episodes
-    for g0 in range(0, len(episodes), streams):
-        group = episodes[g0 : g0 + streams]
-        rows = [frames[ep.start : ep.start + ep.length] for ep in group]
-        inputs = [
-            _episode_draws(r, draws, augmentation, seed * 1_000_003 + ep.episode)
-            for r, ep in zip(rows, group, strict=True)
-        ]
-        perception.reset()
-        for c0 in range(0, max(ep.length for ep in group), chunk):
-            # A stream that has ended repeats its last frame; those outputs are dropped.
-            steps = [torch.arange(c0, c0 + chunk).clamp(max=ep.length - 1) for ep in group]
-            td = torch.stack(
-                [
-                    r[i].exclude(K.IS_INIT).expand(draws, chunk)
-                    for r, i in zip(rows, steps, strict=True)
-                ]
-            ).reshape(len(group) * draws, chunk)
-            aug = torch.stack([x[:, i] for x, i in zip(inputs, steps, strict=True)]).reshape(
-                len(group) * draws, chunk
-            )
-            td = apply_bev_transform(td, aug.get(K.AUG_BEV_FROM_EGO))
-            for key in (K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):
-                td.set(key, aug.get(key))
-            is_init = torch.zeros(len(group) * draws, chunk, 1, dtype=torch.bool)
-            is_init[:, 0] = c0 == 0  # one stream per episode: only its first frame starts it
-            td.set(K.IS_INIT, is_init)
-            feats = perception(td).get(K.BEV_FEATURES).unflatten(0, (len(group), draws))
-            aug = aug.unflatten(0, (len(group), draws))
-            for g, ep in enumerate(group):
-                n = min(chunk, ep.length - c0)
-                if n <= 0:
-                    continue
-                rows_out = slice(ep.start + c0, ep.start + c0 + n)
-                out.get(K.BEV_FEATURES)[:, rows_out] = feats[g, :, :n].to(
-                    out.get(K.BEV_FEATURES).dtype
-                )
-                for key in _DRAW_INPUTS:
-                    out.get(key)[:, rows_out] = aug[g, :, :n].get(key).float()
-                bar.update(n)
+    lanes = _lanes(dataset.episodes, streams or max(1, 16 // draws))
+    perception.reset()
+    for c0 in range(0, max(len(lane.rows) for lane in lanes), chunk):
+        # A lane that has ended repeats its last frame; those outputs are dropped.
+        steps = [torch.arange(c0, c0 + chunk).clamp(max=len(lane.rows) - 1) for lane in lanes]
+        rows = torch.cat([lane.rows[i] for lane, i in zip(lanes, steps, strict=True)])
+        td = frames[rows].exclude(K.IS_INIT).reshape(len(lanes), chunk)
+        td = td.unsqueeze(1).expand(len(lanes), draws, chunk).reshape(-1, chunk)
+        aug = torch.stack([lane.inputs(draws, augmentation, seed, frames)[:, i]
+                           for lane, i in zip(lanes, steps, strict=True)])  # fmt: skip
+        aug = aug.reshape(len(lanes) * draws, chunk)
+        td = apply_bev_transform(td, aug.get(K.AUG_BEV_FROM_EGO))
+        for key in (K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):
+            td.set(key, aug.get(key))
+        first = torch.stack([lane.first[i] for lane, i in zip(lanes, steps, strict=True)])
+        # is_init at each episode's first frame: a lane starts its next episode's stream there
+        td.set(K.IS_INIT, first.unsqueeze(1).expand(len(lanes), draws, chunk).reshape(-1, chunk, 1))
+        feats = perception(td).get(K.BEV_FEATURES).unflatten(0, (len(lanes), draws))
+        aug = aug.unflatten(0, (len(lanes), draws))
+        for g, lane in enumerate(lanes):
+            n = min(chunk, len(lane.rows) - c0)
+            if n <= 0:
+                continue
+            rows_out = lane.rows[c0 : c0 + n]
+            out.get(K.BEV_FEATURES)[:, rows_out] = feats[g, :, :n].to(out.get(K.BEV_FEATURES).dtype)
+            for key in _DRAW_INPUTS:
+                out.get(key)[:, rows_out] = aug[g, :, :n].get(key).float()
+            bar.update(n)
     bar.close()
     perception.reset()
     info = {
