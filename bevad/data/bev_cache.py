@@ -256,9 +256,11 @@ class _Lane:
 
 
 def _lanes(episodes, streams: int) -> list[_Lane]:
-    """Episodes spread over ``streams`` lanes of about equal length (longest first, each to the
-    shortest lane so far), so that the batch pads little at the end."""
-    groups: list[list] = [[] for _ in range(min(streams, len(episodes)))]
+    """Episodes spread over at most ``streams`` lanes of about equal length (longest first, each
+    to the shortest lane so far), so that the batch pads little at the end. A lane gets three
+    episodes or more: with one each, lanes are as unequal as the episodes, and padding the
+    short ones cost more than the wider batch gained (docs/benchmarks.md)."""
+    groups: list[list] = [[] for _ in range(max(1, min(streams, len(episodes) // 3)))]
     totals = [0] * len(groups)
     for ep in sorted(episodes, key=lambda e: -e.length):
         i = totals.index(min(totals))

@@ -9,7 +9,7 @@ import torch
 
 from bevad.config import ConfigError
 from bevad.data.augmentation import apply_bev_transform
-from bevad.data.bev_cache import BEVCache, BEVCacheError, build_bev_cache
+from bevad.data.bev_cache import BEVCache, BEVCacheError, _lanes, build_bev_cache
 from bevad.policy import BevADPolicy, make_policy
 from recipes.config import load_train_config
 from recipes.train_il import ILRecipe
@@ -199,7 +199,7 @@ def test_streams_side_by_side_give_each_episodes_own_features(tmp_path):
     from bevad.world.collect import CollectConfig, collect
     from bevad.world.testing import SyntheticSource
 
-    for name, episodes, frames, seed in (("a", 2, 21, 0), ("b", 2, 13, 1)):
+    for name, episodes, frames, seed in (("a", 3, 21, 0), ("b", 3, 13, 1)):
         collect(
             CollectConfig(out=tmp_path / name, episodes=episodes, seed=seed, width=64, height=32,
                           progress=False),
@@ -215,15 +215,19 @@ def test_streams_side_by_side_give_each_episodes_own_features(tmp_path):
                 policy, data, draws=2, chunk=8, streams=streams, name=f"s{streams}", progress=False
             )  # fmt: skip
         ).draws
-        for streams in (1, 3)
+        for streams in (1, 2)
     }
     from bevad.data.dataset import BevADDataset
 
-    assert sorted({e.length for e in BevADDataset(data).episodes}) == [13, 21]
-    one, three = built[1], built[3]
-    assert one.batch_size == three.batch_size
+    episodes = BevADDataset(data).episodes
+    assert sorted({e.length for e in episodes}) == [13, 21]
+    lanes = _lanes(episodes, 2)  # two lanes of three episodes each, run back to back
+    assert [len(lane.episodes) for lane in lanes] == [3, 3]
+    assert sorted(len(lane.rows) for lane in lanes) == [47, 55]
+    one, two = built[1], built[2]
+    assert one.batch_size == two.batch_size
     assert (one.get(K.BEV_FEATURES).abs().sum(dim=(2, 3, 4)) > 0).all()  # every frame written
-    torch.testing.assert_close(three.get(K.BEV_FEATURES), one.get(K.BEV_FEATURES), rtol=1e-5,
+    torch.testing.assert_close(two.get(K.BEV_FEATURES), one.get(K.BEV_FEATURES), rtol=1e-5,
                                atol=1e-5)  # fmt: skip
     for key in (K.AUG_BEV_FROM_EGO, K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):
-        assert torch.equal(three.get(key), one.get(key))
+        assert torch.equal(two.get(key), one.get(key))
