@@ -1,19 +1,33 @@
 """``bevad demo``: the whole flow at a small size on one CPU machine.
 
-    bevad demo                      # about 10 minutes on 2 CPU cores
-    bevad demo --tiny               # under a minute: a smoke test of every stage
-    bevad demo --episodes 64 --steps 3000 --size 128x256 --routes 16   # bigger
+    bevad demo                      # about 15 minutes on 2 idle CPU cores
+    bevad demo --tiny               # about a minute: a smoke test of every stage
+    bevad demo --episodes 48 --perception-steps 1500 --routes 16   # bigger
 
-Stages, each through the same Python API the subcommands use:
+Stages, each through the same Python API the subcommands use. Training is two-stage, as the
+paper trains its ablations (a frozen, pre-trained BEV under a planner trained on its own):
 
-1. collect: the world's privileged expert drives scenario routes -> MCAP logs (``bevad collect``);
-2. convert: logs -> memmapped dataset with training targets (``bevad convert``);
-3. train: the ``bevad_m`` recipe with the ``tiny`` policy (``bevad train``);
-4. score: open-loop PDMS on the held-out episodes for BevAD, constant velocity, the ego-status
-   MLP (fitted on the training episodes) and the expert's own log (``bevad score``);
-5. drive: closed-loop routes on held-out maps with the policy and the expert (``bevad drive``);
-6. report: a terminal table and ``report.md`` with the loss curve, a BEV view of planned vs
+1. collect: the world's privileged expert drives the ``train_<episodes>`` route instances, each
+   once clean and ``noise_draws`` times with steering pulses it recovers from (``bevad collect
+   --split train_N [--steer-noise --noise-draw K]``); and ``heldout`` episodes on the maps held
+   out for evaluation (``--split heldout_N``), for the open-loop score;
+2. convert: the training logs -> memmapped dataset with training targets (``bevad convert``);
+3. perceive (stage 1): the ``bevad_m`` recipe with the ``tiny`` policy end to end, with the
+   map head on (``policy.map.enabled``: the BEV learns the lanes; docs/study.md section 12);
+4. cache: the frozen stage-1 BEV along every training stream (``bevad cache-bev``);
+5. plan (stage 2): a fresh point planner on the cached BEV, conditioned on the route point 16 m
+   ahead and without its ego-speed input at inference (``point_path_speed`` with the
+   ``target_point_16+ego_off`` variant of ``bevad study``; docs/study.md sections 13-14);
+6. score: open-loop PDMS on the held-out-map episodes for BevAD, constant velocity, the
+   ego-status MLP (fitted on the clean training logs) and the expert's own log (``bevad score``);
+7. drive: closed-loop routes on the held-out maps with the policy (PID ``brake_speed=0.2``,
+   docs/study.md section 13), the expert and the lane follower (``bevad drive``);
+8. report: a terminal table and ``report.md`` with the loss curves, a BEV view of planned vs
    expert paths, and the scores.
+
+The map head, the target point, ego speed off and the lower brake threshold are not the paper's
+(they are what made the planner drive in this world, docs/study.md); ``bevad train`` runs the
+paper's presets unchanged.
 """
 
 from __future__ import annotations
@@ -31,6 +45,14 @@ log = logging.getLogger(__name__)
 
 __all__ = ["DemoConfig", "run_demo"]
 
+#: the stage-2 planner: its config and the study variant it trains with
+PLANNER_CONFIG = "point_path_speed"
+PLANNER_VARIANT = "target_point_16+ego_off"
+#: the BEV-cache name of the demo's stage-1 perception
+CACHE_NAME = "demo"
+#: the agent names of the report
+BEVAD = "bevad (tiny)"
+
 
 @dataclass
 class DemoConfig:
@@ -38,43 +60,79 @@ class DemoConfig:
 
     Args:
         out: output directory.
-        episodes: world episodes to collect (about 1 in 10 is held out for scoring).
-        max_frames: frames per episode at most (10 Hz).
+        episodes: training route instances (the world's ``train_<episodes>`` split).
+        noise_draws: perturbed logs of every training instance on top of its clean one
+            (steering pulses the expert recovers from; 0: clean logs only).
+        heldout: episodes on the held-out maps, scored open loop.
+        max_frames: frames per episode at most (10 Hz; 0: each runs to its route's end).
         height: image height of every camera.
         width: image width.
-        steps: training steps.
-        batch_size: snippets per step.
-        snippet_length: frames per snippet.
-        routes: closed-loop routes per agent.
+        perception_steps: stage-1 training steps (end to end, with the map head).
+        perception_batch_size: stage-1 snippets per step.
+        snippet_length: stage-1 frames per snippet.
+        steps: stage-2 planner steps (from the cached BEV, one frame per sample).
+        batch_size: stage-2 samples per step.
+        routes: closed-loop routes per agent, on the held-out maps.
+        route_suite: drive the first ``routes`` routes of this worldbench version (its
+            criteria, docs/world_benchmarks.md; empty: ``routes`` drawn on the held-out maps).
         max_ticks: closed-loop ticks per route at most (20 Hz).
+        brake_speed: the policy's PID brakes below this desired speed, m/s (the reference: 0.4).
         workers: processes for collection.
         seed: seed of everything.
-        threads: torch threads for training and planning (0: torch's default). The tiny model
-            is too small to gain from threads, and on a busy 2-core machine two OpenMP threads
-            made a training step 4-10x slower than one (docs/benchmarks.md).
+        threads: torch threads for training and planning (0: torch's default, every core).
     """
 
     out: Path = Path("runs/demo")
-    episodes: int = 12
-    max_frames: int = 150
+    episodes: int = 16
+    noise_draws: int = 1
+    heldout: int = 8
+    max_frames: int = 0
     height: int = 64
     width: int = 128
-    steps: int = 250
-    batch_size: int = 2
+    perception_steps: int = 300
+    perception_batch_size: int = 4
     snippet_length: int = 4
-    routes: int = 3
-    max_ticks: int = 400
+    steps: int = 1000
+    batch_size: int = 32
+    routes: int = 16
+    route_suite: str = "worldbench-v2"
+    max_ticks: int = 1200
+    brake_speed: float = 0.2
     workers: int = 2
     seed: int = 0
-    threads: int = 1
+    threads: int = 0
 
     @classmethod
     def tiny(cls, out: Path) -> DemoConfig:
-        """Every stage at the smallest size that still exercises it (well under a minute)."""
+        """Every stage at the smallest size that still exercises it (about a minute)."""
         return cls(
-            out=out, episodes=3, max_frames=70, height=32, width=64, steps=3,
-            snippet_length=3, routes=1, max_ticks=40, workers=1,
+            out=out, episodes=3, noise_draws=1, heldout=1, max_frames=70, height=32, width=64,
+            perception_steps=3, perception_batch_size=2, snippet_length=3, steps=4, batch_size=4,
+            routes=1, route_suite="", max_ticks=40, workers=1, threads=1,
         )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        problems = [
+            f"{name}={getattr(self, name)!r} (>= {low})"
+            for name, low in (
+                ("episodes", 1),
+                ("noise_draws", 0),
+                ("heldout", 1),
+                ("max_frames", 0),
+                ("perception_steps", 1),
+                ("steps", 1),
+                ("routes", 1),
+                ("max_ticks", 1),
+            )  # fmt: skip
+            if getattr(self, name) < low
+        ]
+        if problems:
+            raise ValueError(f"demo: bad sizes: {', '.join(problems)}")
+
+    @property
+    def draws(self) -> list[int]:
+        """The collection draws of every training instance: 0 clean, 1.. perturbed."""
+        return list(range(self.noise_draws + 1))
 
 
 def _stage(name: str):
@@ -82,16 +140,25 @@ def _stage(name: str):
     return time.perf_counter()
 
 
-def _collect(cfg: DemoConfig) -> dict:
+def _collect_one(cfg: DemoConfig, out: Path, split: str, draw: int = 0):
     from bevad.world.collect import CollectConfig, collect
 
-    result = collect(
+    return collect(
         CollectConfig(
-            out=cfg.out / "logs", episodes=cfg.episodes, seed=cfg.seed, width=cfg.width,
-            height=cfg.height, workers=cfg.workers, max_frames=cfg.max_frames,
+            out=out, split=split, seed=cfg.seed, width=cfg.width, height=cfg.height,
+            workers=cfg.workers, max_frames=cfg.max_frames or None, steer_noise=draw > 0,
+            noise_draw=max(draw, 1),
         )
     )  # fmt: skip
-    return {"table": result.table()}
+
+
+def _collect(cfg: DemoConfig) -> dict:
+    train = [
+        _collect_one(cfg, cfg.out / "logs" / f"draw{d}", f"train_{cfg.episodes}", d)
+        for d in cfg.draws
+    ]
+    heldout = _collect_one(cfg, cfg.out / "heldout", f"heldout_{cfg.heldout}")
+    return {"table": train[0].table(), "heldout_table": heldout.table()}
 
 
 def _convert(cfg: DemoConfig) -> dict:
@@ -99,7 +166,7 @@ def _convert(cfg: DemoConfig) -> dict:
     from bevad.data.frames import ConvertConfig
 
     report = convert_logs(
-        [cfg.out / "logs"],
+        [cfg.out / "logs" / f"draw{d}" for d in cfg.draws],
         cfg.out / "data",
         ConvertConfig(image_height=cfg.height, image_width=cfg.width),
     )
@@ -110,39 +177,81 @@ def _convert(cfg: DemoConfig) -> dict:
     }
 
 
-def _train(cfg: DemoConfig) -> dict:
+def _common_overrides(cfg: DemoConfig) -> list[str]:
+    return [
+        "tiny=true",
+        f"data.dataset={cfg.out / 'data'}",
+        f"policy.perception.image_height={cfg.height}",
+        f"policy.perception.image_width={cfg.width}",
+        "data.split=all",  # the demo holds out maps, not episodes of its training maps
+        "data.val_split=''",
+        "val_every=0",
+        f"seed={cfg.seed}",
+        "device=cpu",
+        f"num_threads={cfg.threads}",
+    ]
+
+
+def _perceive(cfg: DemoConfig) -> dict:
     from recipes.config import load_train_config
     from recipes.train_il import recipe_main
 
     overrides = [
-        "tiny=true",
-        f"data.dataset={cfg.out / 'data'}",
+        *_common_overrides(cfg),
+        f"output_dir={cfg.out / 'perception'}",
+        f"steps={cfg.perception_steps}",
+        f"data.batch_size={cfg.perception_batch_size}",
+        f"data.snippet_length={cfg.snippet_length}",
+        "policy.map.enabled=true",
+        "policy.map.weight=5",
+        f"log_every={max(1, cfg.perception_steps // 50)}",
+        f"save_every={cfg.perception_steps}",
+    ]
+    return {"last": recipe_main(load_train_config("bevad_m", overrides))}
+
+
+def _perception_dir(cfg: DemoConfig) -> Path:
+    from bevad.train.checkpoint import find_last_checkpoint
+
+    return find_last_checkpoint(cfg.out / "perception") / "pretrained_model"
+
+
+def _cache(cfg: DemoConfig) -> dict:
+    from bevad.data.bev_cache import build_bev_cache
+    from bevad.policy import BevADPolicy
+
+    perception = _perception_dir(cfg)
+    path = build_bev_cache(
+        BevADPolicy.from_pretrained(perception), cfg.out / "data", draws=1, name=CACHE_NAME,
+        checkpoint=str(perception), seed=cfg.seed,
+    )  # fmt: skip
+    return {"cache": str(path)}
+
+
+def _plan(cfg: DemoConfig) -> dict:
+    from bevad.study import INIT_PARTS, variant_overrides
+    from recipes.config import load_train_config
+    from recipes.train_il import recipe_main
+
+    overrides = [
+        *_common_overrides(cfg),
         f"output_dir={cfg.out / 'train'}",
+        f"init_from={_perception_dir(cfg)}",
+        f"init_parts={INIT_PARTS}",
+        f"data.bev_cache={CACHE_NAME}",
+        "data.augment=false",  # one un-augmented cache draw
         f"steps={cfg.steps}",
         f"data.batch_size={cfg.batch_size}",
-        f"data.snippet_length={cfg.snippet_length}",
-        f"policy.perception.image_height={cfg.height}",
-        f"policy.perception.image_width={cfg.width}",
+        "data.snippet_length=1",
         f"log_every={max(1, cfg.steps // 50)}",
-        f"val_every={max(1, cfg.steps // 5)}",
         f"save_every={cfg.steps}",
-        f"seed={cfg.seed}",
-        "device=cpu",
+        *variant_overrides(PLANNER_VARIANT),
     ]
-    train_cfg = load_train_config("bevad_m", overrides)
-    last = recipe_main(train_cfg)
-    return {"last": last}
+    return {"last": recipe_main(load_train_config(PLANNER_CONFIG, overrides))}
 
 
-def _split_logs(cfg: DemoConfig) -> tuple[list[Path], list[Path]]:
-    from bevad.data.dataset import BevADDataset
-    from bevad.data.splits import resolve_split
-
-    ds = BevADDataset(cfg.out / "data")
-    val = set(resolve_split(ds.episodes, "val", seed=0) or [])
-    train = [Path(e.source) for e in ds.episodes if e.episode not in val]
-    held = [Path(e.source) for e in ds.episodes if e.episode in val]
-    return train, held
+def _logs(directory: Path) -> list[Path]:
+    return sorted(directory.glob("*.mcap"))
 
 
 def _score(cfg: DemoConfig) -> dict:
@@ -158,19 +267,19 @@ def _score(cfg: DemoConfig) -> dict:
     from navsim_adapter.ego_mlp import EgoStatusMLP
     from navsim_adapter.runner import score_scenes
 
-    train_logs, held_logs = _split_logs(cfg)
-    scenes = [s for p in held_logs for s in scenes_from_log(p, cameras=True)]
+    scenes = [s for p in _logs(cfg.out / "heldout") for s in scenes_from_log(p, cameras=True)]
     if not scenes:
         raise ValueError(
-            f"no scoring scenes in the held-out logs {[p.name for p in held_logs]}: episodes need "
+            f"no scoring scenes in the held-out logs of {cfg.out / 'heldout'}: episodes need "
             "at least 6.5 s (65 frames) each; raise --max-frames"
         )
-    train_scenes = [s for p in train_logs for s in scenes_from_log(p)]
+    # The MLP learns from the clean logs: the perturbed ones' futures carry the steering pulses.
+    train_scenes = [s for p in _logs(cfg.out / "logs" / "draw0") for s in scenes_from_log(p)]
     mlp = EgoStatusMLP()
     if train_scenes:
         fit_ego_mlp(mlp, train_scenes, epochs=50, lr=1e-3)
     planners = {
-        "bevad (tiny)": BevADPlanner(BevADPolicy.from_pretrained(cfg.out / "train")),
+        BEVAD: BevADPlanner(BevADPolicy.from_pretrained(cfg.out / "train")),
         "constant velocity": ConstantVelocityPlanner(),
         "ego-status MLP": EgoStatusMLPPlanner(mlp),
         "expert (log)": HumanPlanner(),
@@ -191,7 +300,7 @@ def _score(cfg: DemoConfig) -> dict:
         }
         plans_by[name] = plans
     shown = scenes[:: max(1, len(scenes) // 8)][:8]
-    panels = [{"expert": s.human_future, "bevad": plans_by["bevad (tiny)"][s.token]} for s in shown]
+    panels = [{"expert": s.human_future, "bevad": plans_by[BEVAD][s.token]} for s in shown]
     return {
         "results": results,
         "panels": panels,
@@ -205,17 +314,25 @@ def _drive(cfg: DemoConfig) -> dict:
     from bevad.closed_loop.driver import AgentSpec, drive_parallel
     from bevad.closed_loop.env import EnvConfig
     from bevad.closed_loop.metrics import summarize
+    from bevad.control import ControllerConfig
     from bevad.train.checkpoint import find_last_checkpoint
     from bevad.world.routes import heldout_split
 
-    routes = heldout_split(cfg.routes, seed=10_000 + cfg.seed)
-    criteria = CriteriaConfig()
-    criteria.max_ticks = cfg.max_ticks
+    if cfg.route_suite:
+        from bevad.suites.worldbench import worldbench_criteria, worldbench_routes
+
+        routes = worldbench_routes(cfg.route_suite)[: cfg.routes]
+        criteria = worldbench_criteria(max_ticks=cfg.max_ticks)
+    else:
+        routes = heldout_split(cfg.routes, seed=10_000 + cfg.seed)
+        criteria = CriteriaConfig(max_ticks=cfg.max_ticks)
     env_cfg = EnvConfig(image_height=cfg.height, image_width=cfg.width, criteria=criteria)
     policy_dir = find_last_checkpoint(cfg.out / "train") / "pretrained_model"
+    controller = ControllerConfig(brake_speed=cfg.brake_speed)
     out = {}
     for name, spec in (
-        ("bevad (tiny)", AgentSpec(kind="policy", checkpoint=str(policy_dir))),
+        (BEVAD, AgentSpec(kind="policy", checkpoint=str(policy_dir), controller=controller)),
+        ("lane follower", AgentSpec(kind="lane_follower")),
         ("expert", AgentSpec(kind="expert")),
     ):
         records = drive_parallel(
@@ -269,10 +386,10 @@ def _collection_rows(table: list[dict]) -> list[str]:
     return out
 
 
-def _loss_curve(cfg: DemoConfig) -> tuple[list[float], list[float]]:
+def _loss_curve(run: Path) -> tuple[list[float], list[float]]:
     import csv
 
-    path = next((cfg.out / "train" / "logs").rglob("train/loss.csv"), None)
+    path = next((run / "logs").rglob("train/loss.csv"), None)
     if path is None:
         return [], []
     steps, values = [], []
@@ -293,38 +410,49 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
     lines += [f"Sizes: {cfg}", ""]
     lines += ["## Timings", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
+    lines += [f"| total | {sum(timings.values()):.1f} |"]
+    cap = f"{cfg.max_frames} frames" if cfg.max_frames else "none"
     lines += [
         "",
         "## Collection",
         "",
-        f"Episodes are cut at {cfg.max_frames} frames to keep the demo small. Expert success "
-        "counts only the episodes that reached their route's end (or failed) before that; the "
-        "cut ones are neither, and are listed with their mean route completion.",
+        f"Training: the `train_{cfg.episodes}` route instances, logged clean and under "
+        f"{cfg.noise_draws} steering-noise draw(s) (the clean logs below). Held out: "
+        f"{cfg.heldout} episodes on the evaluation maps, scored open loop. Cap per episode: "
+        f"{cap}. Expert success counts only the episodes that reached their route's end (or "
+        "failed); the ones cut by the cap are neither, and are listed with their mean route "
+        "completion.",
         "",
-        f"| scenario | episodes | frames | expert success (finished) | cut at {cfg.max_frames} "
-        "frames (RC) |",
+        "| scenario | episodes | frames | expert success (finished) | cut (RC) |",
         "|---|---|---|---|---|",
     ]
     lines += _collection_rows(stages["collect"]["table"])
-    steps, losses = _loss_curve(cfg)
-    if steps:
+    curves = {
+        label: curve
+        for label, run in (("stage 1 (perception)", "perception"), ("stage 2 (planner)", "train"))
+        if (curve := _loss_curve(cfg.out / run))[0]
+    }
+    if curves:
         line_chart(
-            {"train/loss": (steps, losses)},
+            curves,
             cfg.out / "loss.png",
             title="training loss",
             x_label="optimizer step",
             y_label="loss",
             log_y=True,
         )
-        lines += ["", "## Training", "", "![loss curve](loss.png)", ""]
-    last = stages["train"]["last"]
-    lines += [
-        f"- {k}: {v:.4f}" for k, v in sorted(last.items()) if k.startswith(("train/loss", "eval/"))
-    ]
+        lines += ["", "## Training", "", "![loss curves](loss.png)", ""]
+    for label, key in (("stage 1", "perceive"), ("stage 2", "plan")):
+        last = stages[key]["last"]
+        lines += [
+            f"- {label} {k}: {v:.4f}"
+            for k, v in sorted(last.items())
+            if k.startswith(("train/loss", "eval/"))
+        ]
     score = stages["score"]
     lines += [
         "",
-        f"## Open loop (PDMS on {score['num_scenes']} held-out scenes, in %)",
+        f"## Open loop (PDMS on {score['num_scenes']} scenes of the held-out maps, in %)",
         "",
         "| planner | PDMS | NC | DAC | EP |",
         "|---|---|---|---|---|",
@@ -348,7 +476,8 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
         f"## Closed loop ({cfg.routes} held-out routes, at most {cfg.max_ticks} ticks)",
         "",
         f"Routes still running at {cfg.max_ticks} ticks are cut: SR counts only the routes that "
-        "ended on their own; DS and RC count every route.",
+        f"ended on their own; DS and RC count every route. BevAD's PID brakes below "
+        f"{cfg.brake_speed} m/s.",
         "",
         f"| agent | DS | SR % (ended) | RC | IR_s | IR_d | cut at {cfg.max_ticks} ticks (RC) |",
         "|---|---|---|---|---|---|---|",
@@ -367,13 +496,26 @@ def _report(cfg: DemoConfig, stages: dict, timings: dict) -> Path:
                 "timings": timings,
                 "score": score["results"],
                 "drive": stages["drive"],
-                "train": last,
+                "perception": stages["perceive"]["last"],
+                "train": stages["plan"]["last"],
             },
             indent=2,
             default=float,
         )
     )
     return path
+
+
+#: the stages in order: name -> function of the config
+STAGES = {
+    "collect": _collect,
+    "convert": _convert,
+    "perceive": _perceive,
+    "cache": _cache,
+    "plan": _plan,
+    "score": _score,
+    "drive": _drive,
+}
 
 
 def run_demo(cfg: DemoConfig) -> dict:
@@ -384,13 +526,7 @@ def run_demo(cfg: DemoConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     stages, timings = {}, {}
-    for name, fn in (
-        ("collect", _collect),
-        ("convert", _convert),
-        ("train", _train),
-        ("score", _score),
-        ("drive", _drive),
-    ):
+    for name, fn in STAGES.items():
         t0 = _stage(name)
         stages[name] = fn(cfg)
         timings[name] = time.perf_counter() - t0
@@ -400,10 +536,10 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 def _print_summary(result: dict) -> None:
     score, drive = result["stages"]["score"]["results"], result["stages"]["drive"]
-    print("\nopen loop (PDMS %, held-out scenes)")
+    print("\nopen loop (PDMS %, held-out maps)")
     for name, r in score.items():
         print(f"  {name:20s} {100 * r['pdms']:.1f}")
-    print("closed loop (held-out routes)")
+    print("closed loop (held-out maps)")
     for name, r in drive.items():
         cut = f"  cut at the tick cap: {r['cut']} (RC {r['cut_RC']:.0f})" if r["cut"] else ""
         print(
@@ -424,6 +560,13 @@ def _parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+#: CLI options that set a DemoConfig field of the same name
+_SIZE_OPTIONS = (
+    "episodes", "noise_draws", "heldout", "max_frames", "perception_steps", "steps", "routes",
+    "max_ticks", "workers", "seed",
+)  # fmt: skip
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.tiny:
@@ -431,9 +574,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         h, w = args.size
         cfg = DemoConfig(
-            out=out, episodes=args.episodes, max_frames=args.max_frames, height=h, width=w,
-            steps=args.steps, routes=args.routes, max_ticks=args.max_ticks, workers=args.workers,
-            seed=args.seed,
+            out=out, height=h, width=w, route_suite=args.route_suite,
+            **{k: getattr(args, k) for k in _SIZE_OPTIONS},
         )  # fmt: skip
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise FileExistsError(f"{out} is not empty; pass --overwrite or choose another --out")
@@ -449,20 +591,32 @@ def add_parser(subparsers) -> None:
     d = DemoConfig()
     p = subparsers.add_parser("demo", help="run the whole flow small, on one CPU machine")
     p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
-    p.add_argument("--tiny", action="store_true", help="smallest run of every stage (< 1 min)")
+    p.add_argument("--tiny", action="store_true", help="smallest run of every stage (~1 min)")
     p.add_argument("--overwrite", action="store_true", help="delete --out first if it is not empty")
+    helps = {
+        "episodes": "training route instances (the world's train_N split)",
+        "noise_draws": "steering-noise logs per training instance beside its clean one",
+        "heldout": "episodes on the held-out maps scored open loop",
+        "max_frames": "frames per episode at most (0: to the route's end)",
+        "perception_steps": "stage-1 (BEV, end to end) training steps",
+        "steps": "stage-2 (planner, cached BEV) training steps",
+        "routes": "closed-loop routes per agent",
+        "max_ticks": "closed-loop ticks per route at most",
+        "workers": "collection processes",
+        "seed": "seed of everything",
+    }
+    for key in _SIZE_OPTIONS:
+        default = getattr(d, key)
+        p.add_argument(
+            "--" + key.replace("_", "-"), type=int, default=default,
+            help=f"{helps[key]} (default {default})",
+        )  # fmt: skip
     p.add_argument(
-        "--episodes", type=int, default=d.episodes, help=f"world episodes (default {d.episodes})"
-    )
-    p.add_argument(
-        "--max-frames", type=int, default=d.max_frames, help="frames per episode at most"
-    )
+        "--route-suite", default=d.route_suite,
+        help="worldbench version whose first --routes routes are driven ('': routes drawn on "
+        f"the held-out maps; default {d.route_suite})",
+    )  # fmt: skip
     p.add_argument(
         "--size", type=_parse_size, default=(d.height, d.width), help="camera HxW (default 64x128)"
     )
-    p.add_argument("--steps", type=int, default=d.steps, help=f"training steps (default {d.steps})")
-    p.add_argument("--routes", type=int, default=d.routes, help="closed-loop routes per agent")
-    p.add_argument("--max-ticks", type=int, default=d.max_ticks, help="closed-loop ticks per route")
-    p.add_argument("--workers", type=int, default=d.workers, help="collection processes")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of everything")
     p.set_defaults(func=run)

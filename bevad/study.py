@@ -7,7 +7,7 @@
 The paper's ablations train planners on a frozen, pre-trained BEV (stage 2); so does the study:
 
 1. data: ``--data DATASET`` (a converted dataset; its manifest names the logs), or collect and
-   convert world episodes with the demo's stages (:mod:`bevad.demo`);
+   convert ``--episodes`` world episodes (``bevad collect`` + ``bevad convert``);
 2. stage 1: detection-only BEV pre-training (``perception_pretrain tiny=true``), or
    ``--perception RUN`` to reuse one;
 3. the frozen-BEV feature cache of that perception (:mod:`bevad.data.bev_cache`);
@@ -28,9 +28,9 @@ The paper's ablations train planners on a frozen, pre-trained BEV (stage 2); so 
     bevad study tiny --out runs/s --data D --perception P --seeds 1 --variants point:p1_full
 
 Evaluation sets: ``--eval-scenes`` are the held-out (``val``) episodes' logs of the dataset by
-default (the scenes ``bevad demo`` scores) or a directory of logs (e.g. a ``worldtest``
-collection); ``--routes N`` are N routes on the held-out maps (``heldout_split``, as the demo
-drives). ``worldtest`` / ``worldbench`` plug in through these two options.
+default, or a directory of logs (e.g. a ``worldtest`` collection); ``--routes N`` are N routes
+on the held-out maps (``heldout_split``, as the demo drives). ``worldtest`` / ``worldbench`` plug
+in through these two options.
 
 ``--budget-hours`` sets the training steps: after stage 1 and the cache, a few cached steps are
 timed and the steps per run are chosen so that training takes about half the budget (evaluation
@@ -293,16 +293,23 @@ def _write_json(path: Path, data) -> None:
 def _dataset(cfg: StudyConfig) -> Path:
     if cfg.data:
         return Path(cfg.data)
-    from bevad.demo import DemoConfig, _collect, _convert
+    from bevad.data.convert import convert_logs
+    from bevad.data.frames import ConvertConfig
+    from bevad.world.collect import CollectConfig, collect
 
-    demo = DemoConfig(
-        out=cfg.out, episodes=cfg.episodes, max_frames=cfg.max_frames, height=cfg.height,
-        width=cfg.width, workers=1, seed=cfg.seed,
-    )  # fmt: skip
     with file_lock(cfg.out / ".data.lock"):
         if not (cfg.out / "data" / "manifest.json").is_file():
-            _collect(demo)
-            _convert(demo)
+            collect(
+                CollectConfig(
+                    out=cfg.out / "logs", episodes=cfg.episodes, seed=cfg.seed, width=cfg.width,
+                    height=cfg.height, workers=1, max_frames=cfg.max_frames,
+                )
+            )  # fmt: skip
+            convert_logs(
+                [cfg.out / "logs"],
+                cfg.out / "data",
+                ConvertConfig(image_height=cfg.height, image_width=cfg.width),
+            )
     return cfg.out / "data"
 
 

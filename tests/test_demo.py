@@ -4,25 +4,45 @@ import pytest
 
 from bevad.cli import main
 from bevad.demo import DemoConfig, run_demo
+from bevad.policy import BevADPolicy
 
 
 @pytest.mark.slow
 def test_demo_tiny_runs_every_stage(tmp_path):
-    result = run_demo(DemoConfig.tiny(tmp_path / "demo"))
+    cfg = DemoConfig.tiny(tmp_path / "demo")
+    result = run_demo(cfg)
     stages = result["stages"]
-    assert set(result["timings"]) == {"collect", "convert", "train", "score", "drive"}
-    assert stages["convert"]["converted"] == 3 and stages["convert"]["frames"] == 210
-    assert math.isfinite(stages["train"]["last"]["train/loss"])
+    assert list(result["timings"]) == [
+        "collect", "convert", "perceive", "cache", "plan", "score", "drive"
+    ]  # fmt: skip
+    # every training instance clean and perturbed (a perturbed twin with no pulse is refused)
+    convert = stages["convert"]
+    assert convert["converted"] + convert["skipped"] == 2 * cfg.episodes
+    assert convert["frames"] == 70 * convert["converted"]
+    assert math.isfinite(stages["perceive"]["last"]["train/loss_map"])  # the map head trains
+    assert math.isfinite(stages["plan"]["last"]["train/loss"])
+    assert "bev_cache/demo" in stages["cache"]["cache"]
     scores = stages["score"]["results"]
     assert set(scores) == {"bevad (tiny)", "constant velocity", "ego-status MLP", "expert (log)"}
-    assert scores["expert (log)"]["pdms"] > 0.9  # the logged expert drives well
+    expert = scores["expert (log)"]
+    assert expert["nc"] == 1.0 and expert["dac"] == 1.0  # the logged expert drives clean
     assert all(0.0 <= r["pdms"] <= 1.0 for r in scores.values())
-    assert set(stages["drive"]) == {"bevad (tiny)", "expert"}
+    assert set(stages["drive"]) == {"bevad (tiny)", "lane follower", "expert"}
     report = result["report"].read_text()
     for section in ("## Collection", "## Training", "## Open loop", "## Closed loop"):
         assert section in report
+    assert "stage 1 train/loss_map" in report and "stage 2 train/loss" in report
     assert (tmp_path / "demo" / "loss.png").stat().st_size > 0
     assert (tmp_path / "demo" / "plans.png").stat().st_size > 0
+    planner = BevADPolicy.from_pretrained(tmp_path / "demo" / "train").config.planner
+    assert planner.kind == "point" and planner.target_point == 16.0  # the demo's stage 2
+
+
+def test_demo_refuses_bad_sizes(capsys):
+    with pytest.raises(ValueError, match=r"episodes=0 \(>= 1\), steps=-1 \(>= 1\)"):
+        DemoConfig(episodes=0, steps=-1)
+    assert main(["demo", "--heldout", "0", "--out", "/nonexistent/never"]) == 2
+    assert "heldout=0 (>= 1)" in capsys.readouterr().err
 
 
 def test_demo_refuses_to_overwrite(tmp_path, capsys):
