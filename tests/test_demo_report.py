@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bevad.closed_loop.metrics import RouteRecord
-from bevad.demo import _collection_rows, cut_routes
+from bevad.demo_report import _collection_rows, cut_routes
 
 
 def _rec(i, rc, failure=None, infractions=None):
