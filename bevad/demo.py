@@ -1,6 +1,6 @@
 """``bevad demo``: the whole flow at a small size on one CPU machine.
 
-    bevad demo                      # about 15 minutes on 2 idle CPU cores
+    bevad demo                      # about 14 minutes on 2 idle CPU cores
     bevad demo --tiny               # about a minute: a smoke test of every stage
     bevad demo --episodes 48 --perception-steps 1500 --routes 16   # bigger
 
@@ -20,8 +20,9 @@ paper trains its ablations (a frozen, pre-trained BEV under a planner trained on
    ``target_point_16+ego_off`` variant of ``bevad study``; docs/study.md sections 13-14);
 6. score: open-loop PDMS on the held-out-map episodes for BevAD, constant velocity, the
    ego-status MLP (fitted on the clean training logs) and the expert's own log (``bevad score``);
-7. drive: closed-loop routes on the held-out maps with the policy (PID ``brake_speed=0.2``,
-   docs/study.md section 13), the expert and the lane follower (``bevad drive``);
+7. drive: the first ``routes`` worldbench-v2 routes (held-out maps) with the policy (PID
+   ``brake_speed=0.2``, docs/study.md section 13), the expert and the lane follower (``bevad
+   drive``);
 8. report: a terminal table and ``report.md`` with the loss curves, a BEV view of planned vs
    expert paths, and the scores.
 
@@ -40,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bevad.demo_report import pct, write_report
+from bevad.demo_report import cut_routes, pct, write_report
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +159,8 @@ def _collect(cfg: DemoConfig) -> dict:
         _collect_one(cfg, cfg.out / "logs" / f"draw{d}", f"train_{cfg.episodes}", d)
         for d in cfg.draws
     ]
-    heldout = _collect_one(cfg, cfg.out / "heldout", f"heldout_{cfg.heldout}")
-    return {"table": train[0].table(), "heldout_table": heldout.table()}
+    _collect_one(cfg, cfg.out / "heldout", f"heldout_{cfg.heldout}")
+    return {"table": train[0].table()}
 
 
 def _convert(cfg: DemoConfig) -> dict:
@@ -316,7 +317,6 @@ def _drive(cfg: DemoConfig) -> dict:
     from bevad.closed_loop.env import EnvConfig
     from bevad.closed_loop.metrics import summarize
     from bevad.control import ControllerConfig
-    from bevad.demo_report import cut_routes
     from bevad.train.checkpoint import find_last_checkpoint
     from bevad.world.routes import heldout_split
 

@@ -29,8 +29,8 @@ The paper's ablations train planners on a frozen, pre-trained BEV (stage 2); so 
 
 Evaluation sets: ``--eval-scenes`` are the held-out (``val``) episodes' logs of the dataset by
 default, or a directory of logs (e.g. a ``worldtest`` collection); ``--routes N`` are N routes
-on the held-out maps (``heldout_split``, as the demo drives). ``worldtest`` / ``worldbench`` plug
-in through these two options.
+on the held-out maps (``heldout_split``). ``worldtest`` / ``worldbench`` plug in through these
+two options.
 
 ``--budget-hours`` sets the training steps: after stage 1 and the cache, a few cached steps are
 timed and the steps per run are chosen so that training takes about half the budget (evaluation

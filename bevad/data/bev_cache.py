@@ -233,29 +233,22 @@ def _empty_draws(path: Path, draws: int, frames: int, channels: int, grid: tuple
 
 class _Lane:
     """Episodes run one after another in one row of the batch: the dataset rows in order, which
-    of them start an episode (``is_init``), and the augmented inputs of its episodes."""
+    of them start an episode (``is_init``), and the ``[K, len(rows)]`` augmented inputs of its
+    episodes (:func:`_episode_draws` of each)."""
 
-    def __init__(self, episodes) -> None:
+    def __init__(self, episodes, frames, draws: int, augmentation, seed: int) -> None:
         self.episodes = list(episodes)
-        self.rows = torch.cat(
-            [torch.arange(e.start, e.start + e.length) for e in self.episodes]
-        ) if self.episodes else torch.zeros(0, dtype=torch.int64)  # fmt: skip
+        self.rows = torch.cat([torch.arange(e.start, e.start + e.length) for e in self.episodes])
         self.first = torch.zeros(len(self.rows), dtype=torch.bool)
         self.first[torch.tensor([0] + [e.length for e in self.episodes[:-1]]).cumsum(0)] = True
-        self._inputs = None
-
-    def inputs(self, draws, augmentation, seed, frames) -> TensorDictBase:
-        """``[K, len(rows)]`` augmented inputs (:func:`_episode_draws` of each episode)."""
-        if self._inputs is None:
-            self._inputs = torch.cat(
-                [_episode_draws(frames[e.start : e.start + e.length], draws, augmentation,
-                                seed * 1_000_003 + e.episode) for e in self.episodes],
-                dim=1,
-            )  # fmt: skip
-        return self._inputs
+        self.inputs = torch.cat(
+            [_episode_draws(frames[e.start : e.start + e.length], draws, augmentation,
+                            seed * 1_000_003 + e.episode) for e in self.episodes],
+            dim=1,
+        )  # fmt: skip
 
 
-def _lanes(episodes, streams: int) -> list[_Lane]:
+def _lanes(episodes, streams: int, frames, draws: int, augmentation, seed: int) -> list[_Lane]:
     """Episodes spread over at most ``streams`` lanes of about equal length (longest first, each
     to the shortest lane so far), so that the batch pads little at the end. A lane gets three
     episodes or more: with one each, lanes are as unequal as the episodes, and padding the
@@ -266,7 +259,11 @@ def _lanes(episodes, streams: int) -> list[_Lane]:
         i = totals.index(min(totals))
         groups[i].append(ep)
         totals[i] += ep.length
-    return [_Lane(sorted(g, key=lambda e: e.start)) for g in groups]
+    return [
+        _Lane(sorted(g, key=lambda e: e.start), frames, draws, augmentation, seed)
+        for g in groups
+        if g
+    ]
 
 
 @torch.no_grad()
@@ -341,16 +338,17 @@ def build_bev_cache(
     frames = dataset.frames
     t0 = time.perf_counter()
     bar = tqdm(total=len(dataset), desc="cache-bev", unit="frame", disable=not progress)
-    lanes = _lanes(dataset.episodes, streams or max(1, 16 // draws))
+    lanes = _lanes(
+        dataset.episodes, streams or max(1, 16 // draws), frames, draws, augmentation, seed
+    )
     perception.reset()
-    for c0 in range(0, max(len(lane.rows) for lane in lanes), chunk):
+    for c0 in range(0, max((len(lane.rows) for lane in lanes), default=0), chunk):
         # A lane that has ended repeats its last frame; those outputs are dropped.
         steps = [torch.arange(c0, c0 + chunk).clamp(max=len(lane.rows) - 1) for lane in lanes]
         rows = torch.cat([lane.rows[i] for lane, i in zip(lanes, steps, strict=True)])
         td = frames[rows].exclude(K.IS_INIT).reshape(len(lanes), chunk)
         td = td.unsqueeze(1).expand(len(lanes), draws, chunk).reshape(-1, chunk)
-        aug = torch.stack([lane.inputs(draws, augmentation, seed, frames)[:, i]
-                           for lane, i in zip(lanes, steps, strict=True)])  # fmt: skip
+        aug = torch.stack([lane.inputs[:, i] for lane, i in zip(lanes, steps, strict=True)])
         aug = aug.reshape(len(lanes) * draws, chunk)
         td = apply_bev_transform(td, aug.get(K.AUG_BEV_FROM_EGO))
         for key in (K.OBS_EGO_SPEED, K.OBS_EGO_VELOCITY):

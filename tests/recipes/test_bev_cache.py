@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bevad.config import ConfigError
-from bevad.data.augmentation import apply_bev_transform
+from bevad.data.augmentation import AugmentationConfig, apply_bev_transform
 from bevad.data.bev_cache import BEVCache, BEVCacheError, _lanes, build_bev_cache
 from bevad.policy import BevADPolicy, make_policy
 from recipes.config import load_train_config
@@ -221,7 +221,8 @@ def test_streams_side_by_side_give_each_episodes_own_features(tmp_path):
 
     episodes = BevADDataset(data).episodes
     assert sorted({e.length for e in episodes}) == [13, 21]
-    lanes = _lanes(episodes, 2)  # two lanes of three episodes each, run back to back
+    frames = BevADDataset(data).frames
+    lanes = _lanes(episodes, 2, frames, 1, AugmentationConfig(), 0)  # two lanes of 3 episodes
     assert [len(lane.episodes) for lane in lanes] == [3, 3]
     assert sorted(len(lane.rows) for lane in lanes) == [47, 55]
     one, two = built[1], built[2]
