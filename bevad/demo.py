@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bevad.demo_report import cut_routes, pct, write_report
+from bevad.demo_report import cut_routes, fits_range, pct, write_report
 
 log = logging.getLogger(__name__)
 
@@ -264,9 +264,8 @@ def _score(cfg: DemoConfig) -> dict:
         ConstantVelocityPlanner,
         EgoStatusMLPPlanner,
         HumanPlanner,
-        fit_ego_mlp,
+        fit_ego_mlps,
     )
-    from navsim_adapter.ego_mlp import EgoStatusMLP
     from navsim_adapter.runner import score_scenes
 
     scenes = [s for p in _logs(cfg.out / "heldout") for s in scenes_from_log(p, cameras=True)]
@@ -276,31 +275,31 @@ def _score(cfg: DemoConfig) -> dict:
             "at least 6.5 s (65 frames) each; raise --max-frames"
         )
     # The MLP learns from the clean logs: the perturbed ones' futures carry the steering pulses.
+    # Its reference is the mean of several fits (one fit's PDMS moves with its initial weights).
     train_scenes = [s for p in _logs(cfg.out / "logs" / "draw0") for s in scenes_from_log(p)]
-    mlp = EgoStatusMLP()
-    if train_scenes:
-        fit_ego_mlp(mlp, train_scenes, epochs=50, lr=1e-3)
-    planners = {
-        BEVAD: BevADPlanner(BevADPolicy.from_pretrained(cfg.out / "train")),
-        "constant velocity": ConstantVelocityPlanner(),
-        "ego-status MLP": EgoStatusMLPPlanner(mlp),
-        "expert (log)": HumanPlanner(),
-    }
-    results, plans_by = {}, {}
-    for name, planner in planners.items():
+    if not train_scenes:
+        raise ValueError(f"no scenes to fit the ego-status MLP on in {cfg.out / 'logs' / 'draw0'}")
+    mlps = fit_ego_mlps(train_scenes, epochs=50, lr=1e-3)
+
+    def evaluate(planner) -> tuple[dict, dict]:
         plans = dict(zip([s.token for s in scenes], planner.plan_batch(scenes), strict=True))
         rows = score_scenes(scenes, plans=plans, workers=1, progress=False)
         valid = [r for r in rows if r.get("valid", True)]
-        results[name] = {
-            "pdms": float(np.mean([r["score"] for r in valid])) if valid else float("nan"),
-            "scenes": len(rows),
-            **{
-                k: float(np.mean([r[k] for r in valid]))
-                for k in ("nc", "dac", "ep")
-                if valid and k in valid[0]
-            },
-        }
-        plans_by[name] = plans
+        mean = lambda k: float(np.mean([r[k] for r in valid])) if valid else float("nan")  # noqa: E731
+        return plans, {"pdms": mean("score"), "scenes": len(rows), "nc": mean("nc"),
+                       "dac": mean("dac"), "ep": mean("ep")}  # fmt: skip
+
+    results, plans_by = {}, {}
+    plans_by[BEVAD], results[BEVAD] = evaluate(
+        BevADPlanner(BevADPolicy.from_pretrained(cfg.out / "train"))
+    )
+    results["constant velocity"] = evaluate(ConstantVelocityPlanner())[1]
+    fits = [evaluate(EgoStatusMLPPlanner(m))[1] for m in mlps]
+    results["ego-status MLP"] = {
+        **{k: float(np.mean([f[k] for f in fits])) for k in fits[0]},
+        "pdms_fits": [f["pdms"] for f in fits],
+    }
+    results["expert (log)"] = evaluate(HumanPlanner())[1]
     shown = scenes[:: max(1, len(scenes) // 8)][:8]
     panels = [{"expert": s.human_future, "bevad": plans_by[BEVAD][s.token]} for s in shown]
     return {
@@ -383,7 +382,8 @@ def _print_summary(result: dict) -> None:
     score, drive = result["stages"]["score"]["results"], result["stages"]["drive"]
     print("\nopen loop (PDMS %, held-out maps)")
     for name, r in score.items():
-        print(f"  {name:20s} {100 * r['pdms']:.1f}")
+        fits = f"  ({fits_range(r['pdms_fits'])})" if "pdms_fits" in r else ""
+        print(f"  {name:20s} {100 * r['pdms']:.1f}{fits}")
     print("closed loop (held-out maps)")
     for name, r in drive.items():
         cut = f"  cut at the tick cap: {r['cut']} (RC {r['cut_RC']:.0f})" if r["cut"] else ""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["cut_routes", "pct", "write_report"]
+__all__ = ["cut_routes", "fits_range", "pct", "write_report"]
 
 
 def cut_routes(records) -> dict:
@@ -33,6 +33,15 @@ def cut_routes(records) -> dict:
 
 def pct(value, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
+
+
+def fits_range(pdms_fits) -> str:
+    """``[0.61, 0.63, 0.62]`` -> ``"mean of 3 fits, 61.0-63.0"`` (percent).
+
+    >>> fits_range([0.61, 0.63, 0.62])
+    'mean of 3 fits, 61.0-63.0'
+    """
+    return f"mean of {len(pdms_fits)} fits, {100 * min(pdms_fits):.1f}-{100 * max(pdms_fits):.1f}"
 
 
 def _collection_rows(table: list[dict]) -> list[str]:
@@ -121,8 +130,9 @@ def write_report(cfg, stages: dict, timings: dict) -> Path:
     ]
     for name, r in score["results"].items():
         # Percent, as `bevad score` and the leaderboard print them.
+        label = f"{name} ({fits_range(r['pdms_fits'])})" if "pdms_fits" in r else name
         lines.append(
-            f"| {name} | {100 * r['pdms']:.1f} | {100 * r.get('nc', float('nan')):.1f} | "
+            f"| {label} | {100 * r['pdms']:.1f} | {100 * r.get('nc', float('nan')):.1f} | "
             f"{100 * r.get('dac', float('nan')):.1f} | {100 * r.get('ep', float('nan')):.1f} |"
         )
     if score["panels"]:

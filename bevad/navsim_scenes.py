@@ -143,6 +143,7 @@ def scenes_from_frames(
     *,
     stride: int = 5,
     cameras: Sequence | None = None,
+    pulse_free: bool = False,
 ) -> list[Scene]:
     """Scenes of one episode's 10 Hz ``bevad.logs.records.Frame`` list.
 
@@ -154,6 +155,10 @@ def scenes_from_frames(
         stride: frames between scene starts.
         cameras: the rig (``CameraSpec`` list); with images, the agent input's sensor payload
             then carries the calibration and the CARLA command too, as a camera planner needs.
+        pulse_free: keep only scenes whose current frame and 4 s logged future are free of the
+            steering pulses of a perturbed collection (``control["steer_noise"]``), as the
+            training targets are (``bevad.data.targets``): a planner fitted on scenes, such as
+            the ego-status MLP, then learns the expert's driving and not the pulses.
 
     Returns:
         Scenes for every frame with 1.5 s of history and 5 s of future.
@@ -162,7 +167,10 @@ def scenes_from_frames(
     centerline = np.asarray(info.route, dtype=np.float64).reshape(-1, 2)
     route = _route_lanes(map_api, info.route_lane_ids)
     tokens: dict[int, str] = {}
+    pulsed = np.array([f.control.get("steer_noise", 0.0) != 0.0 for f in frames], dtype=bool)
     for i in range(-HISTORY[0], len(frames) - (OBS_STEPS - 1), stride):
+        if pulse_free and pulsed[i : i + FUTURE[-1] + 1].any():
+            continue
         cur = frames[i]
         pose = np.asarray(cur.ego.pose, dtype=np.float64)
         hist = [frames[i + d] for d in HISTORY]
@@ -237,11 +245,14 @@ def _sensors(frame, cameras: Sequence | None, route: np.ndarray) -> dict | None:
     return out
 
 
-def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False) -> list[Scene]:
+def scenes_from_log(
+    path: str | Path, *, stride: int = 5, cameras: bool = False, pulse_free: bool = False
+) -> list[Scene]:
     """Scenes of one world MCAP log (``bevad.logs.reader.LogReader``).
 
     The map comes from the log's map attachment, else from the built-in map named by
-    ``info.map_id``. ``cameras=True`` keeps the decoded images in the agent input. A log that
+    ``info.map_id``. ``cameras=True`` keeps the decoded images in the agent input;
+    ``pulse_free`` is :func:`scenes_from_frames`'s. A log that
     cannot be read (damaged, cut, not a log) gives no scenes and the warning ``bevad convert``
     gives for it, so one bad log does not stop scoring the others.
     """
@@ -256,7 +267,13 @@ def scenes_from_log(path: str | Path, *, stride: int = 5, cameras: bool = False)
         map_api = _builtin_map_api(reader.info.map_id)
     frames = list(reader.frames())
     scenes = scenes_from_frames(
-        frames, reader.info, map_api, Path(path).stem, stride=stride, cameras=reader.cameras
+        frames,
+        reader.info,
+        map_api,
+        Path(path).stem,
+        stride=stride,
+        cameras=reader.cameras,
+        pulse_free=pulse_free,
     )
     log.info("%s: %d frames -> %d scenes", path, len(frames), len(scenes))
     return scenes

@@ -505,39 +505,62 @@ def _evaluate(cfg: StudyConfig, checkpoint: Path, scenes, drive: bool) -> dict:
     return out
 
 
+#: How the stored references were made; a study made under an older version computes them again.
+#: 2: the ego-status MLP is the mean of seeded fits, on pulse-free futures (docs/study.md 16).
+REFERENCES_VERSION = 2
+
+
 def _references(cfg: StudyConfig, data: Path, scenes) -> dict:
-    """Constant velocity, an ego-status MLP fitted on the study's training logs, the expert's log
-    open loop; the expert and the lane follower closed loop. Computed once per ``--out``."""
+    """Constant velocity, ego-status MLPs fitted on the study's training logs (the mean PDMS of
+    ``MLP_REFERENCE_SEEDS`` fits) and the expert's log open loop; the expert and the lane
+    follower closed loop. Computed once per ``--out``."""
 
     from bevad.closed_loop.driver import AgentSpec
     from bevad.data.dataset import BevADDataset
     from bevad.navsim_scenes import scenes_from_log
     from navsim_adapter.baselines import (
+        MLP_REFERENCE_SEEDS,
         ConstantVelocityPlanner,
         EgoStatusMLPPlanner,
         HumanPlanner,
-        fit_ego_mlp,
+        fit_ego_mlps,
     )
-    from navsim_adapter.ego_mlp import EgoStatusMLP
 
     path = cfg.out / "references.json"
     with file_lock(cfg.out / ".references.lock"):
         if path.is_file():
             stored = json.loads(path.read_text())
-            if stored.get("eval_key") == cfg.reference_key():
+            if (
+                stored.get("eval_key") == cfg.reference_key()
+                and stored.get("version") == REFERENCES_VERSION
+            ):
                 return stored["references"]
         logs = {Path(e.source) for e in BevADDataset(data).episodes}
-        train = [s for p in sorted(logs) for s in scenes_from_log(p, stride=cfg.scene_stride)]
-        mlp = EgoStatusMLP()
-        fit_ego_mlp(mlp, train, epochs=50, lr=1e-3)
+        # the futures the planners learn from: none that runs into a steering pulse
+        train = [
+            s
+            for p in sorted(logs)
+            for s in scenes_from_log(p, stride=cfg.scene_stride, pulse_free=True)
+        ]
+        mlps = fit_ego_mlps(train, epochs=50, lr=1e-3)
+        mlp_pdms = [_pdms(EgoStatusMLPPlanner(m), scenes) for m in mlps]
+        mlp_mean = sum(mlp_pdms) / len(mlp_pdms)
         refs = {
             "constant velocity": {"PDMS": _pdms(ConstantVelocityPlanner(), scenes)},
-            "ego-status MLP": {"PDMS": _pdms(EgoStatusMLPPlanner(mlp), scenes)},
+            # the mean over fits: one fit's PDMS moves with its initial weights
+            "ego-status MLP": {"PDMS": mlp_mean, "PDMS_fits": mlp_pdms},
             "expert": {"PDMS": _pdms(HumanPlanner(), scenes), **_drive(cfg, AgentSpec("expert"))},
             "lane follower": _drive(cfg, AgentSpec("lane_follower")),
         }
         _write_json(
-            path, {"eval_key": cfg.reference_key(), "references": refs, "num_scenes": len(scenes)}
+            path,
+            {
+                "eval_key": cfg.reference_key(),
+                "version": REFERENCES_VERSION,
+                "mlp_seeds": list(MLP_REFERENCE_SEEDS),
+                "references": refs,
+                "num_scenes": len(scenes),
+            },
         )
     return refs
 

@@ -38,7 +38,9 @@ __all__ = [
     "Planner",
     "PlannerError",
     "ego_status_features",
+    "MLP_REFERENCE_SEEDS",
     "fit_ego_mlp",
+    "fit_ego_mlps",
     "load_planner",
     "planner_names",
     "register_checkpoint_loader",
@@ -120,6 +122,32 @@ def fit_ego_mlp(model: EgoStatusMLP, scenes: Sequence[Scene], **fit_kwargs) -> l
         raise ValueError("fit_ego_mlp: no scenes to fit on")
     features = np.stack([ego_status_features(s.get_agent_input()) for s in scenes])
     return model.fit(features, np.stack([s.human_future for s in scenes]), **fit_kwargs)
+
+
+#: The seeds an ego-status MLP reference is averaged over: one fit's PDMS moves by ~0.02 with its
+#: initial weights (0.610-0.633 over five draws on the same logs, docs/study.md section 16), more
+#: than many of the differences it is held against.
+MLP_REFERENCE_SEEDS = (0, 1, 2)
+
+
+def fit_ego_mlps(
+    scenes: Sequence[Scene], seeds: Sequence[int] = MLP_REFERENCE_SEEDS, **fit_kwargs
+) -> list[EgoStatusMLP]:
+    """One :class:`EgoStatusMLP` per seed (its initial weights and shuffling), each fit on ``scenes``.
+
+    Raises:
+        ValueError: if ``scenes`` or ``seeds`` is empty.
+    """
+    from navsim_adapter.ego_mlp import EgoStatusMLP
+
+    if not seeds:
+        raise ValueError("fit_ego_mlps: no seeds")
+    models = []
+    for seed in seeds:
+        model = EgoStatusMLP(seed=seed)
+        fit_ego_mlp(model, scenes, seed=seed, **fit_kwargs)
+        models.append(model)
+    return models
 
 
 class EgoStatusMLPPlanner(Planner):

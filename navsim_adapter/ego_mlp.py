@@ -23,10 +23,21 @@ class EgoStatusMLP(nn.Module):
         (2, 8, 3)
     """
 
-    def __init__(self, hidden: int = 512, num_poses: int = 8) -> None:
+    def __init__(self, hidden: int = 512, num_poses: int = 8, *, seed: int | None = None) -> None:
         super().__init__()
         self.num_poses = num_poses
-        self.net = nn.Sequential(
+        # A seed draws the initial weights from their own RNG, so a reference fit is the same on
+        # every run (its PDMS moves by ~0.02 with the draw) and the caller's RNG is left alone.
+        if seed is None:
+            self.net = self._layers(hidden, num_poses)
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                self.net = self._layers(hidden, num_poses)
+
+    @staticmethod
+    def _layers(hidden: int, num_poses: int) -> nn.Sequential:
+        return nn.Sequential(
             nn.Linear(8, hidden),
             nn.ReLU(),
             nn.Linear(hidden, hidden),

@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 
 from bevad.cli import main
@@ -27,6 +28,9 @@ def test_demo_tiny_runs_every_stage(tmp_path):
     expert = scores["expert (log)"]
     assert expert["nc"] == 1.0 and expert["dac"] == 1.0  # the logged expert drives clean
     assert all(0.0 <= r["pdms"] <= 1.0 for r in scores.values())
+    # the MLP reference is the mean of its seeded fits
+    fits = scores["ego-status MLP"]["pdms_fits"]
+    assert len(fits) == 3 and scores["ego-status MLP"]["pdms"] == pytest.approx(np.mean(fits))
     assert set(stages["drive"]) == {"bevad (tiny)", "lane follower", "expert"}
     report = result["report"].read_text()
     for section in ("## Collection", "## Training", "## Open loop", "## Closed loop"):

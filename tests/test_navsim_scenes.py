@@ -149,3 +149,23 @@ def test_camera_payload_carries_the_route_ahead_as_the_env_gives_it(episode):
     # the ego drives along its route: the route ahead starts 2 m in front of it
     np.testing.assert_allclose(out["route"][0], [2.0, 0.0], atol=0.3)
     assert "route" not in _sensors(frame, build_rig(RigConfig(width=16, height=8)), route[:1])
+
+
+def test_pulse_free_drops_the_scenes_whose_future_runs_into_a_steering_pulse(episode):
+    import dataclasses
+
+    info, frames, road_map = episode
+    api = map_api_from_roadmap(road_map)
+    # a pulse on frames 60-64: the scenes at frames 20-60 see it within their 4 s future
+    pulsed = [
+        dataclasses.replace(f, control={**f.control, "steer_noise": 0.3 if 60 <= k < 65 else 0.0})
+        for k, f in enumerate(frames)
+    ]
+    every = [s.token for s in scenes_from_frames(pulsed, info, api, "ep")]
+    kept = [s.token for s in scenes_from_frames(pulsed, info, api, "ep", pulse_free=True)]
+    assert every == [s.token for s in scenes_from_frames(frames, info, api, "ep")]
+    dropped = [f"ep_{i:05d}" for i in range(20, 65, 5)]
+    assert kept == [t for t in every if t not in dropped] and len(kept) < len(every)
+    # a clean log keeps every scene
+    clean = scenes_from_frames(frames, info, api, "ep", pulse_free=True)
+    assert [s.token for s in clean] == every

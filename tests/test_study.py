@@ -27,6 +27,8 @@ def test_study_smoke_runs_every_stage_and_writes_the_report(tmp_path):
     refs = results["references"]
     assert refs["expert"]["PDMS"] > 0.5 and 0.0 <= refs["constant velocity"]["PDMS"] <= 1.0
     assert 0.0 <= refs["ego-status MLP"]["PDMS"] <= 1.0 and "DS" in refs["lane follower"]
+    fits = refs["ego-status MLP"]["PDMS_fits"]
+    assert len(fits) == 3 and refs["ego-status MLP"]["PDMS"] == pytest.approx(sum(fits) / 3)
     # The planner runs trained from the BEV cache of the study's own stage-1 perception, loading
     # only its perception and detection (tokenizer and planner start fresh).
     train_cfg = (out / "runs" / "point_scaling_4_seed0" / "config.yaml").read_text()

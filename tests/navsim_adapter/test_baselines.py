@@ -8,6 +8,7 @@ from navsim_adapter.baselines import (
     PlannerError,
     ego_status_features,
     fit_ego_mlp,
+    fit_ego_mlps,
     load_planner,
     register_checkpoint_loader,
 )
@@ -100,3 +101,33 @@ def test_the_planners_without_a_model_import_no_torch():
         "assert EgoStatusMLP.__module__ == 'navsim_adapter.ego_mlp'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_seeded_ego_mlp_is_reproducible_and_leaves_the_global_rng_alone():
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a, b = EgoStatusMLP(hidden=16, seed=7), EgoStatusMLP(hidden=16, seed=7)
+    assert torch.equal(torch.get_rng_state(), before)
+    for pa, pb, pc in zip(
+        a.parameters(), b.parameters(), EgoStatusMLP(hidden=16, seed=8).parameters(), strict=True
+    ):
+        assert torch.equal(pa, pb) and pa.shape == pc.shape
+    assert not torch.equal(a.net[0].weight, EgoStatusMLP(hidden=16, seed=8).net[0].weight)
+    # without a seed the weights come from (and advance) the global RNG, as nn.Module does
+    torch.manual_seed(0)
+    c = EgoStatusMLP(hidden=16)
+    assert not torch.equal(c.net[0].weight, EgoStatusMLP(hidden=16).net[0].weight)
+
+
+def test_fit_ego_mlps_fits_one_reproducible_model_per_seed():
+    scenes = [straight_scene(float(v)) for v in (3.0, 6.0, 9.0)]
+    first = fit_ego_mlps(scenes, seeds=(0, 1), epochs=2, lr=1e-2)
+    again = fit_ego_mlps(scenes, seeds=(0, 1), epochs=2, lr=1e-2)
+    assert len(first) == 2
+    for m, n in zip(first, again, strict=True):
+        assert torch.equal(m.net[-1].weight, n.net[-1].weight) and not m.training
+    assert not torch.equal(first[0].net[-1].weight, first[1].net[-1].weight)
+    with pytest.raises(ValueError, match="no seeds"):
+        fit_ego_mlps(scenes, seeds=())
+    with pytest.raises(ValueError, match="no scenes to fit on"):
+        fit_ego_mlps([])
