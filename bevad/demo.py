@@ -296,7 +296,8 @@ def _score(cfg: DemoConfig) -> dict:
     results["constant velocity"] = evaluate(ConstantVelocityPlanner())[1]
     fits = [evaluate(EgoStatusMLPPlanner(m))[1] for m in mlps]
     results["ego-status MLP"] = {
-        **{k: float(np.mean([f[k] for f in fits])) for k in fits[0]},
+        **fits[0],
+        **{k: float(np.mean([f[k] for f in fits])) for k in ("pdms", "nc", "dac", "ep")},
         "pdms_fits": [f["pdms"] for f in fits],
     }
     results["expert (log)"] = evaluate(HumanPlanner())[1]

@@ -8,7 +8,8 @@ The paper's ablations train planners on a frozen, pre-trained BEV (stage 2); so 
 
 1. data: ``--data DATASET`` (a converted dataset; its manifest names the logs), or collect and
    convert ``--episodes`` world episodes (``bevad collect`` + ``bevad convert``);
-2. stage 1: detection-only BEV pre-training (``perception_pretrain tiny=true``), or
+2. stage 1: detection-only BEV pre-training (``perception_pretrain tiny=true``), or with
+   ``--stage1 map`` ``bevad_m`` end to end with the map head (the BEV that drives here), or
    ``--perception RUN`` to reuse one;
 3. the frozen-BEV feature cache of that perception (:mod:`bevad.data.bev_cache`);
 4. planner runs from the cache (``point_path_speed`` / ``diffusion_path_speed``, ``tiny=true``),
@@ -98,6 +99,13 @@ INIT_PARTS = "[perception,detection]"
 #: ``--drive``: which checkpoints drive closed loop
 DRIVE_CHOICES = ("all", "last", "largest", "none")
 
+#: Stage-1 recipes: the paper's detection-only BEV pre-training, or ``bevad_m`` end to end with
+#: the map head on the BEV (a deviation: the BEV that drives here, docs/study.md 12 and 15).
+STAGE1_RECIPES = {
+    "detection": ("perception_pretrain", ()),
+    "map": ("bevad_m", ("policy.map.enabled=true", "policy.map.weight=5")),
+}
+
 
 @dataclass(frozen=True)
 class StudyRun:
@@ -126,7 +134,10 @@ class StudyConfig:
         height / width: camera image size.
         perception: a stage-1 run or checkpoint to reuse (empty: train one for
             ``perception_steps``); only its perception and detection weights are used.
-        perception_steps: detection-only pre-training steps.
+        perception_steps: stage-1 training steps.
+        stage1: the stage-1 recipe (:data:`STAGE1_RECIPES`): ``detection`` (the paper's
+            ``perception_pretrain``) or ``map`` (``bevad_m`` with the map head; section 15 of
+            docs/study.md found 300 steps about as good as 1500 for the planner).
         draws: augmentation draws of the BEV cache (1: no augmentation).
         planners: planner kinds (``point``, ``diffusion``).
         data_sizes: training splits, smallest first: ``scaling_k`` (cumulative scaling split k of
@@ -167,6 +178,7 @@ class StudyConfig:
     width: int = 128
     perception: str = ""
     perception_steps: int = 600
+    stage1: str = "detection"
     draws: int = 4
     planners: tuple[str, ...] = ("point", "diffusion")
     data_sizes: tuple = ("scaling_1", "scaling_2", "scaling_3", "scaling_4")
@@ -211,6 +223,8 @@ class StudyConfig:
                 split.startswith("scaling_") and int(k) > 4
             ):
                 problems.append(f"data size {split!r} (scaling_0..4 or train_<n>)")
+        if self.stage1 not in STAGE1_RECIPES:
+            problems.append(f"stage1 {self.stage1!r} ({', '.join(STAGE1_RECIPES)})")
         if self.drive not in DRIVE_CHOICES:
             problems.append(f"drive {self.drive!r} ({', '.join(DRIVE_CHOICES)})")
         if problems:
@@ -319,18 +333,22 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
     from recipes.config import load_train_config
     from recipes.train_il import recipe_main
 
-    run = cfg.out / "bev_pretrain"
+    run = cfg.out / ("bev_pretrain" if cfg.stage1 == "detection" else f"bev_{cfg.stage1}_pretrain")
     with file_lock(cfg.out / ".pretrain.lock"):
         if not (run / "checkpoints" / "last").is_file():
-            train_cfg = load_train_config(
-                "perception_pretrain",
-                [*_image_overrides(cfg), f"data.dataset={data}", f"output_dir={run}",
+            recipe_main(load_train_config(*stage1_recipe(cfg, data, run)))
+    return run
+
+
+def stage1_recipe(cfg: StudyConfig, data: Path, run: Path) -> tuple[str, list[str]]:
+    """The stage-1 recipe name and its overrides (``cfg.stage1``), training into ``run``."""
+    recipe, extra = STAGE1_RECIPES[cfg.stage1]
+    overrides = [*_image_overrides(cfg), f"data.dataset={data}", f"output_dir={run}",
                  f"steps={cfg.perception_steps}", f"save_every={cfg.perception_steps}",
                  "val_every=0", f"data.batch_size={cfg.batch_size}",
-                 f"data.snippet_length={cfg.snippet_length}", f"seed={cfg.seed}", "logger=csv"],
-            )  # fmt: skip
-            recipe_main(train_cfg)
-    return run
+                 f"data.snippet_length={cfg.snippet_length}", f"seed={cfg.seed}", "logger=csv",
+                 *extra]  # fmt: skip
+    return recipe, overrides
 
 
 def cache_name(perception: Path) -> str:
@@ -701,7 +719,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         cfg = StudyConfig(
             out=out, budget_hours=args.budget_hours, data=args.data, episodes=args.episodes,
-            perception=args.perception, draws=args.draws, planners=_list(args.planners),
+            perception=args.perception, perception_steps=args.perception_steps,
+            stage1=args.stage1, draws=args.draws, planners=_list(args.planners),
             data_sizes=_sizes(args.data_sizes), variants=_list(args.variants),
             seeds=tuple(int(v) for v in _list(args.seeds)), checkpoints=args.checkpoints,
             batch_size=args.batch_size, snippet_length=args.snippet_length,
@@ -743,6 +762,11 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--perception", default="", help="stage-1 run or checkpoint to reuse (default: train one)"
     )
+    p.add_argument(
+        "--stage1", choices=tuple(STAGE1_RECIPES), default=d.stage1,
+        help="stage-1 recipe: detection (the paper's) or map (bevad_m with the map head)",
+    )  # fmt: skip
+    p.add_argument("--perception-steps", type=int, default=d.perception_steps, help="stage-1 steps")
     p.add_argument("--draws", type=int, default=d.draws, help="augmentation draws of the BEV cache")
     p.add_argument("--planners", default="point,diffusion", help="planner kinds, comma separated")
     p.add_argument(

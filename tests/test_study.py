@@ -142,11 +142,26 @@ def test_report_only_without_a_study_says_so(tmp_path, capsys):
         ({"data_sizes": ("scaling_7",)}, "data size 'scaling_7'"),
         ({"data_sizes": ("half",)}, "data size 'half'"),
         ({"drive": "some"}, "drive 'some'"),
+        ({"stage1": "lanes"}, r"stage1 'lanes' \(detection, map\)"),
     ],
 )
 def test_bad_study_settings_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         StudyConfig(**kwargs)
+
+
+def test_stage1_is_the_papers_detection_pretraining_or_bevad_m_with_the_map_head(tmp_path):
+    from bevad.study import stage1_recipe
+    from recipes.config import load_train_config
+
+    for stage1, recipe, map_on in (("detection", "perception_pretrain", False),
+                                   ("map", "bevad_m", True)):  # fmt: skip
+        cfg = StudyConfig(stage1=stage1, perception_steps=300)
+        name, overrides = stage1_recipe(cfg, tmp_path / "data", tmp_path / "run")
+        assert name == recipe and "steps=300" in overrides and "tiny=true" in overrides
+        train = load_train_config(name, overrides)  # every override is a known key
+        assert train.steps == 300 and train.output_dir == str(tmp_path / "run")
+        assert (train.policy.map is not None and train.policy.map.enabled) == map_on
 
 
 def test_routes_come_from_the_worldbench_suite_or_the_held_out_maps():
