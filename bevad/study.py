@@ -99,11 +99,12 @@ INIT_PARTS = "[perception,detection]"
 #: ``--drive``: which checkpoints drive closed loop
 DRIVE_CHOICES = ("all", "last", "largest", "none")
 
-#: Stage-1 recipes: the paper's detection-only BEV pre-training, or ``bevad_m`` end to end with
-#: the map head on the BEV (a deviation: the BEV that drives here, docs/study.md 12 and 15).
+#: Stage-1 recipes (recipe, run directory under ``--out``, overrides): the paper's detection-only
+#: BEV pre-training, or ``bevad_m`` end to end with the map head on the BEV (a deviation: the BEV
+#: that drives here, docs/study.md 12 and 15).
 STAGE1_RECIPES = {
-    "detection": ("perception_pretrain", ()),
-    "map": ("bevad_m", ("policy.map.enabled=true", "policy.map.weight=5")),
+    "detection": ("perception_pretrain", "bev_pretrain", ()),
+    "map": ("bevad_m", "bev_map_pretrain", ("policy.map.enabled=true", "policy.map.weight=5")),
 }
 
 
@@ -333,7 +334,7 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
     from recipes.config import load_train_config
     from recipes.train_il import recipe_main
 
-    run = cfg.out / ("bev_pretrain" if cfg.stage1 == "detection" else f"bev_{cfg.stage1}_pretrain")
+    run = cfg.out / STAGE1_RECIPES[cfg.stage1][1]
     with file_lock(cfg.out / ".pretrain.lock"):
         if not (run / "checkpoints" / "last").is_file():
             recipe_main(load_train_config(*stage1_recipe(cfg, data, run)))
@@ -342,7 +343,7 @@ def _pretrain(cfg: StudyConfig, data: Path) -> Path:
 
 def stage1_recipe(cfg: StudyConfig, data: Path, run: Path) -> tuple[str, list[str]]:
     """The stage-1 recipe name and its overrides (``cfg.stage1``), training into ``run``."""
-    recipe, extra = STAGE1_RECIPES[cfg.stage1]
+    recipe, _, extra = STAGE1_RECIPES[cfg.stage1]
     overrides = [*_image_overrides(cfg), f"data.dataset={data}", f"output_dir={run}",
                  f"steps={cfg.perception_steps}", f"save_every={cfg.perception_steps}",
                  "val_every=0", f"data.batch_size={cfg.batch_size}",
