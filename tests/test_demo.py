@@ -62,3 +62,14 @@ def test_demo_bad_size(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--size", "64by128"])
     assert "--size must look like 64x128" in capsys.readouterr().err
+
+
+def test_demo_score_refuses_to_fit_the_mlp_on_no_scenes(tmp_path, monkeypatch):
+    import bevad.navsim_scenes
+    from bevad import demo
+
+    # held-out logs give scenes, the clean training logs none (episodes shorter than 6.5 s)
+    monkeypatch.setattr(demo, "_logs", lambda d: [d / "x.mcap"] if d.name == "heldout" else [])
+    monkeypatch.setattr(bevad.navsim_scenes, "scenes_from_log", lambda p, **kw: [object()])
+    with pytest.raises(ValueError, match=r"no scenes to fit the ego-status MLP on in .*draw0"):
+        demo._score(DemoConfig(out=tmp_path))
