@@ -435,6 +435,13 @@ class PlannerConfig(Horizons):
             (``target_point * k / target_count``, k = 1..count; 1: the single point). More points
             hand the planner the route's shape, e.g. 8 points up to 32 m, 4 m apart; their
             spacing must be a multiple of 2 m.
+        speed_anchor: seconds ``T0`` of constant velocity the distance profile is predicted
+            as an offset from: the planner adds ``v0 * min(t, T0)`` (``v0`` the current ego
+            speed) to its distance output, so the plan's start follows the speed the car has
+            and the network predicts the change; the loss is unchanged. 0: off (the paper's
+            absolute distances); ``T0`` >= the horizon (3 s): offsets from constant velocity
+            throughout. Disentangled representation only. A documented deviation
+            (``docs/model.md``, docs/study.md 17).
     """
 
     kind: str = "diffusion"
@@ -451,6 +458,7 @@ class PlannerConfig(Horizons):
     deterministic_seed: int = 0
     target_point: float = 0.0
     target_count: int = 1
+    speed_anchor: float = 0.0
 
     def __post_init__(self) -> None:
         _choice(self, "kind", PLANNERS)
@@ -491,6 +499,15 @@ class PlannerConfig(Horizons):
             raise PolicyConfigError(
                 f"PlannerConfig.target_count = {n!r} must be an integer >= 1 that splits "
                 f"target_point = {tp:g} m into steps of a multiple of {ROUTE_SPACING:g} m"
+            )
+        if self.speed_anchor < 0:
+            raise PolicyConfigError(
+                f"PlannerConfig.speed_anchor = {self.speed_anchor!r} must be >= 0 seconds (0: off)"
+            )
+        if self.speed_anchor and self.representation != "disentangled":
+            raise PolicyConfigError(
+                f"PlannerConfig.speed_anchor offsets the distance profile of the disentangled "
+                f"representation; representation = {self.representation!r} has none"
             )
 
 

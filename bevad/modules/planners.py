@@ -39,7 +39,11 @@ from bevad.modules.configuration_bevad import (
 )
 from bevad.modules.ddim import DDIMScheduler
 from bevad.modules.planning_head import ConditionEmbedder, PlanningHead, WaypointDecoder
-from bevad.modules.representations import PlanRepresentation, make_representation
+from bevad.modules.representations import (
+    PlanRepresentation,
+    make_representation,
+    normalize_distance,
+)
 from tensordict_specs import keys as K
 from tensordict_specs.accepted_keys import AcceptedKeysMixin
 from tensordict_specs.validate import ContractError
@@ -175,7 +179,22 @@ class _PlannerBase(nn.Module):
             queries + self.query_pos, c, ctx.tokens, ctx.mask, ctx.positions, ctx.bev,
             self.num_path, cache=cache,
         )  # fmt: skip
-        return self._decode(hidden), aux
+        groups = self._decode(hidden)
+        if self.planner_config.speed_anchor:
+            groups["distance"] = groups["distance"] + self.speed_anchor(ctx.speed)
+        return groups, aux
+
+    def speed_anchor(self, speed: torch.Tensor) -> torch.Tensor:
+        """Constant velocity for the first ``T0`` seconds, ``v0 * min(t, T0)``, normalised,
+        ``[B, N_t, 1]`` for ``speed [B, 1]`` (``planner.speed_anchor = T0``). Added to the
+        decoded distance group, it makes the network's output the change from holding the
+        current speed: the start of a plan is where a fresh planner errs most in speed
+        (docs/study.md 17), and what physics pins down most (at zero output the plan starts at
+        constant velocity)."""
+        cfg = self.planner_config
+        steps = torch.arange(1, cfg.num_trajectory_steps + 1, device=speed.device)
+        t = (cfg.trajectory_dt * steps.to(speed.dtype)).clamp(max=cfg.speed_anchor)
+        return normalize_distance(speed.clamp(min=0.0) * t).unsqueeze(-1)  # [B, N_t, 1]
 
 
 @register_planner("point")

@@ -5,6 +5,7 @@ import torch
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from bevad.config import ConfigError
 from bevad.modules.configuration_bevad import policy_config
 from bevad.modules.planners import DiffusionPlanner, PlannerModule, PointPlanner, make_planner
 from tensordict_specs import ContractConfig, ContractError, plan_spec, validate
@@ -243,6 +244,42 @@ def test_target_count_embeds_route_points_evenly_spaced_up_to_the_target_point()
         ContractError, match="obs.route: 7 points reach 14 m, but planner.target_point = 16 m"
     ):
         module(td)
+
+
+@pytest.mark.parametrize("kind", ["point", "diffusion"])
+@pytest.mark.parametrize("anchor_s", [3.0, 1.0])
+def test_speed_anchor_starts_a_fresh_planner_at_constant_velocity(kind, anchor_s):
+    """planner.speed_anchor=T0: a freshly initialised (zero-output) planner plans
+    v0 * min(t, T0) at each ego speed, and a trained point planner moves every speed's plan by
+    the same offsets (ego speed off at inference: v0 enters through the anchor alone)."""
+    cfg, module = _module(f"planner.kind={kind}", f"planner.speed_anchor={anchor_s}")
+    module.eval()
+    td = planner_batch(cfg, (3,))
+    td[K.OBS_EGO_SPEED] = torch.tensor([[0.0], [4.0], [12.5]])
+    anchor = td[K.OBS_EGO_SPEED] * (0.2 * torch.arange(1, 16)).clamp(max=anchor_s)
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        torch.testing.assert_close(module(td.clone())[K.PLAN_DISTANCE], anchor)
+    # off (the paper): a fresh planner plans the same distances at every speed
+    _, plain = _module(f"planner.kind={kind}")
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        d = plain.eval()(td.clone())[K.PLAN_DISTANCE]
+    torch.testing.assert_close(d, d[:1].expand(3, -1))
+    if kind == "diffusion":  # its denoiser's input moves with the sample, not only the offset
+        return
+    _wake(module)
+    module.planner.ego_status_at_inference = False
+    offset = module(td.clone())[K.PLAN_DISTANCE] - anchor
+    standing = td.clone()
+    standing[K.OBS_EGO_SPEED] = torch.zeros(3, 1)
+    torch.testing.assert_close(offset, module(standing)[K.PLAN_DISTANCE], atol=1e-5, rtol=0)
+    assert offset.abs().max() > 0.1
+
+
+def test_speed_anchor_needs_a_distance_profile_and_a_duration():
+    with pytest.raises(ConfigError, match="speed_anchor offsets the distance profile"):
+        policy_config("tiny", ["planner.speed_anchor=1", "planner.representation=entangled"])
+    with pytest.raises(ConfigError, match=r"speed_anchor = -1.0 must be >= 0 seconds"):
+        policy_config("tiny", ["planner.speed_anchor=-1"])
 
 
 def test_target_point_inputs_are_checked():
