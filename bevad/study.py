@@ -74,6 +74,8 @@ VARIANTS = {
     "target_point_16": ["policy.planner.target_point=16"],
     # not the reference's for the point estimator: no ego speed at inference (docs/study.md, 14)
     "ego_off": ["policy.head.ego_status_at_inference=false"],
+    # not the paper's: distances as an offset from constant velocity (docs/model.md, speed anchor)
+    "speed_anchor": ["policy.planner.speed_anchor=3.0"],
 }  # fmt: skip
 
 
