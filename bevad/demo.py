@@ -16,8 +16,10 @@ paper trains its ablations (a frozen, pre-trained BEV under a planner trained on
    map head on (``policy.map.enabled``: the BEV learns the lanes; docs/study.md section 12);
 4. cache: the frozen stage-1 BEV along every training stream (``bevad cache-bev``);
 5. plan (stage 2): a fresh point planner on the cached BEV, conditioned on the route point 16 m
-   ahead and without its ego-speed input at inference (``point_path_speed`` with the
-   ``target_point_16+ego_off`` variant of ``bevad study``; docs/study.md sections 13-14);
+   ahead, without its ego-speed input at inference and with its distances predicted as an
+   offset from constant velocity (``point_path_speed`` with the
+   ``target_point_16+ego_off+speed_anchor`` variant of ``bevad study``; docs/study.md sections
+   13-14 and 17);
 6. score: open-loop PDMS on the held-out-map episodes for BevAD, constant velocity, the
    ego-status MLP (fitted on the clean training logs) and the expert's own log (``bevad score``);
 7. drive: the first ``routes`` worldbench-v2 routes (held-out maps) with the policy (PID
@@ -26,7 +28,7 @@ paper trains its ablations (a frozen, pre-trained BEV under a planner trained on
 8. report: a terminal table and ``report.md`` with the loss curves, a BEV view of planned vs
    expert paths, and the scores.
 
-The map head, the target point, ego speed off and the lower brake threshold are not the paper's
+The map head, the target point, ego speed off, the speed anchor and the lower brake threshold are not the paper's
 (they are what made the planner drive in this world, docs/study.md); ``bevad train`` runs the
 paper's presets unchanged.
 """
@@ -49,7 +51,7 @@ __all__ = ["DemoConfig", "run_demo"]
 
 #: the stage-2 planner: its config and the study variant it trains with
 PLANNER_CONFIG = "point_path_speed"
-PLANNER_VARIANT = "target_point_16+ego_off"
+PLANNER_VARIANT = "target_point_16+ego_off+speed_anchor"
 #: the BEV-cache name of the demo's stage-1 perception
 CACHE_NAME = "demo"
 #: the agent names of the report
